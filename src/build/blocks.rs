@@ -1,0 +1,335 @@
+//! Stage 4 (paper §2.2): cut the Morton-sorted triangles into blocks that
+//! each build within the GPU budget.
+//!
+//! **Levels.** Two neighbours i, i+1 in sorted order share a code prefix
+//! of `p_i` bits (63 when equal). At level h (blocks = cells of the top h
+//! code bits) they fall in different blocks iff `p_i < h`: a split at bit
+//! h is a boundary at every finer level. GPU (`shaders/blocks.wgsl`) and
+//! CPU twin compute the same `p_i`, their histogram over the 64 levels,
+//! and the compacted list of boundaries `(start, p)` below a level.
+//!
+//! **Choosing the level.** The smallest h at which no block's working set
+//! exceeds the budget (a binary search; block sizes only shrink as h
+//! grows). Only boundaries are ever moved to the host: first those below
+//! the finest level with at most `max(4096, n/16)` boundaries (known from
+//! the histogram), and only if that is not fine enough, all of them.
+//! Equal codes cannot be cut by any prefix: a cell at level 63 still over
+//! budget is split into equal runs by count (`forced_splits`).
+//!
+//! **Merging.** Blocks at a global level come out uneven (sparse regions
+//! give tiny cells), which would cost one I/O transfer each. So, top down,
+//! a Morton cell of any coarser level that fits the budget becomes one
+//! block (its bounding box stays compact), and then any block smaller than
+//! a quarter of the capacity is merged with an adjacent block when the
+//! union fits.
+//!
+//! **Working set.** [`WorkingSet`] estimates the GPU bytes of building one
+//! block's SBVH (the next stage): a fixed part for bins, task queues,
+//! parameters and staging, and a part per triangle:
+//! - the triangle and its id: 40 B;
+//! - references (AABB + index, 32 B) with a duplication budget of 1.3x for
+//!   spatial splits, double-buffered for partitioning: 2 x 1.3 x 32 = 84 B;
+//! - nodes: at most 2 per reference, 32 B each: 2 x 1.3 x 32 = 84 B;
+//! - per-reference task ids and prefix-sum scratch: 1.3 x 8 = 12 B (rounded).
+//!
+//! 220 B a triangle plus 1 MiB: a 16 MiB budget holds blocks of up to
+//! 71,496 triangles.
+
+use crate::error::Result;
+use crate::gpu::{GpuBuffer, GpuContext, scan};
+
+/// GPU bytes of building one block, as a function of its triangle count.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WorkingSet {
+    pub fixed_bytes: u64,
+    pub bytes_per_triangle: u64,
+}
+
+impl Default for WorkingSet {
+    fn default() -> Self {
+        WorkingSet {
+            fixed_bytes: 1 << 20,
+            bytes_per_triangle: 220,
+        }
+    }
+}
+
+impl WorkingSet {
+    pub fn bytes(&self, triangles: u64) -> u64 {
+        self.fixed_bytes + self.bytes_per_triangle * triangles
+    }
+    /// Most triangles a block may hold within `budget` bytes (at least 1).
+    pub fn capacity(&self, budget: u64) -> u64 {
+        (budget.saturating_sub(self.fixed_bytes) / self.bytes_per_triangle.max(1)).max(1)
+    }
+}
+
+/// A block: a run of the Morton-sorted triangles.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Block {
+    pub start: u64,
+    pub len: u64,
+}
+
+/// A boundary in sorted order: a block starts at `start`, and the keys at
+/// `start - 1` and `start` share a prefix of `prefix` bits.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Boundary {
+    pub start: u32,
+    pub prefix: u32,
+}
+const _: () = assert!(std::mem::size_of::<Boundary>() == 8);
+
+/// The blocking of a scene.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Blocking {
+    /// The level chosen (prefix bits of the finest cells used).
+    pub level: u32,
+    /// Blocks at that level before merging.
+    pub blocks_at_level: u64,
+    /// Cells of equal codes split by count because they exceeded the budget.
+    pub forced_splits: u64,
+    pub blocks: Vec<Block>,
+}
+
+/// Length of the common prefix of two 63-bit codes; 63 when equal.
+pub fn prefix63(a: u64, b: u64) -> u32 {
+    let x = a ^ b;
+    if x == 0 { 63 } else { x.leading_zeros() - 1 }
+}
+
+/// Where the levels and boundaries come from: the GPU or its CPU twin.
+pub trait BoundarySource {
+    /// Number of adjacent pairs split at each prefix length 0..=63.
+    fn histogram(&mut self) -> Result<[u64; 64]>;
+    /// Every boundary whose prefix is below `level`, in order.
+    fn boundaries(&mut self, level: u32) -> Result<Vec<Boundary>>;
+}
+
+/// CPU twin over sorted keys.
+pub struct CpuBoundaries<'a>(pub &'a [u64]);
+
+impl BoundarySource for CpuBoundaries<'_> {
+    fn histogram(&mut self) -> Result<[u64; 64]> {
+        let mut h = [0u64; 64];
+        for w in self.0.windows(2) {
+            h[prefix63(w[0], w[1]) as usize] += 1;
+        }
+        Ok(h)
+    }
+    fn boundaries(&mut self, level: u32) -> Result<Vec<Boundary>> {
+        Ok(self
+            .0
+            .windows(2)
+            .enumerate()
+            .filter_map(|(i, w)| {
+                let p = prefix63(w[0], w[1]);
+                (p < level).then_some(Boundary { start: i as u32 + 1, prefix: p })
+            })
+            .collect())
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    level: u32,
+    base: u32,
+    _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<Params>() == 16);
+
+/// GPU stage over sorted keys held on the host, uploaded a chunk at a time
+/// within the budget and one binding.
+pub struct GpuBoundaries<'a> {
+    pub ctx: &'a GpuContext,
+    pub keys: &'a [u64],
+}
+
+impl GpuBoundaries<'_> {
+    /// Pairs per chunk: keys (8 B), levels, flags (4 B each) and boundaries
+    /// (8 B, worst case) each stay within one binding and the budget.
+    fn chunk_pairs(&self) -> u64 {
+        let ctx = self.ctx;
+        let free = ctx.budget().available().saturating_sub(ctx.staging_bytes() + (64 << 10));
+        (free / 26).min(ctx.max_binding_bytes() / 8 - 1).max(1)
+    }
+
+    /// Runs `split_levels` over each chunk; calls `f` with the chunk's
+    /// buffers and its histogram.
+    fn for_each_chunk(
+        &self,
+        level: u32,
+        f: &mut dyn FnMut(&GpuBuffer, &GpuBuffer, u64, u64, [u32; 64]) -> Result<()>,
+    ) -> Result<()> {
+        let ctx = self.ctx;
+        let k = ctx.kernel("blocks")?;
+        let pairs = (self.keys.len() as u64).saturating_sub(1);
+        let per = self.chunk_pairs();
+        let mut base = 0u64;
+        while base < pairs {
+            let n = per.min(pairs - base);
+            let keys = ctx.upload("blocks", bytemuck::cast_slice(&self.keys[base as usize..(base + n + 1) as usize]))?;
+            let split = ctx.buffer("blocks", n * 4)?;
+            let hist = ctx.buffer("blocks", 64 * 4)?;
+            ctx.write(&hist, 0, &[0u8; 256]);
+            let params = ctx.uniform("blocks", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
+            // Slots this entry does not use get their own small buffers:
+            // a buffer bound writable twice in one dispatch is an alias.
+            let (unused_a, unused_b) = (ctx.buffer("blocks", 16)?, ctx.buffer("blocks", 16)?);
+            let mut enc = ctx.encoder();
+            let bufs = [&params, &keys, &split, &hist, &unused_a, &unused_b];
+            ctx.dispatch(&mut enc, &k, "split_levels", &bufs, GpuContext::groups(n, 256));
+            ctx.run("blocking", enc)?;
+            let h: Vec<u32> = ctx.read_pod("blocking", &hist, 64)?;
+            f(&keys, &split, base, n, h.try_into().expect("64 counters"))?;
+            base += n;
+        }
+        Ok(())
+    }
+}
+
+impl BoundarySource for GpuBoundaries<'_> {
+    fn histogram(&mut self) -> Result<[u64; 64]> {
+        let mut total = [0u64; 64];
+        self.for_each_chunk(0, &mut |_, _, _, _, h| {
+            for (t, c) in total.iter_mut().zip(h) {
+                *t += c as u64;
+            }
+            Ok(())
+        })?;
+        Ok(total)
+    }
+
+    fn boundaries(&mut self, level: u32) -> Result<Vec<Boundary>> {
+        let ctx = self.ctx;
+        let k = ctx.kernel("blocks")?;
+        let mut out = Vec::new();
+        self.for_each_chunk(level, &mut |keys, split, base, n, h| {
+            let count: u64 = h[..level as usize].iter().map(|&c| c as u64).sum();
+            if count == 0 {
+                return Ok(());
+            }
+            let offsets = ctx.buffer("blocking", n * 4)?;
+            let found = ctx.buffer("blocking", count * 8)?;
+            let params = ctx.uniform("blocking", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
+            let unused = ctx.buffer("blocking", 256)?;
+            let mut keep = Vec::new();
+            let mut enc = ctx.encoder();
+            let groups = GpuContext::groups(n, 256);
+            let bufs = [&params, keys, split, &unused, &offsets, &found];
+            ctx.dispatch(&mut enc, &k, "flag", &bufs, groups);
+            scan::record(ctx, &mut enc, &offsets, n, &mut keep)?;
+            ctx.dispatch(&mut enc, &k, "compact", &bufs, groups);
+            ctx.run("blocking", enc)?;
+            out.extend(ctx.read_pod::<Boundary>("blocking", &found, count as usize)?);
+            Ok(())
+        })?;
+        Ok(out)
+    }
+}
+
+/// Block sizes at `level` from a boundary list that holds at least every
+/// boundary below `level`.
+fn starts_at(boundaries: &[Boundary], level: u32) -> impl Iterator<Item = u64> + '_ {
+    std::iter::once(0).chain(boundaries.iter().filter(move |b| b.prefix < level).map(|b| b.start as u64))
+}
+
+fn fits(n: u64, boundaries: &[Boundary], level: u32, cap: u64) -> bool {
+    let mut prev = 0;
+    for s in starts_at(boundaries, level).skip(1) {
+        if s - prev > cap {
+            return false;
+        }
+        prev = s;
+    }
+    n - prev <= cap
+}
+
+/// Cuts `n` sorted triangles into blocks of at most `cap` triangles.
+pub fn plan(n: u64, src: &mut dyn BoundarySource, cap: u64) -> Result<Blocking> {
+    let cap = cap.max(1);
+    if n == 0 {
+        return Ok(Blocking { level: 0, blocks_at_level: 0, forced_splits: 0, blocks: Vec::new() });
+    }
+    let hist = src.histogram()?;
+    let below = |h: u32| hist[..h as usize].iter().sum::<u64>();
+    let max_records = (n / 16).max(4096);
+    let first = (0..=63u32).rev().find(|&h| below(h) <= max_records).unwrap_or(0);
+    // Too few blocks at `first` to possibly fit: go straight to every boundary.
+    let mut top = if (below(first) + 1) * cap < n { 63 } else { first };
+    let mut list = src.boundaries(top)?;
+    let level = loop {
+        if fits(n, &list, top, cap) {
+            let (mut lo, mut hi) = (0u32, top);
+            while lo < hi {
+                let mid = (lo + hi) / 2;
+                if fits(n, &list, mid, cap) { hi = mid } else { lo = mid + 1 }
+            }
+            break lo;
+        }
+        if top == 63 {
+            break 63;
+        }
+        top = 63;
+        list = src.boundaries(63)?;
+    };
+    list.retain(|b| b.prefix < level);
+    let mut starts: Vec<u64> = starts_at(&list, level).collect();
+    let blocks_at_level = starts.len() as u64;
+    starts.push(n);
+    let prefix: Vec<u32> = std::iter::once(0).chain(list.iter().map(|b| b.prefix)).collect();
+    let mut cells = Vec::new();
+    let mut forced = 0;
+    cut(&starts, &prefix, 0, starts.len() - 1, cap, &mut cells, &mut forced);
+    Ok(Blocking { level, blocks_at_level, forced_splits: forced, blocks: merge_small(cells, cap) })
+}
+
+/// Top-down: the cell over fine blocks a..b becomes one block if it fits,
+/// else it splits at its coarsest internal boundaries.
+fn cut(starts: &[u64], prefix: &[u32], a: usize, b: usize, cap: u64, out: &mut Vec<Block>, forced: &mut u64) {
+    let len = starts[b] - starts[a];
+    if len <= cap {
+        out.push(Block { start: starts[a], len });
+        return;
+    }
+    if b - a == 1 {
+        // Equal codes over budget: equal runs by count.
+        *forced += 1;
+        let pieces = len.div_ceil(cap);
+        for p in 0..pieces {
+            let s = starts[a] + len * p / pieces;
+            let e = starts[a] + len * (p + 1) / pieces;
+            out.push(Block { start: s, len: e - s });
+        }
+        return;
+    }
+    let m = (a + 1..b).map(|j| prefix[j]).min().expect("two or more fine blocks");
+    let mut s = a;
+    for j in a + 1..b {
+        if prefix[j] == m {
+            cut(starts, prefix, s, j, cap, out, forced);
+            s = j;
+        }
+    }
+    cut(starts, prefix, s, b, cap, out, forced);
+}
+
+/// Merges a block smaller than a quarter of `cap` into its neighbour when
+/// the union fits.
+fn merge_small(blocks: Vec<Block>, cap: u64) -> Vec<Block> {
+    let small = cap / 4;
+    let mut out: Vec<Block> = Vec::with_capacity(blocks.len());
+    for b in blocks {
+        if let Some(last) = out.last_mut() {
+            if last.len + b.len <= cap && (last.len < small || b.len < small) {
+                last.len += b.len;
+                continue;
+            }
+        }
+        out.push(b);
+    }
+    out
+}

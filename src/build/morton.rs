@@ -1,0 +1,157 @@
+//! Stage 2 (paper §2.1): Morton codes of triangle centroids.
+//! GPU: `shaders/morton.wgsl`; CPU twin below, bit-identical.
+//!
+//! **Key width: 63 bits, 21 an axis.** The codes serve the blocking, whose
+//! finest possible cut is one Morton cell. Scenes too large for one GPU
+//! have a wide range of densities (a detailed statue in a city): 30-bit
+//! codes give cells of 1/1024 of the scene's extent, which can easily hold
+//! more triangles than a 16 MiB block; 21 bits an axis gives 1/2,097,152,
+//! so a prefix cut can isolate any cluster but exact duplicates. The cost
+//! is a 64-bit sort key (eight 8-bit radix passes instead of four).
+//!
+//! **Quantisation.** `q = clamp((c * pre - lo) * scale, 0, 2^21 - 1)`,
+//! truncated, with `lo = min * pre` and `scale = 2^21 / extent` computed
+//! once on the host (in f64, rounded to f32) and shared by both backends.
+//! `pre` is 0.5 when an axis's extent overflows f32, so the difference
+//! cannot overflow; a flat axis gets `scale = 0`. Written as `(a - b) * s`,
+//! the expression leaves no room for an FMA contraction to change bits.
+
+use super::bounds::{Bounds, centroid};
+use crate::error::Result;
+use crate::gpu::{GpuBuffer, GpuContext};
+use crate::scene::TriangleSource;
+use glam::Vec3;
+
+/// Bits of a code per axis.
+pub const AXIS_BITS: u32 = 21;
+/// Bits of a code.
+pub const CODE_BITS: u32 = 3 * AXIS_BITS;
+
+/// Maps centroids to integer grid coordinates in the scene bounds.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Quantizer {
+    pub pre: f32,
+    pub lo: Vec3,
+    pub scale: Vec3,
+}
+
+impl Quantizer {
+    pub fn new(b: &Bounds) -> Quantizer {
+        if b.is_empty() {
+            return Quantizer { pre: 1.0, lo: Vec3::ZERO, scale: Vec3::ZERO };
+        }
+        let ext = |i: usize| b.max[i] as f64 - b.min[i] as f64;
+        let pre = if (0..3).any(|i| ext(i) > f32::MAX as f64) { 0.5f32 } else { 1.0 };
+        let lo = b.min * pre;
+        let cells = (1u64 << AXIS_BITS) as f64;
+        let scale = Vec3::from_array(std::array::from_fn(|i| {
+            let e = (b.max[i] * pre) as f64 - lo[i] as f64;
+            if e > 0.0 { (cells / e).min(f32::MAX as f64) as f32 } else { 0.0 }
+        }));
+        Quantizer { pre, lo, scale }
+    }
+
+    pub fn quantise(&self, c: Vec3) -> [u32; 3] {
+        let max = ((1u32 << AXIS_BITS) - 1) as f32;
+        let d = (c * self.pre - self.lo) * self.scale;
+        d.to_array().map(|x| x.clamp(0.0, max) as u32)
+    }
+
+    /// The 63-bit code: bit b of x goes to 3b+2, of y to 3b+1, of z to 3b.
+    pub fn code(&self, c: Vec3) -> u64 {
+        let [x, y, z] = self.quantise(c);
+        (spread(x) << 2) | (spread(y) << 1) | spread(z)
+    }
+}
+
+/// Spreads the low 21 bits of `v` to every third bit.
+fn spread(v: u32) -> u64 {
+    let mut x = (v as u64) & 0x1f_ffff;
+    x = (x | x << 32) & 0x1f_0000_0000_ffff;
+    x = (x | x << 16) & 0x1f_0000_ff00_00ff;
+    x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+    x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+    x = (x | x << 2) & 0x1249_2492_4924_9249;
+    x
+}
+
+/// CPU twin: (code, id) pairs of every triangle, in input order.
+pub fn cpu(source: &dyn TriangleSource, q: &Quantizer) -> Result<(Vec<u64>, Vec<u32>)> {
+    let mut keys = Vec::with_capacity(source.len() as usize);
+    let mut ids = Vec::with_capacity(source.len() as usize);
+    source.for_each_chunk(&mut |chunk| {
+        keys.extend(chunk.triangles.iter().map(|t| q.code(centroid(t))));
+        ids.extend_from_slice(chunk.ids);
+        Ok(())
+    })?;
+    Ok((keys, ids))
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    count: u32,
+    dst_offset: u32,
+    pre: f32,
+    _pad: u32,
+    lo: [f32; 4],
+    scale: [f32; 4],
+}
+const _: () = assert!(std::mem::size_of::<Params>() == 48);
+
+/// Records codes for `count` triangles of `tris`/`ids` into `keys`/`vals`
+/// from element `dst_offset` on.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn record(
+    ctx: &GpuContext,
+    enc: &mut wgpu::CommandEncoder,
+    q: &Quantizer,
+    tris: &GpuBuffer,
+    ids: &GpuBuffer,
+    count: u64,
+    keys: &GpuBuffer,
+    vals: &GpuBuffer,
+    dst_offset: u64,
+    keep: &mut Vec<GpuBuffer>,
+) -> Result<()> {
+    let k = ctx.kernel("morton")?;
+    let params = ctx.uniform(
+        "morton",
+        &Params {
+            count: count as u32,
+            dst_offset: dst_offset as u32,
+            pre: q.pre,
+            _pad: 0,
+            lo: q.lo.extend(0.0).to_array(),
+            scale: q.scale.extend(0.0).to_array(),
+        },
+    )?;
+    ctx.dispatch(enc, &k, "main", &[&params, tris, ids, keys, vals], GpuContext::groups(count, 256));
+    keep.push(params);
+    Ok(())
+}
+
+/// GPU stage on host triangles (tests and tools): codes for every
+/// triangle, uploaded in chunks of at most one binding.
+pub fn gpu(ctx: &GpuContext, source: &dyn TriangleSource, q: &Quantizer) -> Result<(Vec<u64>, Vec<u32>)> {
+    let per = (ctx.max_binding_bytes() / 36).max(1) as usize;
+    let mut keys = Vec::with_capacity(source.len() as usize);
+    let mut ids = Vec::with_capacity(source.len() as usize);
+    source.for_each_chunk(&mut |chunk| {
+        for (t, i) in chunk.triangles.chunks(per).zip(chunk.ids.chunks(per)) {
+            let n = t.len() as u64;
+            let tb = ctx.upload("morton", bytemuck::cast_slice(t))?;
+            let ib = ctx.upload("morton", bytemuck::cast_slice(i))?;
+            let kb = ctx.buffer("morton", n * 8)?;
+            let vb = ctx.buffer("morton", n * 4)?;
+            let mut keep = Vec::new();
+            let mut enc = ctx.encoder();
+            record(ctx, &mut enc, q, &tb, &ib, n, &kb, &vb, 0, &mut keep)?;
+            ctx.run("morton", enc)?;
+            keys.extend(ctx.read_pod::<u64>("morton", &kb, t.len())?);
+            ids.extend(ctx.read_pod::<u32>("morton", &vb, t.len())?);
+        }
+        Ok(())
+    })?;
+    Ok((keys, ids))
+}

@@ -1,0 +1,66 @@
+//! The one error type of the crate. Every variant says what went wrong and where.
+
+use std::path::PathBuf;
+
+/// Result alias used throughout mlbvh.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Everything that can go wrong in mlbvh. None of these is a panic: user
+/// input (files, options, budgets) always comes back as one of these.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file could not be opened or read.
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file extension names no format mlbvh reads.
+    #[error("{path}: unknown scene format (expected .obj, .gltf, .glb or .ply, optionally .gz)")]
+    UnknownFormat { path: PathBuf },
+    /// The file is in a known format but its content is broken.
+    #[error("{path}: {what}")]
+    Mesh { path: PathBuf, what: String },
+    /// The scene has no triangle left after dropping bad ones.
+    #[error("{0}: the scene has no valid triangles")]
+    EmptyScene(String),
+    /// The scene has more triangles than 32-bit triangle ids can name.
+    #[error("the scene has more than {max} input triangles (triangle ids are 32-bit)")]
+    TooManyTriangles { max: u64 },
+    /// No GPU adapter, and the caller (or `MLBVH_REQUIRE_GPU=1`) demanded one.
+    #[error("no GPU adapter found ({0}); install lavapipe (`apt-get install mesa-vulkan-drivers`) or use the CPU backend")]
+    NoAdapter(String),
+    /// The adapter exists but the device could not be created.
+    #[error("could not create a GPU device: {0}")]
+    Device(String),
+    /// A GPU operation failed (validation, out of memory, lost device, mapping).
+    #[error("GPU error in {stage}: {what}")]
+    Gpu { stage: &'static str, what: String },
+    /// An allocation would take mlbvh past its GPU memory budget.
+    #[error("GPU budget exceeded in {stage}: {requested} more bytes with {in_use} in use, budget {budget}")]
+    Budget {
+        stage: &'static str,
+        requested: u64,
+        in_use: u64,
+        budget: u64,
+    },
+    /// An option is out of range.
+    #[error("invalid option {name}: {what}")]
+    InvalidOption { name: &'static str, what: String },
+}
+
+impl Error {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+    pub(crate) fn mesh(path: impl Into<PathBuf>, what: impl Into<String>) -> Self {
+        Error::Mesh {
+            path: path.into(),
+            what: what.into(),
+        }
+    }
+}

@@ -1,0 +1,372 @@
+//! The GPU context: adapter and device (ours or the caller's), limits,
+//! budget, kernel cache, upload/readback, dispatch and error capture.
+
+use super::budget::{Budget, GpuBuffer};
+use super::kernel::Kernel;
+use crate::error::{Error, Result};
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+/// Options for a [`GpuContext`].
+#[derive(Clone, Debug)]
+pub struct GpuOptions {
+    /// Bytes of GPU memory mlbvh may hold at one time, all buffers together.
+    pub budget_bytes: u64,
+    /// Caps the bytes of one storage binding below the adapter's own limit.
+    /// Tests use this to force chunking on small inputs; `None` uses the
+    /// adapter's `max_storage_buffer_binding_size`.
+    pub max_binding_bytes: Option<u64>,
+}
+
+impl Default for GpuOptions {
+    fn default() -> Self {
+        GpuOptions {
+            budget_bytes: 256 << 20,
+            max_binding_bytes: None,
+        }
+    }
+}
+
+/// A wgpu device with mlbvh's budget, limits and kernels.
+pub struct GpuContext {
+    pub(crate) device: wgpu::Device,
+    pub(crate) queue: wgpu::Queue,
+    adapter_name: String,
+    budget: Budget,
+    max_binding: u64,
+    max_buffer: u64,
+    max_workgroups: u32,
+    subgroup_size: Option<u32>,
+    kernels: Mutex<HashMap<&'static str, Arc<Kernel>>>,
+    errors: Arc<Mutex<Vec<String>>>,
+}
+
+impl std::fmt::Debug for GpuContext {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("GpuContext")
+            .field("adapter", &self.adapter_name)
+            .field("budget", &self.budget.limit())
+            .field("max_binding", &self.max_binding)
+            .finish()
+    }
+}
+
+impl GpuContext {
+    /// Creates a headless device. `WGPU_ADAPTER_NAME` (e.g. `llvmpipe`)
+    /// picks the adapter, as in the wgpu examples; `WGPU_BACKEND` the API.
+    ///
+    /// ```no_run
+    /// let gpu = mlbvh::GpuContext::new(mlbvh::GpuOptions { budget_bytes: 64 << 20, ..Default::default() })?;
+    /// println!("{}", gpu.adapter_name());
+    /// # Ok::<(), mlbvh::Error>(())
+    /// ```
+    pub fn new(options: GpuOptions) -> Result<GpuContext> {
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = pollster::block_on(wgpu::util::initialize_adapter_from_env_or_default(&instance, None))
+            .map_err(|e| Error::NoAdapter(e.to_string()))?;
+        let info = adapter.get_info();
+        let mut features = wgpu::Features::empty();
+        if adapter.features().contains(wgpu::Features::SUBGROUP) {
+            features |= wgpu::Features::SUBGROUP;
+        }
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("mlbvh"),
+            required_features: features,
+            required_limits: adapter.limits(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::MemoryUsage,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::Device(e.to_string()))?;
+        let name = format!("{} ({:?})", info.name, info.backend);
+        let subgroup = features
+            .contains(wgpu::Features::SUBGROUP)
+            .then(|| adapter.get_info().subgroup_min_size.max(1));
+        Self::build(device, queue, name, subgroup, options)
+    }
+
+    /// Wraps a caller's device and queue (a renderer's own). mlbvh only
+    /// uses features the device already has.
+    pub fn from_device(device: wgpu::Device, queue: wgpu::Queue, options: GpuOptions) -> Result<GpuContext> {
+        let subgroup = device
+            .features()
+            .contains(wgpu::Features::SUBGROUP)
+            .then(|| device.adapter_info().subgroup_min_size.max(1));
+        Self::build(device, queue, "caller's device".into(), subgroup, options)
+    }
+
+    fn build(
+        device: wgpu::Device,
+        queue: wgpu::Queue,
+        adapter_name: String,
+        subgroup_size: Option<u32>,
+        options: GpuOptions,
+    ) -> Result<GpuContext> {
+        if options.budget_bytes < super::super::build::MIN_BUDGET_BYTES {
+            return Err(Error::InvalidOption {
+                name: "gpu budget",
+                what: format!(
+                    "{} bytes is below the minimum of {} bytes",
+                    options.budget_bytes,
+                    super::super::build::MIN_BUDGET_BYTES
+                ),
+            });
+        }
+        let limits = device.limits();
+        let errors: Arc<Mutex<Vec<String>>> = Arc::default();
+        let sink = errors.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap_or_else(|p| p.into_inner()).push(e.to_string());
+        }));
+        let mut max_binding = limits.max_storage_buffer_binding_size as u64;
+        if let Some(cap) = options.max_binding_bytes {
+            max_binding = max_binding.min(cap.max(256));
+        }
+        Ok(GpuContext {
+            device,
+            queue,
+            adapter_name,
+            budget: Budget::new(options.budget_bytes),
+            max_binding: max_binding & !3,
+            max_buffer: limits.max_buffer_size,
+            max_workgroups: limits.max_compute_workgroups_per_dimension,
+            subgroup_size,
+            kernels: Mutex::default(),
+            errors,
+        })
+    }
+
+    pub fn adapter_name(&self) -> &str {
+        &self.adapter_name
+    }
+    pub fn budget(&self) -> &Budget {
+        &self.budget
+    }
+    /// Largest storage binding mlbvh will use, in bytes.
+    pub fn max_binding_bytes(&self) -> u64 {
+        self.max_binding.min(self.max_buffer)
+    }
+    /// The subgroup size when the device has the SUBGROUP feature.
+    pub fn subgroup_size(&self) -> Option<u32> {
+        self.subgroup_size
+    }
+    pub fn device(&self) -> &wgpu::Device {
+        &self.device
+    }
+    pub fn queue(&self) -> &wgpu::Queue {
+        &self.queue
+    }
+
+    /// The kernel named `name`, compiled on first use.
+    pub(crate) fn kernel(&self, name: &'static str) -> Result<Arc<Kernel>> {
+        let mut k = self.kernels.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(k) = k.get(name) {
+            return Ok(k.clone());
+        }
+        let spec = super::shaders::spec(name);
+        let src = super::shaders::source(name);
+        let kernel = Arc::new(Kernel::new(&self.device, name, &src, spec.bindings, spec.entries));
+        self.check(name)?;
+        k.insert(name, kernel.clone());
+        Ok(kernel)
+    }
+
+    /// A storage buffer of `size` bytes (rounded up to 4), charged to the budget.
+    pub(crate) fn buffer(&self, stage: &'static str, size: u64) -> Result<GpuBuffer> {
+        let size = size.max(4).next_multiple_of(4);
+        if size > self.max_buffer {
+            return Err(Error::Gpu {
+                stage,
+                what: format!("buffer of {size} bytes exceeds the adapter's max_buffer_size {}", self.max_buffer),
+            });
+        }
+        let charge = self.budget.charge(stage, size)?;
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(stage),
+            size,
+            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        Ok(GpuBuffer::new(buffer, charge))
+    }
+
+    /// A storage buffer holding `data`, charged to the budget.
+    pub(crate) fn upload(&self, stage: &'static str, data: &[u8]) -> Result<GpuBuffer> {
+        self.upload_with(stage, data, wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST)
+    }
+
+    /// A uniform buffer holding `params`.
+    pub(crate) fn uniform<T: bytemuck::Pod>(&self, stage: &'static str, params: &T) -> Result<GpuBuffer> {
+        self.upload_with(stage, bytemuck::bytes_of(params), wgpu::BufferUsages::UNIFORM)
+    }
+
+    fn upload_with(&self, stage: &'static str, data: &[u8], usage: wgpu::BufferUsages) -> Result<GpuBuffer> {
+        let size = (data.len() as u64).max(16).next_multiple_of(16);
+        let charge = self.budget.charge(stage, size)?;
+        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(stage),
+            size,
+            usage,
+            mapped_at_creation: true,
+        });
+        {
+            let mut view = buffer.slice(..).get_mapped_range_mut().map_err(|e| Error::Gpu {
+                stage,
+                what: format!("upload mapping: {e}"),
+            })?;
+            view.slice(..data.len()).copy_from_slice(data);
+        }
+        buffer.unmap();
+        Ok(GpuBuffer::new(buffer, charge))
+    }
+
+    /// Writes `data` into `dst` at `offset` (both multiples of 4).
+    pub(crate) fn write(&self, dst: &GpuBuffer, offset: u64, data: &[u8]) {
+        self.queue.write_buffer(&dst.buffer, offset, data);
+    }
+
+    /// Records one dispatch of `entry` with `buffers` bound in slot order.
+    /// `groups` workgroups are laid out 2-D when they exceed one dimension;
+    /// shaders flatten them with `flat_group()` (common.wgsl).
+    pub(crate) fn dispatch(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        kernel: &Kernel,
+        entry: &'static str,
+        buffers: &[&GpuBuffer],
+        groups: u32,
+    ) {
+        debug_assert_eq!(buffers.len(), kernel.bindings.len(), "{}::{entry}", kernel.name);
+        if groups == 0 {
+            return;
+        }
+        let entries: Vec<wgpu::BindGroupEntry> = buffers
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: b.buffer.as_entire_binding(),
+            })
+            .collect();
+        let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(entry),
+            layout: &kernel.layout,
+            entries: &entries,
+        });
+        let x = groups.min(self.max_workgroups);
+        let y = groups.div_ceil(x);
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some(entry),
+            timestamp_writes: None,
+        });
+        pass.set_pipeline(&kernel.pipelines[entry]);
+        pass.set_bind_group(0, &bg, &[]);
+        pass.dispatch_workgroups(x, y, 1);
+    }
+
+    pub(crate) fn encoder(&self) -> wgpu::CommandEncoder {
+        self.device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+    }
+
+    /// Submits `encoder` and waits for the GPU to finish it.
+    pub(crate) fn run(&self, stage: &'static str, encoder: wgpu::CommandEncoder) -> Result<()> {
+        self.queue.submit([encoder.finish()]);
+        self.wait(stage)
+    }
+
+    fn wait(&self, stage: &'static str) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: None,
+                timeout: None,
+            })
+            .map_err(|e| Error::Gpu {
+                stage,
+                what: e.to_string(),
+            })?;
+        self.check(stage)
+    }
+
+    /// Turns any error wgpu reported since the last check into ours.
+    fn check(&self, stage: &'static str) -> Result<()> {
+        let mut e = self.errors.lock().unwrap_or_else(|p| p.into_inner());
+        if e.is_empty() {
+            return Ok(());
+        }
+        let what = e.join("; ");
+        e.clear();
+        Err(Error::Gpu { stage, what })
+    }
+
+    /// Bytes of the staging buffer used for readback: small, so readback
+    /// never dominates the budget.
+    pub(crate) fn staging_bytes(&self) -> u64 {
+        (self.budget.limit() / 16).clamp(64 << 10, 4 << 20) & !255
+    }
+
+    /// Reads `len` bytes of `src` from `offset` back to the host, through a
+    /// staging buffer of [`Self::staging_bytes`].
+    pub(crate) fn read(&self, stage: &'static str, src: &GpuBuffer, offset: u64, len: u64) -> Result<Vec<u8>> {
+        let mut out = Vec::with_capacity(len as usize);
+        if len == 0 {
+            return Ok(out);
+        }
+        let piece = self.staging_bytes().min(len.next_multiple_of(4));
+        let charge = self.budget.charge(stage, piece)?;
+        let staging = GpuBuffer::new(
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some("staging"),
+                size: piece,
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }),
+            charge,
+        );
+        let mut done = 0u64;
+        while done < len {
+            let n = piece.min(len - done);
+            let n4 = n.next_multiple_of(4);
+            let mut enc = self.encoder();
+            enc.copy_buffer_to_buffer(&src.buffer, offset + done, &staging.buffer, 0, n4);
+            self.run(stage, enc)?;
+            let slice = staging.buffer.slice(..n4);
+            let status: Arc<Mutex<Option<std::result::Result<(), wgpu::BufferAsyncError>>>> = Arc::default();
+            let s2 = status.clone();
+            slice.map_async(wgpu::MapMode::Read, move |r| {
+                *s2.lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
+            });
+            self.wait(stage)?;
+            match status.lock().unwrap_or_else(|p| p.into_inner()).take() {
+                Some(Ok(())) => {}
+                other => {
+                    return Err(Error::Gpu {
+                        stage,
+                        what: format!("readback mapping failed: {other:?}"),
+                    });
+                }
+            }
+            {
+                let view = slice.get_mapped_range().map_err(|e| Error::Gpu {
+                    stage,
+                    what: format!("readback view: {e}"),
+                })?;
+                out.extend_from_slice(&view[..n as usize]);
+            }
+            staging.buffer.unmap();
+            done += n;
+        }
+        Ok(out)
+    }
+
+    /// Reads `count` Pod values from the start of `src`.
+    pub(crate) fn read_pod<T: bytemuck::Pod>(&self, stage: &'static str, src: &GpuBuffer, count: usize) -> Result<Vec<T>> {
+        let bytes = self.read(stage, src, 0, (count * std::mem::size_of::<T>()) as u64)?;
+        Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    /// Workgroup count for `n` items at `per_group` items each.
+    pub(crate) fn groups(n: u64, per_group: u64) -> u32 {
+        n.div_ceil(per_group) as u32
+    }
+}

@@ -1,0 +1,19 @@
+//! The GPU side below every stage: device creation, budget accounting,
+//! kernels (WGSL modules with declared bindings), upload and readback, and
+//! the shared primitives [`scan`] and [`sort`].
+//!
+//! Stage code never touches raw wgpu plumbing beyond
+//! [`GpuContext::dispatch`]; every buffer comes from
+//! [`GpuContext::buffer`] or [`GpuContext::upload`] and counts against the
+//! [`Budget`].
+
+mod budget;
+mod context;
+mod kernel;
+pub mod scan;
+pub mod shaders;
+pub mod sort;
+
+pub use budget::{Budget, GpuBuffer};
+pub use context::{GpuContext, GpuOptions};
+pub use kernel::{Binding, Kernel};

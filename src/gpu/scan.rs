@@ -1,0 +1,79 @@
+//! Exclusive prefix sum of u32 on the GPU (`shaders/scan.wgsl`), with its
+//! CPU twin. Used by the radix sort and by blocking's compaction.
+//!
+//! Arrays of any length up to one binding: blocks of 1024 are reduced,
+//! the block sums scanned recursively with the same two entries, and the
+//! blocks scanned with their offsets added.
+
+use super::{GpuBuffer, GpuContext};
+use crate::error::Result;
+
+/// Elements one workgroup scans.
+pub const BLOCK: u64 = 1024;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    add_offsets: u32,
+    _pad: [u32; 2],
+}
+const _: () = assert!(std::mem::size_of::<Params>() == 16);
+
+/// Bytes of scratch a scan of `n` elements allocates.
+pub fn scratch_bytes(n: u64) -> u64 {
+    let mut total = 0;
+    let mut n = n;
+    while n > BLOCK {
+        n = n.div_ceil(BLOCK);
+        total += (n * 4).next_multiple_of(16) + 16;
+    }
+    total + 32
+}
+
+/// Records an in-place exclusive scan of the first `n` u32 of `data` into
+/// `enc`. Scratch buffers are pushed to `keep`; they must outlive the
+/// submission.
+pub(crate) fn record(
+    ctx: &GpuContext,
+    enc: &mut wgpu::CommandEncoder,
+    data: &GpuBuffer,
+    n: u64,
+    keep: &mut Vec<GpuBuffer>,
+) -> Result<()> {
+    let k = ctx.kernel("scan")?;
+    let groups = n.div_ceil(BLOCK);
+    if groups == 0 {
+        return Ok(());
+    }
+    let params = ctx.uniform("scan", &Params { n: n as u32, add_offsets: (groups > 1) as u32, _pad: [0; 2] })?;
+    let sums = ctx.buffer("scan", groups * 4)?;
+    if groups > 1 {
+        ctx.dispatch(enc, &k, "reduce", &[&params, data, &sums], groups as u32);
+        record(ctx, enc, &sums, groups, keep)?;
+    }
+    ctx.dispatch(enc, &k, "scan_blocks", &[&params, data, &sums], groups as u32);
+    keep.push(params);
+    keep.push(sums);
+    Ok(())
+}
+
+/// CPU twin: in-place exclusive scan (wrapping, like the GPU's u32 adds).
+pub fn cpu(data: &mut [u32]) {
+    let mut acc = 0u32;
+    for v in data {
+        let x = *v;
+        *v = acc;
+        acc = acc.wrapping_add(x);
+    }
+}
+
+/// Scans `data` on the GPU and reads the result back (tests and tools).
+pub fn gpu(ctx: &GpuContext, data: &[u32]) -> Result<Vec<u32>> {
+    let buf = ctx.upload("scan", bytemuck::cast_slice(data))?;
+    let mut keep = Vec::new();
+    let mut enc = ctx.encoder();
+    record(ctx, &mut enc, &buf, data.len() as u64, &mut keep)?;
+    ctx.run("scan", enc)?;
+    ctx.read_pod("scan", &buf, data.len())
+}

@@ -1,0 +1,44 @@
+//! # mlbvh — an out-of-core multi-level BVH on wgpu compute
+//!
+//! mlbvh builds and traces a multi-level BVH (MLBVH) over triangle scenes
+//! larger than GPU memory: the scene is sorted along a Morton curve, cut
+//! into blocks that each fit a GPU memory budget, a tree is built per
+//! block, and a top-level tree ties the blocks together (Liu & Wu 2016).
+//!
+//! Every stage is a WGSL compute pass (`shaders/`) with a CPU twin — the
+//! same algorithm and data layout — which is both the test oracle and the
+//! backend when no GPU exists. The stages so far:
+//!
+//! 1. [`build::bounds`]: centroid bounds;
+//! 2. [`build::morton`]: 63-bit Morton codes;
+//! 3. [`gpu::sort`]: stable radix sort, in segments merged on the host;
+//! 4. [`build::blocks`]: blocks at Morton-prefix boundaries within the budget.
+//!
+//! ```
+//! use mlbvh::build::{block_scene, BlockOptions, Backend, Device};
+//! use mlbvh::GpuOptions;
+//! use glam::Vec3;
+//!
+//! let mut b = mlbvh::SceneBuilder::new();
+//! for i in 0..1000 {
+//!     let p = Vec3::new(i as f32, 0.0, 0.0);
+//!     b.push(p, p + Vec3::Y, p + Vec3::Z)?;
+//! }
+//! let scene = b.finish()?;
+//! // `Backend::Auto` picks the GPU if there is one.
+//! let (device, notice) = Device::open(Backend::Cpu, GpuOptions::default())?;
+//! let blocked = block_scene(&device, &scene, &BlockOptions::default())?;
+//! assert_eq!(blocked.ids.len(), 1000);
+//! println!("{} blocks, digest {:016x}", blocked.blocks().len(), blocked.digest());
+//! # let _ = notice;
+//! # Ok::<(), mlbvh::Error>(())
+//! ```
+
+pub mod build;
+pub mod error;
+pub mod gpu;
+pub mod scene;
+
+pub use error::{Error, Result};
+pub use gpu::{GpuContext, GpuOptions};
+pub use scene::{DropStats, Scene, SceneBuilder, Triangle, TriangleSource};

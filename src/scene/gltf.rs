@@ -1,0 +1,177 @@
+//! glTF 2.0 (`.gltf` with its buffers, or `.glb`), geometry only.
+//!
+//! Every mesh instance of the default scene (or of the first scene when no
+//! default is named) is loaded in world space, node transforms applied.
+//! Images are never read, so missing textures cannot stop a load.
+//!
+//! **Triangle ids.** The scene's root nodes in order, depth-first; a
+//! node's own mesh primitives (in order, indices in order) come before its
+//! children's. Triangle strips and fans are unrolled into triangles in
+//! order; point and line primitives contribute none.
+//!
+//! **Errors.** Indices past the vertex count, missing buffers, cycles in the
+//! node graph, non-float positions and required extensions that change
+//! geometry (e.g. `KHR_draco_mesh_compression`) each give an error naming
+//! the problem.
+
+use super::SceneBuilder;
+use crate::error::{Error, Result};
+use glam::{Mat4, Vec3};
+use gltf::mesh::Mode;
+use std::path::Path;
+
+/// Required extensions that do not change positions or indices, so a
+/// geometry-only load may ignore them.
+const HARMLESS_EXTENSIONS: &[&str] = &[
+    "KHR_materials_clearcoat",
+    "KHR_materials_emissive_strength",
+    "KHR_materials_ior",
+    "KHR_materials_iridescence",
+    "KHR_materials_sheen",
+    "KHR_materials_specular",
+    "KHR_materials_transmission",
+    "KHR_materials_unlit",
+    "KHR_materials_variants",
+    "KHR_materials_volume",
+    "KHR_materials_pbrSpecularGlossiness",
+    "KHR_texture_transform",
+    "KHR_texture_basisu",
+    "EXT_texture_webp",
+    "KHR_lights_punctual",
+];
+
+/// Loads a glTF file into `out`.
+pub fn load(path: &Path, out: &mut SceneBuilder) -> Result<()> {
+    let bytes = super::reader::read_all(path)?;
+    let err = |what: String| Error::mesh(path, what);
+    // Validation is done here, field by field, so that one unsupported
+    // extension gives its own message rather than a list of JSON paths.
+    let gltf = gltf::Gltf::from_slice_without_validation(&bytes)
+        .map_err(|e| err(format!("not a valid glTF file: {e}")))?;
+    for ext in gltf.extensions_required() {
+        if !HARMLESS_EXTENSIONS.contains(&ext) {
+            return Err(err(format!("requires the unsupported extension {ext}")));
+        }
+    }
+    let doc = &gltf.document;
+    let base = path.parent();
+    let buffers = gltf::import_buffers(doc, base, gltf.blob.clone())
+        .map_err(|e| err(format!("cannot load buffer data: {e}")))?;
+    let Some(scene) = doc.default_scene().or_else(|| doc.scenes().next()) else {
+        return Ok(());
+    };
+    let nodes = doc.nodes().count();
+    for root in scene.nodes() {
+        // Depth-first with an explicit stack; `on_path` catches cycles.
+        let mut on_path = vec![false; nodes];
+        visit(root, Mat4::IDENTITY, &buffers, &mut on_path, out, &err)?;
+    }
+    Ok(())
+}
+
+fn visit(
+    node: gltf::Node<'_>,
+    parent: Mat4,
+    buffers: &[gltf::buffer::Data],
+    on_path: &mut [bool],
+    out: &mut SceneBuilder,
+    err: &dyn Fn(String) -> Error,
+) -> Result<()> {
+    if on_path[node.index()] {
+        return Err(err(format!("node graph has a cycle through node {}", node.index())));
+    }
+    on_path[node.index()] = true;
+    let world = parent * Mat4::from_cols_array_2d(&node.transform().matrix());
+    if let Some(mesh) = node.mesh() {
+        for prim in mesh.primitives() {
+            let tag = format!("mesh {} primitive {}", mesh.index(), prim.index());
+            primitive(&prim, world, buffers, out, &tag, err)?;
+        }
+    }
+    for child in node.children() {
+        if child.index() >= on_path.len() {
+            return Err(err(format!("node {} has a child {} that does not exist", node.index(), child.index())));
+        }
+        visit(child, world, buffers, on_path, out, err)?;
+    }
+    on_path[node.index()] = false;
+    Ok(())
+}
+
+fn primitive(
+    prim: &gltf::Primitive<'_>,
+    world: Mat4,
+    buffers: &[gltf::buffer::Data],
+    out: &mut SceneBuilder,
+    tag: &str,
+    err: &dyn Fn(String) -> Error,
+) -> Result<()> {
+    let mode = prim.mode();
+    if !matches!(mode, Mode::Triangles | Mode::TriangleStrip | Mode::TriangleFan) {
+        return Ok(());
+    }
+    let Some(acc) = prim.get(&gltf::Semantic::Positions) else {
+        return Err(err(format!("{tag}: has no POSITION attribute")));
+    };
+    if acc.data_type() != gltf::accessor::DataType::F32
+        || acc.dimensions() != gltf::accessor::Dimensions::Vec3
+        || acc.normalized()
+    {
+        return Err(err(format!("{tag}: POSITION is not float VEC3 (quantized positions are not supported)")));
+    }
+    let reader = prim.reader(|b| buffers.get(b.index()).map(|d| &d.0[..]));
+    let positions: Vec<Vec3> = reader
+        .read_positions()
+        .ok_or_else(|| err(format!("{tag}: POSITION data is missing or out of its buffer")))?
+        .map(|p| world.transform_point3(Vec3::from_array(p)))
+        .collect();
+    if positions.len() != acc.count() {
+        return Err(err(format!("{tag}: POSITION accessor runs past its buffer")));
+    }
+    let indices: Vec<u32> = match prim.indices() {
+        Some(ia) => {
+            let v: Vec<u32> = reader
+                .read_indices()
+                .ok_or_else(|| err(format!("{tag}: index data is missing or out of its buffer")))?
+                .into_u32()
+                .collect();
+            if v.len() != ia.count() {
+                return Err(err(format!("{tag}: index accessor runs past its buffer")));
+            }
+            if let Some((k, &i)) = v.iter().enumerate().find(|&(_, &i)| i as usize >= positions.len()) {
+                return Err(err(format!(
+                    "{tag}: index {k} is {i}, out of range (0..{})",
+                    positions.len()
+                )));
+            }
+            v
+        }
+        None => (0..positions.len() as u32).collect(),
+    };
+    let p = |i: u32| positions[i as usize];
+    match mode {
+        Mode::Triangles => {
+            for t in indices.chunks_exact(3) {
+                out.push(p(t[0]), p(t[1]), p(t[2]))?;
+            }
+        }
+        Mode::TriangleStrip => {
+            for k in 2..indices.len() {
+                let (a, b, c) = (indices[k - 2], indices[k - 1], indices[k]);
+                // Every other strip triangle flips to keep one winding.
+                if k % 2 == 0 {
+                    out.push(p(a), p(b), p(c))?;
+                } else {
+                    out.push(p(b), p(a), p(c))?;
+                }
+            }
+        }
+        Mode::TriangleFan => {
+            for k in 2..indices.len() {
+                out.push(p(indices[0]), p(indices[k - 1]), p(indices[k]))?;
+            }
+        }
+        _ => {}
+    }
+    Ok(())
+}

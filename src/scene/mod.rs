@@ -1,0 +1,259 @@
+//! Triangle input: the scene every later stage reads, in chunks.
+//!
+//! A [`Scene`] holds the kept triangles in chunks of at most
+//! [`CHUNK_TRIANGLES`], so no stage ever needs one allocation the size of the
+//! scene. Loaders for OBJ ([`obj`]), glTF 2.0 ([`gltf`]) and PLY ([`ply`]),
+//! each optionally gzip-compressed, feed a [`SceneBuilder`].
+//!
+//! **Triangle ids.** Every input triangle gets the next id in input order,
+//! whether it is kept or not, so ids stay stable when bad triangles are
+//! dropped: OBJ and PLY faces in file order, an n-gon as the fan
+//! (0,k,k+1); glTF as described in [`gltf`]. Blocks, trees and hits all
+//! speak in these ids.
+//!
+//! **Dropped triangles.** A triangle with a non-finite vertex coordinate, or
+//! whose edge cross product is exactly zero (zero area), is counted in
+//! [`DropStats`] and never passed on.
+
+pub mod gltf;
+pub mod obj;
+pub mod ply;
+mod reader;
+pub mod synthetic;
+
+use crate::error::{Error, Result};
+use glam::Vec3;
+use std::path::Path;
+
+/// Triangles per chunk of a [`Scene`]: 1 Mi triangles, 36 MiB of vertices.
+pub const CHUNK_TRIANGLES: usize = 1 << 20;
+
+/// One triangle as three vertices, the layout shared with WGSL
+/// (`array<f32>`, 9 floats per triangle).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Triangle {
+    pub v: [[f32; 3]; 3],
+}
+const _: () = assert!(std::mem::size_of::<Triangle>() == 36);
+
+impl Triangle {
+    pub fn new(a: Vec3, b: Vec3, c: Vec3) -> Self {
+        Triangle {
+            v: [a.to_array(), b.to_array(), c.to_array()],
+        }
+    }
+    pub fn vertex(&self, i: usize) -> Vec3 {
+        Vec3::from_array(self.v[i])
+    }
+    /// Why a triangle is dropped, if it is.
+    pub fn defect(&self) -> Option<Defect> {
+        if !self.v.iter().flatten().all(|c| c.is_finite()) {
+            return Some(Defect::NonFinite);
+        }
+        let (a, b, c) = (self.vertex(0), self.vertex(1), self.vertex(2));
+        if (b - a).cross(c - a) == Vec3::ZERO {
+            return Some(Defect::Degenerate);
+        }
+        None
+    }
+}
+
+/// Why a triangle was dropped.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Defect {
+    /// A vertex coordinate is NaN or infinite.
+    NonFinite,
+    /// The triangle has zero area.
+    Degenerate,
+}
+
+/// Counts of dropped triangles.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct DropStats {
+    pub non_finite: u64,
+    pub degenerate: u64,
+}
+
+impl DropStats {
+    pub fn total(&self) -> u64 {
+        self.non_finite + self.degenerate
+    }
+}
+
+/// A borrowed chunk of kept triangles with their ids (ascending).
+#[derive(Clone, Copy, Debug)]
+pub struct Chunk<'a> {
+    pub triangles: &'a [Triangle],
+    pub ids: &'a [u32],
+}
+
+/// Anything the build stages can read triangles from, chunk by chunk, as
+/// many times as they need. Ids must be strictly ascending across chunks.
+pub trait TriangleSource {
+    /// Number of kept triangles.
+    fn len(&self) -> u64;
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Calls `f` for each chunk in id order. Chunks hold at most
+    /// [`CHUNK_TRIANGLES`] triangles.
+    fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()>;
+}
+
+/// A scene in host memory, in chunks.
+#[derive(Clone, Debug, Default)]
+pub struct Scene {
+    chunks: Vec<(Vec<Triangle>, Vec<u32>)>,
+    len: u64,
+    input_triangles: u64,
+    dropped: DropStats,
+}
+
+impl Scene {
+    /// Loads a scene file, choosing the loader by extension (`.obj`,
+    /// `.gltf`, `.glb`, `.ply`, each optionally with `.gz`).
+    ///
+    /// ```no_run
+    /// let scene = mlbvh::Scene::load("dragon.ply.gz")?;
+    /// println!("{} triangles, {} dropped", scene.len_kept(), scene.dropped().total());
+    /// # Ok::<(), mlbvh::Error>(())
+    /// ```
+    pub fn load(path: impl AsRef<Path>) -> Result<Scene> {
+        let path = path.as_ref();
+        let name = path
+            .file_name()
+            .map(|n| n.to_string_lossy().to_ascii_lowercase())
+            .unwrap_or_default();
+        let base = name.strip_suffix(".gz").unwrap_or(&name);
+        let ext = base.rsplit_once('.').map(|(_, e)| e).unwrap_or("");
+        let mut builder = SceneBuilder::named(path.display().to_string());
+        match ext {
+            "obj" => obj::load(path, &mut builder)?,
+            "ply" => ply::load(path, &mut builder)?,
+            "gltf" | "glb" => gltf::load(path, &mut builder)?,
+            _ => {
+                return Err(Error::UnknownFormat {
+                    path: path.to_path_buf(),
+                });
+            }
+        }
+        builder.finish()
+    }
+
+    /// Number of kept triangles.
+    pub fn len_kept(&self) -> u64 {
+        self.len
+    }
+    /// Number of input triangles, kept and dropped (= one past the last id).
+    pub fn input_triangles(&self) -> u64 {
+        self.input_triangles
+    }
+    pub fn dropped(&self) -> DropStats {
+        self.dropped
+    }
+    /// The kept triangle with this index among kept triangles.
+    pub fn triangle(&self, kept_index: u64) -> Option<(u32, Triangle)> {
+        let (c, i) = (
+            (kept_index / CHUNK_TRIANGLES as u64) as usize,
+            (kept_index % CHUNK_TRIANGLES as u64) as usize,
+        );
+        let (t, ids) = self.chunks.get(c)?;
+        Some((*ids.get(i)?, t[i]))
+    }
+}
+
+impl TriangleSource for Scene {
+    fn len(&self) -> u64 {
+        self.len
+    }
+    fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()> {
+        for (t, ids) in &self.chunks {
+            f(Chunk {
+                triangles: t,
+                ids,
+            })?;
+        }
+        Ok(())
+    }
+}
+
+/// Builds a [`Scene`] triangle by triangle, assigning ids and dropping bad
+/// triangles.
+///
+/// ```
+/// use glam::Vec3;
+/// let mut b = mlbvh::SceneBuilder::new();
+/// b.push(Vec3::ZERO, Vec3::X, Vec3::Y)?;       // id 0, kept
+/// b.push(Vec3::ZERO, Vec3::X, Vec3::X * 2.0)?; // id 1, zero area: dropped
+/// let scene = b.finish()?;
+/// assert_eq!(scene.len_kept(), 1);
+/// assert_eq!(scene.dropped().degenerate, 1);
+/// # Ok::<(), mlbvh::Error>(())
+/// ```
+#[derive(Debug, Default)]
+pub struct SceneBuilder {
+    scene: Scene,
+    name: Option<String>,
+}
+
+impl SceneBuilder {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    pub(crate) fn named(name: String) -> Self {
+        SceneBuilder {
+            name: Some(name),
+            ..Default::default()
+        }
+    }
+    /// Adds the next input triangle; returns its id.
+    pub fn push(&mut self, a: Vec3, b: Vec3, c: Vec3) -> Result<u32> {
+        self.push_triangle(Triangle::new(a, b, c))
+    }
+    /// Adds the next input triangle; returns its id.
+    pub fn push_triangle(&mut self, t: Triangle) -> Result<u32> {
+        let s = &mut self.scene;
+        if s.input_triangles > u32::MAX as u64 {
+            return Err(Error::TooManyTriangles {
+                max: u32::MAX as u64 + 1,
+            });
+        }
+        let id = s.input_triangles as u32;
+        s.input_triangles += 1;
+        match t.defect() {
+            Some(Defect::NonFinite) => s.dropped.non_finite += 1,
+            Some(Defect::Degenerate) => s.dropped.degenerate += 1,
+            None => {
+                if s.chunks.last().is_none_or(|c| c.0.len() == CHUNK_TRIANGLES) {
+                    s.chunks.push((
+                        Vec::with_capacity(1024),
+                        Vec::with_capacity(1024),
+                    ));
+                }
+                let c = s.chunks.last_mut().expect("pushed above");
+                c.0.push(t);
+                c.1.push(id);
+                s.len += 1;
+            }
+        }
+        Ok(id)
+    }
+    /// Number of input triangles pushed so far.
+    pub fn input_triangles(&self) -> u64 {
+        self.scene.input_triangles
+    }
+    /// Finishes the scene. An empty scene (no kept triangle) is an error.
+    pub fn finish(self) -> Result<Scene> {
+        if self.scene.len == 0 {
+            return Err(Error::EmptyScene(
+                self.name.unwrap_or_else(|| "scene".into()),
+            ));
+        }
+        Ok(self.scene)
+    }
+    /// Finishes the scene, allowing it to be empty.
+    pub fn finish_allow_empty(self) -> Scene {
+        self.scene
+    }
+}
