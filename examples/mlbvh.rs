@@ -1,1 +1,189 @@
-fn main(){}
+//! The mlbvh command line.
+//!
+//! ```text
+//! cargo run --release --example mlbvh -- blocks SCENE [--gpu-budget 64MiB] [--backend auto|gpu|cpu] [--json]
+//! ```
+//!
+//! SCENE is an `.obj`, `.gltf`, `.glb` or `.ply` file (optionally `.gz`),
+//! or `synthetic:N[:SEED]` for a generated scene of N triangles.
+//! Human-readable output goes to stderr; `--json` prints one JSON object as
+//! the last line of stdout. Any error exits non-zero with one line.
+
+use clap::{Parser, Subcommand};
+use mlbvh::build::{BlockOptions, Backend, Device, block_scene};
+use mlbvh::scene::synthetic::Soup;
+use mlbvh::{GpuOptions, Scene, TriangleSource};
+use serde_json::json;
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(name = "mlbvh", version, about = "Out-of-core multi-level BVH builder")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Sort a scene along the Morton curve and cut it into GPU-sized blocks.
+    Blocks {
+        /// Scene file (.obj, .gltf, .glb, .ply, optionally .gz) or synthetic:N[:SEED].
+        scene: String,
+        /// GPU memory budget, e.g. 16MiB, 1GiB, or bytes.
+        #[arg(long, default_value = "256MiB", value_parser = parse_size)]
+        gpu_budget: u64,
+        /// Where the stages run.
+        #[arg(long, default_value = "auto")]
+        backend: Backend,
+        /// Print one JSON object as the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_size(s: &str) -> Result<u64, String> {
+    let s = s.trim();
+    let split = s.find(|c: char| !c.is_ascii_digit() && c != '.').unwrap_or(s.len());
+    let (num, unit) = s.split_at(split);
+    let v: f64 = num.parse().map_err(|_| format!("{s:?} is not a size like 64MiB"))?;
+    let mul: u64 = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1,
+        "k" | "kib" | "kb" => 1 << 10,
+        "m" | "mib" | "mb" => 1 << 20,
+        "g" | "gib" | "gb" => 1 << 30,
+        "t" | "tib" | "tb" => 1 << 40,
+        u => return Err(format!("unknown size unit {u:?} (use B, KiB, MiB, GiB)")),
+    };
+    Ok((v * mul as f64) as u64)
+}
+
+enum Input {
+    File(Scene),
+    Synthetic(Soup),
+}
+
+impl Input {
+    fn load(spec: &str) -> mlbvh::Result<Input> {
+        if let Some(rest) = spec.strip_prefix("synthetic:") {
+            let mut parts = rest.split(':');
+            let bad = || mlbvh::Error::InvalidOption { name: "scene", what: format!("{spec:?} is not synthetic:N[:SEED]") };
+            let n: u64 = parts.next().and_then(|p| p.replace('_', "").parse().ok()).ok_or_else(bad)?;
+            let seed: u64 = match parts.next() {
+                Some(p) => p.parse().map_err(|_| bad())?,
+                None => 1,
+            };
+            if n == 0 {
+                return Err(mlbvh::Error::EmptyScene { name: spec.into(), input: 0, non_finite: 0, degenerate: 0 });
+            }
+            return Ok(Input::Synthetic(Soup::new(n, seed)));
+        }
+        Ok(Input::File(Scene::load(spec)?))
+    }
+    fn source(&self) -> &dyn TriangleSource {
+        match self {
+            Input::File(s) => s,
+            Input::Synthetic(s) => s,
+        }
+    }
+    fn dropped(&self) -> mlbvh::DropStats {
+        match self {
+            Input::File(s) => s.dropped(),
+            Input::Synthetic(_) => Default::default(),
+        }
+    }
+}
+
+fn mib(b: u64) -> String {
+    format!("{:.1} MiB", b as f64 / (1u64 << 20) as f64)
+}
+
+fn run(cli: Cli) -> mlbvh::Result<()> {
+    match cli.command {
+        Command::Blocks { scene, gpu_budget, backend, json } => {
+            let t = Instant::now();
+            let input = Input::load(&scene)?;
+            let load = t.elapsed().as_secs_f64();
+            let src = input.source();
+            let dropped = input.dropped();
+            eprintln!(
+                "loaded {scene}: {} triangles ({} dropped: {} non-finite, {} degenerate) in {load:.2} s",
+                src.len(),
+                dropped.total(),
+                dropped.non_finite,
+                dropped.degenerate
+            );
+            let options = BlockOptions { gpu_budget, ..Default::default() };
+            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, max_binding_bytes: None })?;
+            if let Some(n) = notice {
+                eprintln!("notice: {n}");
+            }
+            eprintln!("backend {} on {}", device.name(), device.adapter());
+            let r = block_scene(&device, src, &options)?;
+            let sizes: Vec<u64> = r.blocks().iter().map(|b| b.len).collect();
+            let (min, max) = (sizes.iter().copied().min().unwrap_or(0), sizes.iter().copied().max().unwrap_or(0));
+            let mean = if sizes.is_empty() { 0.0 } else { sizes.iter().sum::<u64>() as f64 / sizes.len() as f64 };
+            let max_block_bytes = if sizes.is_empty() { 0 } else { options.working_set.bytes(max) };
+            let s = r.seconds;
+            let digest = format!("{:016x}", r.digest());
+            eprintln!(
+                "{} blocks at level {} ({} cells before merging, {} forced splits); triangles per block {min}..{max}, mean {mean:.0}",
+                sizes.len(),
+                r.blocking.level,
+                r.blocking.blocks_at_level,
+                r.blocking.forced_splits
+            );
+            eprintln!(
+                "largest block working set {} of budget {}; peak GPU {}; {} sort segment(s)",
+                mib(max_block_bytes),
+                mib(gpu_budget),
+                mib(r.peak_gpu_bytes),
+                r.segments
+            );
+            eprintln!(
+                "seconds: load {load:.3}, bounds {:.3}, morton {:.3}, sort {:.3}, blocking {:.3}",
+                s.bounds, s.morton, s.sort, s.blocking
+            );
+            eprintln!("digest {digest}");
+            if json {
+                let v = json!({
+                    "scene": scene,
+                    "triangles": src.len(),
+                    "dropped": { "non_finite": dropped.non_finite, "degenerate": dropped.degenerate },
+                    "blocks": sizes.len(),
+                    "level": r.blocking.level,
+                    "blocks_at_level": r.blocking.blocks_at_level,
+                    "forced_splits": r.blocking.forced_splits,
+                    "block_triangles": { "min": min, "max": max, "mean": mean },
+                    "max_block_bytes": max_block_bytes,
+                    "budget_bytes": gpu_budget,
+                    "peak_gpu_bytes": r.peak_gpu_bytes,
+                    "sort_segments": r.segments,
+                    "backend": device.name(),
+                    "adapter": device.adapter(),
+                    "bounds": { "min": r.bounds.min.to_array(), "max": r.bounds.max.to_array() },
+                    "seconds": { "load": load, "bounds": s.bounds, "morton": s.morton, "sort": s.sort, "blocking": s.blocking },
+                    "digest": digest,
+                });
+                println!("{v}");
+            }
+            Ok(())
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    // A bug must still end as one line, not a backtrace.
+    std::panic::set_hook(Box::new(|info| {
+        eprintln!("mlbvh: internal error: {info}");
+    }));
+    let cli = Cli::parse();
+    match std::panic::catch_unwind(|| run(cli)) {
+        Ok(Ok(())) => ExitCode::SUCCESS,
+        Ok(Err(e)) => {
+            eprintln!("mlbvh: error: {e}");
+            ExitCode::FAILURE
+        }
+        Err(_) => ExitCode::from(101),
+    }
+}

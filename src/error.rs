@@ -23,8 +23,13 @@ pub enum Error {
     #[error("{path}: {what}")]
     Mesh { path: PathBuf, what: String },
     /// The scene has no triangle left after dropping bad ones.
-    #[error("{0}: the scene has no valid triangles")]
-    EmptyScene(String),
+    #[error("{name}: the scene has no valid triangles ({input} input triangles: {non_finite} with non-finite vertices, {degenerate} of zero area)")]
+    EmptyScene {
+        name: String,
+        input: u64,
+        non_finite: u64,
+        degenerate: u64,
+    },
     /// The scene has more triangles than 32-bit triangle ids can name.
     #[error("the scene has more than {max} input triangles (triangle ids are 32-bit)")]
     TooManyTriangles { max: u64 },

@@ -55,6 +55,16 @@ pub fn load(path: &Path, out: &mut SceneBuilder) -> Result<()> {
     }
     let doc = &gltf.document;
     let base = path.parent();
+    for b in doc.buffers() {
+        if let gltf::buffer::Source::Uri(uri) = b.source() {
+            if !uri.starts_with("data:") {
+                let file = base.unwrap_or(Path::new(".")).join(percent_decode(uri));
+                if !file.is_file() {
+                    return Err(err(format!("buffer {} file {uri:?} not found", b.index())));
+                }
+            }
+        }
+    }
     let buffers = gltf::import_buffers(doc, base, gltf.blob.clone())
         .map_err(|e| err(format!("cannot load buffer data: {e}")))?;
     let Some(scene) = doc.default_scene().or_else(|| doc.scenes().next()) else {
@@ -174,4 +184,24 @@ fn primitive(
         _ => {}
     }
     Ok(())
+}
+
+/// Decodes `%XX` escapes of a relative URI (glTF URIs are RFC 3986).
+fn percent_decode(uri: &str) -> String {
+    let b = uri.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = |c: u8| (c as char).to_digit(16);
+        if b[i] == b'%' && i + 2 < b.len() {
+            if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
+                out.push((h * 16 + l) as u8);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(b[i]);
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
 }

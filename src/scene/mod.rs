@@ -246,9 +246,12 @@ impl SceneBuilder {
     /// Finishes the scene. An empty scene (no kept triangle) is an error.
     pub fn finish(self) -> Result<Scene> {
         if self.scene.len == 0 {
-            return Err(Error::EmptyScene(
-                self.name.unwrap_or_else(|| "scene".into()),
-            ));
+            return Err(Error::EmptyScene {
+                name: self.name.unwrap_or_else(|| "scene".into()),
+                input: self.scene.input_triangles,
+                non_finite: self.scene.dropped.non_finite,
+                degenerate: self.scene.dropped.degenerate,
+            });
         }
         Ok(self.scene)
     }

@@ -1,0 +1,109 @@
+//! Every GPU stage's output against its CPU twin, bit for bit, on lavapipe.
+
+mod common;
+
+use mlbvh::build::blocks::{self, BoundarySource, CpuBoundaries, GpuBoundaries};
+use mlbvh::build::morton::Quantizer;
+use mlbvh::build::{bounds, morton};
+use mlbvh::gpu::{scan, sort};
+use mlbvh::scene::synthetic::Soup;
+use mlbvh::{GpuOptions, TriangleSource};
+
+const SIZES: &[u64] = &[0, 1, 2, 3_001, 1 << 20];
+
+fn rand_u64(n: usize, seed: u64, mask: u64) -> Vec<u64> {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    (0..n)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x & mask
+        })
+        .collect()
+}
+
+#[test]
+fn scan_matches_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    for &n in &[0usize, 1, 2, 1023, 1024, 1025, 5_000, 1_100_000] {
+        let data: Vec<u32> = rand_u64(n, n as u64 + 3, 0xff).iter().map(|&v| v as u32).collect();
+        let mut want = data.clone();
+        scan::cpu(&mut want);
+        if n == 0 {
+            continue;
+        }
+        assert_eq!(scan::gpu(&ctx, &data).unwrap(), want, "n = {n}");
+    }
+}
+
+#[test]
+fn bounds_and_morton_match_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    for &n in SIZES {
+        let soup = Soup::new(n, 11);
+        let b_cpu = bounds::cpu(&soup).unwrap();
+        let b_gpu = bounds::gpu(&ctx, &soup).unwrap();
+        assert_eq!(b_gpu.to_bits(), b_cpu.to_bits(), "bounds, n = {n}");
+        let q = Quantizer::new(&b_cpu);
+        let cpu = morton::cpu(&soup, &q).unwrap();
+        let gpu = morton::gpu(&ctx, &soup, &q).unwrap();
+        assert_eq!(gpu.1, cpu.1, "ids, n = {n}");
+        assert!(gpu.0 == cpu.0, "codes differ, n = {n}");
+    }
+}
+
+#[test]
+fn sort_matches_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    for &n in SIZES {
+        // Few distinct high bits and many duplicates test stability.
+        let keys = rand_u64(n as usize, n + 1, 0x7fff_0000_0000_00ff);
+        let vals: Vec<u32> = (0..n as u32).collect();
+        let (mut k, mut v) = (keys.clone(), vals.clone());
+        sort::cpu(&mut k, &mut v);
+        let (gk, gv) = sort::gpu(&ctx, &keys, &vals).unwrap();
+        assert!(gk == k, "keys, n = {n}");
+        assert!(gv == v, "values, n = {n}");
+    }
+}
+
+#[test]
+fn blocking_passes_match_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    for &n in SIZES {
+        let mut keys = rand_u64(n as usize, n + 5, 0x7fff_ffff_ffff_ffff);
+        keys.sort_unstable();
+        let mut cpu = CpuBoundaries(&keys);
+        let mut gpu = GpuBoundaries { ctx: &ctx, keys: &keys };
+        assert_eq!(gpu.histogram().unwrap(), cpu.histogram().unwrap(), "histogram, n = {n}");
+        for level in [0, 5, 20, 63] {
+            assert!(gpu.boundaries(level).unwrap() == cpu.boundaries(level).unwrap(), "boundaries at {level}, n = {n}");
+        }
+        let cap = (n / 7).max(1);
+        assert_eq!(
+            blocks::plan(n, &mut gpu, cap).unwrap(),
+            blocks::plan(n, &mut cpu, cap).unwrap(),
+            "plan, n = {n}"
+        );
+    }
+}
+
+/// Small bindings force every pass to chunk and the sort to segment.
+#[test]
+fn chunked_beyond_one_binding_matches_cpu() {
+    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 8 << 20, max_binding_bytes: Some(256 << 10) }) else { return };
+    let soup = Soup::new(200_000, 3);
+    let b_cpu = bounds::cpu(&soup).unwrap();
+    assert_eq!(bounds::gpu(&ctx, &soup).unwrap().to_bits(), b_cpu.to_bits());
+    let q = Quantizer::new(&b_cpu);
+    assert!(morton::gpu(&ctx, &soup, &q).unwrap() == morton::cpu(&soup, &q).unwrap());
+    let options = mlbvh::build::BlockOptions { gpu_budget: 8 << 20, ..Default::default() };
+    let gpu = mlbvh::build::block_scene(&mlbvh::build::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
+    let cpu = mlbvh::build::block_scene(&mlbvh::build::Device::Cpu, &soup, &options).unwrap();
+    assert!(gpu.segments > 1, "expected several sort segments, got {}", gpu.segments);
+    assert!(gpu.keys == cpu.keys && gpu.ids == cpu.ids);
+    assert_eq!(gpu.blocking, cpu.blocking);
+    assert!(gpu.peak_gpu_bytes <= 8 << 20);
+    assert_eq!(soup.len(), 200_000);
+}
