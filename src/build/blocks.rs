@@ -33,7 +33,7 @@
 //! - per-reference task ids and prefix-sum scratch: 1.3 x 8 = 12 B (rounded).
 //!
 //! 220 B a triangle plus 1 MiB: a 16 MiB budget holds blocks of up to
-//! 71,496 triangles.
+//! 71,493 triangles.
 
 use crate::error::Result;
 use crate::gpu::{GpuBuffer, GpuContext, scan};
@@ -332,4 +332,72 @@ fn merge_small(blocks: Vec<Block>, cap: u64) -> Vec<Block> {
         out.push(b);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn plan_cpu(keys: &[u64], cap: u64) -> Blocking {
+        plan(keys.len() as u64, &mut CpuBoundaries(keys), cap).unwrap()
+    }
+
+    #[test]
+    fn prefix_lengths() {
+        assert_eq!(prefix63(0, 0), 63);
+        assert_eq!(prefix63(0, 1 << 62), 0);
+        assert_eq!(prefix63(0, 1), 62);
+        assert_eq!(prefix63(5 << 40, 5 << 40 | 1 << 39), 23);
+    }
+
+    #[test]
+    fn blocks_respect_capacity_and_cover_everything() {
+        let mut keys: Vec<u64> = (0..50_000u64).map(|i| (i * 0x9E37_79B9_7F4A_7C15) >> 1).collect();
+        keys.sort_unstable();
+        for cap in [1, 7, 100, 4096, 49_999, 50_000, 1 << 30] {
+            let b = plan_cpu(&keys, cap);
+            assert_eq!(b.blocks.iter().map(|b| b.len).sum::<u64>(), 50_000);
+            assert!(b.blocks.iter().all(|x| x.len <= cap && x.len > 0));
+            assert!(b.blocks.windows(2).all(|w| w[0].start + w[0].len == w[1].start));
+            if cap >= 50_000 {
+                assert_eq!(b.blocks.len(), 1);
+                assert_eq!(b.level, 0);
+            }
+        }
+    }
+
+    #[test]
+    fn level_is_the_smallest_that_fits() {
+        // Two far clusters of 10 keys each: level 1 separates them.
+        let keys: Vec<u64> = (0..10).chain((0..10).map(|i| (1 << 62) + i)).collect();
+        let b = plan_cpu(&keys, 10);
+        assert_eq!(b.level, 1);
+        assert_eq!(b.blocks, vec![Block { start: 0, len: 10 }, Block { start: 10, len: 10 }]);
+    }
+
+    #[test]
+    fn equal_keys_are_split_by_count() {
+        let keys = vec![42u64; 1000];
+        let b = plan_cpu(&keys, 300);
+        assert_eq!(b.forced_splits, 1);
+        assert_eq!(b.blocks.iter().map(|b| b.len).collect::<Vec<_>>(), vec![250; 4]);
+    }
+
+    #[test]
+    fn small_cells_merge_within_capacity() {
+        // One dense cell and many single far keys: the singles merge.
+        let mut keys: Vec<u64> = (0..90).collect();
+        keys.extend((1..=20u64).map(|i| i << 57));
+        let b = plan_cpu(&keys, 100);
+        assert!(b.blocks.len() < b.blocks_at_level as usize);
+        assert!(b.blocks.iter().all(|x| x.len <= 100));
+    }
+
+    #[test]
+    fn working_set_capacity() {
+        let w = WorkingSet::default();
+        assert_eq!(w.capacity(16 << 20), 71_493);
+        assert!(w.bytes(71_493) <= 16 << 20);
+        assert!(w.bytes(71_494) > 16 << 20);
+    }
 }

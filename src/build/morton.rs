@@ -155,3 +155,46 @@ pub fn gpu(ctx: &GpuContext, source: &dyn TriangleSource, q: &Quantizer) -> Resu
     })?;
     Ok((keys, ids))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spread_matches_bit_by_bit_interleave() {
+        let mut x = 0x1234_5678_9abc_def0u64;
+        for _ in 0..10_000 {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let v = (x >> 20) as u32 & 0x1f_ffff;
+            let naive = (0..21).fold(0u64, |a, b| a | (((v >> b) & 1) as u64) << (3 * b));
+            assert_eq!(spread(v), naive);
+        }
+    }
+
+    #[test]
+    fn codes_cover_the_grid_corners() {
+        let b = Bounds { min: Vec3::ZERO, max: Vec3::ONE };
+        let q = Quantizer::new(&b);
+        assert_eq!(q.code(Vec3::ZERO), 0);
+        assert_eq!(q.code(Vec3::ONE), (1u64 << CODE_BITS) - 1);
+        assert_eq!(q.code(Vec3::new(1.0, 0.0, 0.0)), 0x4924_9249_2492_4924);
+    }
+
+    #[test]
+    fn overflowing_extent_uses_half_scale() {
+        let b = Bounds { min: Vec3::splat(-3e38), max: Vec3::splat(3e38) };
+        let q = Quantizer::new(&b);
+        assert_eq!(q.pre, 0.5);
+        assert!(q.scale.is_finite());
+        assert_eq!(q.quantise(Vec3::splat(3e38)), [(1 << 21) - 1; 3]);
+        assert_eq!(q.quantise(Vec3::ZERO), [1 << 20; 3]);
+    }
+
+    #[test]
+    fn flat_and_empty_bounds_give_zero_scale() {
+        let q = Quantizer::new(&Bounds { min: Vec3::ONE, max: Vec3::new(1.0, 2.0, 1.0) });
+        assert_eq!(q.scale.x, 0.0);
+        assert!(q.scale.y > 0.0);
+        assert_eq!(Quantizer::new(&Bounds::EMPTY).scale, Vec3::ZERO);
+    }
+}

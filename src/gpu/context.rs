@@ -61,7 +61,10 @@ impl GpuContext {
     /// # Ok::<(), mlbvh::Error>(())
     /// ```
     pub fn new(options: GpuOptions) -> Result<GpuContext> {
-        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        // Compute needs a primary API; probing GL only adds noise (EGL).
+        desc.backends = wgpu::Backends::from_env().unwrap_or(wgpu::Backends::PRIMARY);
+        let instance = wgpu::Instance::new(desc);
         let adapter = pollster::block_on(wgpu::util::initialize_adapter_from_env_or_default(&instance, None))
             .map_err(|e| Error::NoAdapter(e.to_string()))?;
         let info = adapter.get_info();

@@ -148,3 +148,29 @@ pub fn merge(segments: Vec<(Vec<u64>, Vec<u32>)>) -> (Vec<u64>, Vec<u32>) {
     }
     (keys, vals)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cpu_sort_is_stable_and_merge_equals_whole_sort() {
+        let n = 100_000u32;
+        let keys: Vec<u64> = (0..n as u64).map(|i| (i.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 50) << 7).collect();
+        let vals: Vec<u32> = (0..n).collect();
+        let (mut k, mut v) = (keys.clone(), vals.clone());
+        cpu(&mut k, &mut v);
+        let mut pairs: Vec<(u64, u32)> = keys.iter().copied().zip(vals.iter().copied()).collect();
+        pairs.sort_by_key(|p| p.0);
+        assert!(k.iter().copied().zip(v.iter().copied()).eq(pairs.iter().copied()));
+        let segs: Vec<(Vec<u64>, Vec<u32>)> = [0usize, 7, 30_000, 30_001, 99_000, 100_000]
+            .windows(2)
+            .map(|w| {
+                let (mut a, mut b) = (keys[w[0]..w[1]].to_vec(), vals[w[0]..w[1]].to_vec());
+                cpu(&mut a, &mut b);
+                (a, b)
+            })
+            .collect();
+        assert_eq!(merge(segs), (k, v));
+    }
+}
