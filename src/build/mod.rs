@@ -74,6 +74,13 @@ impl Device {
             },
         }
     }
+    /// The GPU context, if this is the GPU.
+    pub fn gpu(&self) -> Option<&GpuContext> {
+        match self {
+            Device::Gpu(g) => Some(g),
+            Device::Cpu => None,
+        }
+    }
     pub fn name(&self) -> &'static str {
         match self {
             Device::Gpu(_) => "gpu",

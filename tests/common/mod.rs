@@ -13,7 +13,10 @@ pub fn gpu_with(options: GpuOptions) -> Option<GpuContext> {
             if mlbvh::build::require_gpu() {
                 panic!("MLBVH_REQUIRE_GPU=1 but {e}");
             }
-            eprintln!("SKIPPED (no GPU adapter): {e}");
+            // Straight to stderr, past the test harness's capture, so the
+            // skip shows in the run's output.
+            use std::io::Write;
+            let _ = writeln!(std::io::stderr(), "SKIPPED {} (no GPU adapter): {e}", std::thread::current().name().unwrap_or("?"));
             None
         }
         Err(e) => panic!("{e}"),

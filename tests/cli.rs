@@ -1,0 +1,71 @@
+//! The `mlbvh` example CLI: JSON output, equal digests across backends,
+//! and one clear error line for every bad input.
+
+mod common;
+
+use std::process::Command;
+
+fn cli() -> Command {
+    // cargo test builds the examples next to the test binaries' folder.
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap().parent().unwrap();
+    let path = dir.join("examples").join(format!("mlbvh{}", std::env::consts::EXE_SUFFIX));
+    assert!(path.exists(), "example binary not built at {}", path.display());
+    Command::new(path)
+}
+
+fn json_of(out: &std::process::Output) -> serde_json::Value {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().last().unwrap_or_else(|| panic!("no stdout; stderr: {}", String::from_utf8_lossy(&out.stderr)));
+    serde_json::from_str(last).unwrap()
+}
+
+#[test]
+fn blocks_json_has_every_field_and_backends_agree() {
+    let scene = common::data("good/dragon_vrip_res4.ply.gz");
+    let run = |backend: &str| cli().args(["blocks", scene.to_str().unwrap(), "--gpu-budget", "4MiB", "--backend", backend, "--json"]).output().unwrap();
+    let cpu = run("cpu");
+    assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
+    let c = json_of(&cpu);
+    for key in ["triangles", "dropped", "blocks", "block_triangles", "max_block_bytes", "budget_bytes", "peak_gpu_bytes", "backend", "adapter", "seconds", "digest"] {
+        assert!(c.get(key).is_some(), "missing {key}");
+    }
+    for key in ["load", "bounds", "morton", "sort", "blocking"] {
+        assert!(c["seconds"][key].is_number(), "missing seconds.{key}");
+    }
+    assert_eq!(c["triangles"], 11_102);
+    assert_eq!(c["backend"], "cpu");
+    if common::gpu().is_none() {
+        return;
+    }
+    let g = json_of(&run("gpu"));
+    assert_eq!(g["backend"], "gpu");
+    assert_eq!(g["digest"], c["digest"]);
+    assert!(g["peak_gpu_bytes"].as_u64().unwrap() <= g["budget_bytes"].as_u64().unwrap());
+}
+
+#[test]
+fn bad_inputs_exit_nonzero_with_one_line() {
+    let bad = [
+        common::data("bad/IndexOutOfRange.gltf"),
+        common::data("bad/AllIndicesOutOfRange.gltf"),
+        common::data("bad/RecursiveNodes.gltf"),
+        common::data("bad/BoxWithInfinites.glb"),
+        common::data("bad/missingbin/BoxTextured.gltf"),
+        common::data("bad/suzanne_draco.glb"),
+        common::data("does/not/exist.obj"),
+        common::data("../common/mod.rs"),
+    ];
+    for path in bad {
+        let out = cli().args(["blocks", path.to_str().unwrap(), "--backend", "cpu"]).output().unwrap();
+        assert!(!out.status.success(), "{}", path.display());
+        let err = String::from_utf8_lossy(&out.stderr);
+        let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("mlbvh:")).collect();
+        assert_eq!(lines.len(), 1, "{}: {err}", path.display());
+        assert!(lines[0].starts_with("mlbvh: error: "), "{err}");
+        assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
+    }
+    let out = cli().args(["blocks", "synthetic:10", "--gpu-budget", "1KiB", "--backend", "cpu"]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("gpu budget"));
+}
