@@ -42,3 +42,8 @@ pub mod scene;
 pub use error::{Error, Result};
 pub use gpu::{GpuContext, GpuOptions};
 pub use scene::{DropStats, Scene, SceneBuilder, Triangle, TriangleSource};
+
+/// The README's examples, compiled and run as doctests.
+#[cfg(doctest)]
+#[doc = include_str!("../README.md")]
+struct ReadmeDoctests;
