@@ -10,7 +10,9 @@
 //! the last line of stdout. Any error exits non-zero with one line.
 
 use clap::{Parser, Subcommand};
-use mlbvh::build::{BlockOptions, Backend, Device, block_scene};
+use mlbvh::build::{BlockOptions, Backend, Device, Progress, block_scene_with};
+use std::cell::Cell;
+use std::io::IsTerminal;
 use mlbvh::scene::synthetic::Soup;
 use mlbvh::{GpuOptions, Scene, TriangleSource};
 use serde_json::json;
@@ -119,7 +121,9 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 eprintln!("notice: {n}");
             }
             eprintln!("backend {} on {}", device.name(), device.adapter());
-            let r = block_scene(&device, src, &options)?;
+            let bar = Bar::new();
+            let r = block_scene_with(&device, src, &options, &bar)?;
+            bar.clear();
             let sizes: Vec<u64> = r.blocks().iter().map(|b| b.len).collect();
             let (min, max) = (sizes.iter().copied().min().unwrap_or(0), sizes.iter().copied().max().unwrap_or(0));
             let mean = if sizes.is_empty() { 0.0 } else { sizes.iter().sum::<u64>() as f64 / sizes.len() as f64 };
@@ -169,6 +173,34 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             }
             Ok(())
         }
+    }
+}
+
+/// A one-line progress display on stderr, only when it is a terminal.
+struct Bar {
+    on: bool,
+    last: Cell<Option<Instant>>,
+}
+
+impl Bar {
+    fn new() -> Bar {
+        Bar { on: std::io::stderr().is_terminal(), last: Cell::new(None) }
+    }
+    fn clear(&self) {
+        if self.on && self.last.get().is_some() {
+            eprint!("\r{:60}\r", "");
+        }
+    }
+}
+
+impl Progress for Bar {
+    fn update(&self, stage: &'static str, done: u64, total: u64) {
+        if !self.on || self.last.get().is_some_and(|t| t.elapsed().as_millis() < 100 && done < total) {
+            return;
+        }
+        self.last.set(Some(Instant::now()));
+        let pct = if total == 0 { 100.0 } else { 100.0 * done as f64 / total as f64 };
+        eprint!("\r{stage:>9} {pct:5.1}% ({done}/{total})    ");
     }
 }
 

@@ -107,3 +107,32 @@ fn chunked_beyond_one_binding_matches_cpu() {
     assert!(gpu.peak_gpu_bytes <= 8 << 20);
     assert_eq!(soup.len(), 200_000);
 }
+
+/// Real 128 MiB bindings: 4M triangles (144 MB) for bounds and Morton, and
+/// 17M keys (136 MB) for the sort, in segments merged on the host.
+#[test]
+fn beyond_a_real_128_mib_binding_matches_cpu() {
+    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 512 << 20, max_binding_bytes: None }) else { return };
+    assert!(ctx.max_binding_bytes() <= 1 << 30);
+    let n = ctx.max_binding_bytes() / 36 + 100_000;
+    let mut b = mlbvh::SceneBuilder::new();
+    let soup = Soup::new(n, 17);
+    for i in 0..n {
+        b.push_triangle(soup.triangle(i)).unwrap();
+    }
+    let scene = b.finish().unwrap();
+    let b_cpu = bounds::cpu(&scene).unwrap();
+    assert_eq!(bounds::gpu(&ctx, &scene).unwrap().to_bits(), b_cpu.to_bits());
+    let q = Quantizer::new(&b_cpu);
+    assert!(morton::gpu(&ctx, &scene, &q).unwrap() == morton::cpu(&scene, &q).unwrap());
+    drop(scene);
+
+    let n = (ctx.max_binding_bytes() / 8 + 1_000_000) as usize;
+    let keys = rand_u64(n, 99, 0x7fff_ffff_ffff_ffff);
+    let vals: Vec<u32> = (0..n as u32).collect();
+    let (gk, gv) = sort::gpu_segmented(&ctx, &keys, &vals).unwrap();
+    let (mut k, mut v) = (keys, vals);
+    sort::cpu(&mut k, &mut v);
+    assert!(gk == k && gv == v);
+    assert!(ctx.budget().peak() <= 512 << 20);
+}

@@ -180,6 +180,18 @@ impl Fnv {
     }
 }
 
+/// Receives progress of [`block_scene_with`]'s stages, for a progress bar.
+pub trait Progress {
+    /// `done` of `total` units (triangles or keys) of `stage` are finished.
+    fn update(&self, stage: &'static str, done: u64, total: u64);
+}
+
+/// Ignores progress.
+pub struct NoProgress;
+impl Progress for NoProgress {
+    fn update(&self, _: &'static str, _: u64, _: u64) {}
+}
+
 /// Runs bounds, Morton codes, sort and blocking on `device`.
 ///
 /// ```
@@ -191,6 +203,16 @@ impl Fnv {
 /// # Ok::<(), mlbvh::Error>(())
 /// ```
 pub fn block_scene(device: &Device, source: &dyn TriangleSource, options: &BlockOptions) -> Result<Blocked> {
+    block_scene_with(device, source, options, &NoProgress)
+}
+
+/// [`block_scene`], reporting progress to `progress`.
+pub fn block_scene_with(
+    device: &Device,
+    source: &dyn TriangleSource,
+    options: &BlockOptions,
+    progress: &dyn Progress,
+) -> Result<Blocked> {
     if options.gpu_budget < MIN_BUDGET_BYTES {
         return Err(Error::InvalidOption {
             name: "gpu budget",
@@ -199,24 +221,30 @@ pub fn block_scene(device: &Device, source: &dyn TriangleSource, options: &Block
     }
     let cap = options.working_set.capacity(options.gpu_budget);
     match device {
-        Device::Cpu => block_cpu(source, cap),
-        Device::Gpu(ctx) => block_gpu(ctx, source, cap),
+        Device::Cpu => block_cpu(source, cap, progress),
+        Device::Gpu(ctx) => block_gpu(ctx, source, cap, progress),
     }
 }
 
-fn block_cpu(source: &dyn TriangleSource, cap: u64) -> Result<Blocked> {
+fn block_cpu(source: &dyn TriangleSource, cap: u64, progress: &dyn Progress) -> Result<Blocked> {
     let mut s = StageSeconds::default();
+    let n = source.len();
     let t = Instant::now();
+    progress.update("bounds", 0, n);
     let bounds = bounds::cpu(source)?;
     s.bounds = t.elapsed().as_secs_f64();
     let t = Instant::now();
+    progress.update("morton", 0, n);
     let (mut keys, mut ids) = morton::cpu(source, &Quantizer::new(&bounds))?;
     s.morton = t.elapsed().as_secs_f64();
     let t = Instant::now();
+    progress.update("sort", 0, n);
     sort::cpu(&mut keys, &mut ids);
     s.sort = t.elapsed().as_secs_f64();
     let t = Instant::now();
+    progress.update("blocking", 0, n);
     let blocking = blocks::plan(keys.len() as u64, &mut CpuBoundaries(&keys), cap)?;
+    progress.update("blocking", n, n);
     s.blocking = t.elapsed().as_secs_f64();
     Ok(Blocked { bounds, keys, ids, blocking, segments: 1, seconds: s, peak_gpu_bytes: 0 })
 }
@@ -236,15 +264,11 @@ impl GpuPlan {
         // Triangles (36 B) and ids (4 B) of one upload: an eighth of the budget.
         let upload = (budget / 8 / 40).min(ctx.max_binding_bytes() / 36).clamp(1, crate::scene::CHUNK_TRIANGLES as u64);
         let room = budget.saturating_sub(fixed + upload * 40);
-        let mut segment = (room / 25).min(ctx.max_binding_bytes() / 8);
-        while segment > sort::TILE && sort::footprint(segment) > room {
-            segment -= sort::TILE;
-        }
-        GpuPlan { upload, segment: segment.max(1) }
+        GpuPlan { upload, segment: sort::segment_capacity(room, ctx.max_binding_bytes()) }
     }
 }
 
-fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64) -> Result<Blocked> {
+fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64, progress: &dyn Progress) -> Result<Blocked> {
     let budget = ctx.budget();
     budget.reset_peak();
     let plan = GpuPlan::new(ctx);
@@ -252,10 +276,14 @@ fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64) -> Result<
 
     let t = Instant::now();
     let acc = bounds::GpuBounds::new(ctx)?;
+    let total = source.len();
+    let mut done = 0u64;
     source.for_each_chunk(&mut |chunk| {
         for part in chunk.triangles.chunks(plan.upload as usize) {
             let buf = ctx.upload("bounds", bytemuck::cast_slice(part))?;
             acc.add(ctx, &buf, part.len() as u64)?;
+            done += part.len() as u64;
+            progress.update("bounds", done, total);
         }
         Ok(())
     })?;
@@ -265,7 +293,6 @@ fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64) -> Result<
 
     // Segments: codes for `plan.segment` triangles at a time go straight
     // into the segment's key buffers, are sorted there and read back.
-    let total = source.len();
     let mut segments: Vec<(Vec<u64>, Vec<u32>)> = Vec::new();
     let mut seg: Option<(crate::gpu::GpuBuffer, crate::gpu::GpuBuffer, u64)> = None;
     let mut flush = |seg: &mut Option<(crate::gpu::GpuBuffer, crate::gpu::GpuBuffer, u64)>, s: &mut StageSeconds| -> Result<()> {
@@ -276,10 +303,12 @@ fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64) -> Result<
             let vals = ctx.read_pod::<u32>("sort", &vb, n as usize)?;
             segments.push((keys, vals));
             s.sort += t.elapsed().as_secs_f64();
+            progress.update("sort", segments.iter().map(|s| s.0.len() as u64).sum(), total);
         }
         Ok(())
     };
     let mut done = 0u64;
+    progress.update("morton", 0, total);
     source.for_each_chunk(&mut |chunk| {
         let mut off = 0usize;
         while off < chunk.triangles.len() {
@@ -300,6 +329,7 @@ fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64) -> Result<
             s.morton += t.elapsed().as_secs_f64();
             off += take;
             done += take as u64;
+            progress.update("morton", done, total);
             if filled + take as u64 == *n {
                 flush(&mut seg, &mut s)?;
             }
@@ -313,7 +343,9 @@ fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64) -> Result<
     s.sort += t.elapsed().as_secs_f64();
 
     let t = Instant::now();
+    progress.update("blocking", 0, total);
     let blocking = blocks::plan(keys.len() as u64, &mut GpuBoundaries { ctx, keys: &keys }, cap)?;
+    progress.update("blocking", total, total);
     s.blocking = t.elapsed().as_secs_f64();
     Ok(Blocked { bounds, keys, ids, blocking, segments: nseg, seconds: s, peak_gpu_bytes: budget.peak() })
 }

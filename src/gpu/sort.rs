@@ -39,6 +39,16 @@ pub fn footprint(n: u64) -> u64 {
     2 * (n * 12) + tiles * 256 * 4 + scan::scratch_bytes(tiles * 256) + 16 * 8 + 64
 }
 
+/// Most pairs one GPU segment may hold: its [`footprint`] fits in `room`
+/// bytes and its keys in one binding of `max_binding` bytes.
+pub fn segment_capacity(room: u64, max_binding: u64) -> u64 {
+    let mut n = (room / 25).min(max_binding / 8);
+    while n > TILE && footprint(n) > room {
+        n -= TILE;
+    }
+    n.max(1)
+}
+
 /// Sorts the first `n` pairs of `keys`/`vals` on the GPU. Returns the
 /// buffers holding the sorted pairs (the inputs or their twins).
 pub(crate) fn record_sort(
@@ -76,6 +86,20 @@ pub fn gpu(ctx: &GpuContext, keys: &[u64], vals: &[u32]) -> Result<(Vec<u64>, Ve
     let vb = ctx.upload("sort", bytemuck::cast_slice(vals))?;
     let (kb, vb) = record_sort(ctx, kb, vb, n as u64)?;
     Ok((ctx.read_pod("sort", &kb, n)?, ctx.read_pod("sort", &vb, n)?))
+}
+
+/// Sorts any number of pairs: segments that fit the budget and one binding
+/// are sorted on the GPU, read back and merged on the host.
+pub fn gpu_segmented(ctx: &GpuContext, keys: &[u64], vals: &[u32]) -> Result<(Vec<u64>, Vec<u32>)> {
+    // Room for a segment: the budget less readback staging and the two
+    // upload buffers (which record_sort takes over as its inputs).
+    let room = ctx.budget().available().saturating_sub(ctx.staging_bytes() + (64 << 10));
+    let per = segment_capacity(room, ctx.max_binding_bytes()) as usize;
+    let mut segments = Vec::with_capacity(keys.len().div_ceil(per.max(1)));
+    for (k, v) in keys.chunks(per).zip(vals.chunks(per)) {
+        segments.push(gpu(ctx, k, v)?);
+    }
+    Ok(if segments.is_empty() { (Vec::new(), Vec::new()) } else { merge(segments) })
 }
 
 /// CPU twin: the same LSD passes (a pass whose digit is equal for every
