@@ -30,7 +30,7 @@ fn scenes() -> Vec<(&'static str, Box<dyn TriangleSource>)> {
 }
 
 fn stages(c: &mut Criterion) {
-    let device = match GpuContext::new(GpuOptions { budget_bytes: BUDGET, max_binding_bytes: None }) {
+    let device = match GpuContext::new(GpuOptions { budget_bytes: BUDGET, max_binding_bytes: None, ..Default::default() }) {
         Ok(g) => Some(Device::Gpu(Box::new(g))),
         Err(e) => {
             eprintln!("GPU rows skipped: {e}");

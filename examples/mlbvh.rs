@@ -116,7 +116,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 dropped.degenerate
             );
             let options = BlockOptions { gpu_budget, ..Default::default() };
-            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, max_binding_bytes: None })?;
+            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, max_binding_bytes: None, ..Default::default() })?;
             if let Some(n) = notice {
                 eprintln!("notice: {n}");
             }

@@ -10,7 +10,7 @@ use mlbvh::scene::synthetic::Soup;
 use mlbvh::{GpuOptions, Scene, SceneBuilder, TriangleSource};
 
 fn gpu_device(budget: u64) -> Option<Device> {
-    common::gpu_with(GpuOptions { budget_bytes: budget, max_binding_bytes: None }).map(|c| Device::Gpu(Box::new(c)))
+    common::gpu_with(GpuOptions { budget_bytes: budget, max_binding_bytes: None, ..Default::default() }).map(|c| Device::Gpu(Box::new(c)))
 }
 
 /// Blocks are consecutive, cover every kept triangle exactly once and fit.

@@ -40,14 +40,30 @@ fn scan_matches_cpu() {
 #[test]
 fn bounds_and_morton_match_cpu() {
     let Some(ctx) = common::gpu() else { return };
+    stages_match_cpu(&ctx);
+}
+
+#[test]
+fn stages_work_on_a_device_without_subgroups() {
+    let Some(ctx) = common::gpu_with(GpuOptions { subgroups: false, ..Default::default() }) else { return };
+    assert_eq!(ctx.subgroup_size(), None);
+    stages_match_cpu(&ctx);
+    let keys = rand_u64(100_000, 4, 0x7fff_ffff_ffff_ffff);
+    let vals: Vec<u32> = (0..100_000).collect();
+    let (mut k, mut v) = (keys.clone(), vals.clone());
+    sort::cpu(&mut k, &mut v);
+    assert!(sort::gpu(&ctx, &keys, &vals).unwrap() == (k, v));
+}
+
+fn stages_match_cpu(ctx: &mlbvh::GpuContext) {
     for &n in SIZES {
         let soup = Soup::new(n, 11);
         let b_cpu = bounds::cpu(&soup).unwrap();
-        let b_gpu = bounds::gpu(&ctx, &soup).unwrap();
+        let b_gpu = bounds::gpu(ctx, &soup).unwrap();
         assert_eq!(b_gpu.to_bits(), b_cpu.to_bits(), "bounds, n = {n}");
         let q = Quantizer::new(&b_cpu);
         let cpu = morton::cpu(&soup, &q).unwrap();
-        let gpu = morton::gpu(&ctx, &soup, &q).unwrap();
+        let gpu = morton::gpu(ctx, &soup, &q).unwrap();
         assert_eq!(gpu.1, cpu.1, "ids, n = {n}");
         assert!(gpu.0 == cpu.0, "codes differ, n = {n}");
     }
@@ -92,7 +108,7 @@ fn blocking_passes_match_cpu() {
 /// Small bindings force every pass to chunk and the sort to segment.
 #[test]
 fn chunked_beyond_one_binding_matches_cpu() {
-    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 8 << 20, max_binding_bytes: Some(256 << 10) }) else { return };
+    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 8 << 20, max_binding_bytes: Some(256 << 10), ..Default::default() }) else { return };
     let soup = Soup::new(200_000, 3);
     let b_cpu = bounds::cpu(&soup).unwrap();
     assert_eq!(bounds::gpu(&ctx, &soup).unwrap().to_bits(), b_cpu.to_bits());
@@ -112,7 +128,7 @@ fn chunked_beyond_one_binding_matches_cpu() {
 /// 17M keys (136 MB) for the sort, in segments merged on the host.
 #[test]
 fn beyond_a_real_128_mib_binding_matches_cpu() {
-    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 512 << 20, max_binding_bytes: None }) else { return };
+    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 512 << 20, max_binding_bytes: None, ..Default::default() }) else { return };
     assert!(ctx.max_binding_bytes() <= 1 << 30);
     let n = ctx.max_binding_bytes() / 36 + 100_000;
     let mut b = mlbvh::SceneBuilder::new();

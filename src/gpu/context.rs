@@ -16,6 +16,10 @@ pub struct GpuOptions {
     /// Tests use this to force chunking on small inputs; `None` uses the
     /// adapter's `max_storage_buffer_binding_size`.
     pub max_binding_bytes: Option<u64>,
+    /// Request the SUBGROUP feature when the adapter has it. No pass
+    /// requires it; tests turn it off to check that everything works on a
+    /// device without it.
+    pub subgroups: bool,
 }
 
 impl Default for GpuOptions {
@@ -23,6 +27,7 @@ impl Default for GpuOptions {
         GpuOptions {
             budget_bytes: 256 << 20,
             max_binding_bytes: None,
+            subgroups: true,
         }
     }
 }
@@ -69,7 +74,7 @@ impl GpuContext {
             .map_err(|e| Error::NoAdapter(e.to_string()))?;
         let info = adapter.get_info();
         let mut features = wgpu::Features::empty();
-        if adapter.features().contains(wgpu::Features::SUBGROUP) {
+        if options.subgroups && adapter.features().contains(wgpu::Features::SUBGROUP) {
             features |= wgpu::Features::SUBGROUP;
         }
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
