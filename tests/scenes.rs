@@ -220,3 +220,23 @@ fn base64(b: &[u8]) -> String {
     }
     s
 }
+
+#[test]
+fn gltf_with_dangling_references_is_an_error_not_a_panic() {
+    for (json, what) in [
+        (r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":3}],"meshes":[{"primitives":[{"attributes":{"POSITION":9}}]}]}"#, "node 0 mesh"),
+        (r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],"meshes":[{"primitives":[{"attributes":{"POSITION":9}}]}]}"#, "accessor"),
+        (r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[4]}]}"#, "scene 0"),
+        (r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],"meshes":[{"primitives":[{"attributes":{"POSITION":0}}]}],
+            "accessors":[{"bufferView":0,"componentType":5126,"count":300,"type":"VEC3"}],"bufferViews":[{"buffer":0,"byteLength":36}],
+            "buffers":[{"byteLength":36,"uri":"data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAACAPwAAAAAAAAAAAAAAAAAAgD8AAAAA"}]}"#, "runs past"),
+    ] {
+        let e = load_bytes("d.gltf", json.as_bytes()).unwrap_err().to_string();
+        assert!(e.contains(what), "{e}");
+    }
+    // A required extension that does not touch geometry is fine.
+    let json = r#"{"asset":{"version":"2.0"},"extensionsUsed":["KHR_materials_clearcoat"],"extensionsRequired":["KHR_materials_clearcoat"],
+        "scenes":[{"nodes":[]}]}"#;
+    let s = load_bytes("c.gltf", json.as_bytes());
+    assert!(matches!(s, Err(mlbvh::Error::EmptyScene { .. })), "{s:?}");
+}

@@ -53,6 +53,7 @@ pub fn load(path: &Path, out: &mut SceneBuilder) -> Result<()> {
             return Err(err(format!("requires the unsupported extension {ext}")));
         }
     }
+    check_references(gltf.document.as_json()).map_err(err)?;
     let doc = &gltf.document;
     let base = path.parent();
     for b in doc.buffers() {
@@ -75,6 +76,95 @@ pub fn load(path: &Path, out: &mut SceneBuilder) -> Result<()> {
         // Depth-first with an explicit stack; `on_path` catches cycles.
         let mut on_path = vec![false; nodes];
         visit(root, Mat4::IDENTITY, &buffers, &mut on_path, out, &err)?;
+    }
+    Ok(())
+}
+
+/// Checks every cross-reference and enum the loader follows, so that the
+/// gltf crate's accessors (which index and unwrap) cannot panic on a
+/// malformed file. (Its own validation is stricter than a geometry load
+/// needs: it refuses infinite POSITION bounds and harmless extensions.)
+fn check_references(root: &gltf::json::Root) -> std::result::Result<(), String> {
+    use gltf::json::validation::Checked;
+    let (nodes, meshes, accessors, views, buffers) =
+        (root.nodes.len(), root.meshes.len(), root.accessors.len(), root.buffer_views.len(), root.buffers.len());
+    let bad = |what: String, i: usize, n: usize| format!("{what} refers to index {i}, but there are only {n}");
+    if let Some(s) = root.scene {
+        if s.value() >= root.scenes.len() {
+            return Err(bad("the default scene".into(), s.value(), root.scenes.len()));
+        }
+    }
+    for (k, sc) in root.scenes.iter().enumerate() {
+        for n in &sc.nodes {
+            if n.value() >= nodes {
+                return Err(bad(format!("scene {k}"), n.value(), nodes));
+            }
+        }
+    }
+    for (k, node) in root.nodes.iter().enumerate() {
+        if let Some(m) = node.mesh {
+            if m.value() >= meshes {
+                return Err(bad(format!("node {k} mesh"), m.value(), meshes));
+            }
+        }
+        for c in node.children.iter().flatten() {
+            if c.value() >= nodes {
+                return Err(bad(format!("node {k} child"), c.value(), nodes));
+            }
+        }
+    }
+    for (k, mesh) in root.meshes.iter().enumerate() {
+        for (j, p) in mesh.primitives.iter().enumerate() {
+            let tag = format!("mesh {k} primitive {j}");
+            if matches!(p.mode, Checked::Invalid) {
+                return Err(format!("{tag}: invalid mode"));
+            }
+            for a in p.attributes.values().chain(p.indices.iter()) {
+                if a.value() >= accessors {
+                    return Err(bad(format!("{tag} accessor"), a.value(), accessors));
+                }
+            }
+        }
+    }
+    for (k, a) in root.accessors.iter().enumerate() {
+        if matches!(a.component_type, Checked::Invalid) || matches!(a.type_, Checked::Invalid) {
+            return Err(format!("accessor {k}: invalid component type or type"));
+        }
+        let sparse = a.sparse.iter().flat_map(|s| {
+            let ok = !matches!(s.indices.component_type, Checked::Invalid);
+            [(s.indices.buffer_view.value(), ok), (s.values.buffer_view.value(), true)]
+        });
+        for (v, ok) in a.buffer_view.iter().map(|v| (v.value(), true)).chain(sparse) {
+            if !ok {
+                return Err(format!("accessor {k}: invalid sparse index type"));
+            }
+            if v >= views {
+                return Err(bad(format!("accessor {k} buffer view"), v, views));
+            }
+        }
+    }
+    for (k, v) in root.buffer_views.iter().enumerate() {
+        if v.buffer.value() >= buffers {
+            return Err(bad(format!("buffer view {k}"), v.buffer.value(), buffers));
+        }
+    }
+    Ok(())
+}
+
+/// Checks that an accessor's elements lie inside its view and the view
+/// inside its buffer's data.
+fn check_extent(acc: &gltf::Accessor<'_>, buffers: &[gltf::buffer::Data], tag: &str) -> std::result::Result<(), String> {
+    let Some(view) = acc.view() else { return Ok(()) };
+    let data = buffers.get(view.buffer().index()).map_or(0, |d| d.len());
+    if view.offset().checked_add(view.length()).is_none_or(|end| end > data) {
+        return Err(format!("{tag}: buffer view {} runs past its buffer", view.index()));
+    }
+    if acc.count() > 0 {
+        let stride = view.stride().unwrap_or(acc.size());
+        let need = (acc.count() - 1).checked_mul(stride).and_then(|x| x.checked_add(acc.offset() + acc.size()));
+        if need.is_none_or(|n| n > view.length()) {
+            return Err(format!("{tag}: accessor {} runs past its buffer view", acc.index()));
+        }
     }
     Ok(())
 }
@@ -128,6 +218,15 @@ fn primitive(
         || acc.normalized()
     {
         return Err(err(format!("{tag}: POSITION is not float VEC3 (quantized positions are not supported)")));
+    }
+    check_extent(&acc, buffers, tag).map_err(|w| err(w))?;
+    if let Some(ia) = prim.indices() {
+        check_extent(&ia, buffers, tag).map_err(|w| err(w))?;
+        if ia.dimensions() != gltf::accessor::Dimensions::Scalar
+            || !matches!(ia.data_type(), gltf::accessor::DataType::U8 | gltf::accessor::DataType::U16 | gltf::accessor::DataType::U32)
+        {
+            return Err(err(format!("{tag}: indices are not unsigned integer scalars")));
+        }
     }
     let reader = prim.reader(|b| buffers.get(b.index()).map(|d| &d.0[..]));
     let positions: Vec<Vec3> = reader
