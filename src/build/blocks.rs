@@ -157,13 +157,8 @@ impl GpuBoundaries<'_> {
         (free / 26).min(ctx.max_binding_bytes() / 8 - 1).max(1)
     }
 
-    /// Runs `split_levels` over each chunk; calls `f` with the chunk's
-    /// buffers and its histogram.
-    fn for_each_chunk(
-        &self,
-        level: u32,
-        f: &mut dyn FnMut(&GpuBuffer, &GpuBuffer, u64, u64, [u32; 64]) -> Result<()>,
-    ) -> Result<()> {
+    /// Runs `split_levels` over each chunk and hands `f` the result.
+    fn for_each_chunk(&self, level: u32, f: &mut dyn FnMut(ChunkLevels<'_>) -> Result<()>) -> Result<()> {
         let ctx = self.ctx;
         let k = ctx.kernel("blocks")?;
         let pairs = (self.keys.len() as u64).saturating_sub(1);
@@ -184,18 +179,29 @@ impl GpuBoundaries<'_> {
             ctx.dispatch(&mut enc, &k, "split_levels", &bufs, GpuContext::groups(n, 256));
             ctx.run("blocking", enc)?;
             let h: Vec<u32> = ctx.read_pod("blocking", &hist, 64)?;
-            f(&keys, &split, base, n, h.try_into().expect("64 counters"))?;
+            f(ChunkLevels { keys: &keys, split: &split, base, n, hist: h.try_into().expect("64 counters") })?;
             base += n;
         }
         Ok(())
     }
 }
 
+/// One chunk's keys and prefix lengths on the GPU, with their histogram.
+struct ChunkLevels<'a> {
+    keys: &'a GpuBuffer,
+    split: &'a GpuBuffer,
+    /// Index of the chunk's first key.
+    base: u64,
+    /// Pairs in the chunk.
+    n: u64,
+    hist: [u32; 64],
+}
+
 impl BoundarySource for GpuBoundaries<'_> {
     fn histogram(&mut self) -> Result<[u64; 64]> {
         let mut total = [0u64; 64];
-        self.for_each_chunk(0, &mut |_, _, _, _, h| {
-            for (t, c) in total.iter_mut().zip(h) {
+        self.for_each_chunk(0, &mut |c| {
+            for (t, c) in total.iter_mut().zip(c.hist) {
                 *t += c as u64;
             }
             Ok(())
@@ -207,8 +213,9 @@ impl BoundarySource for GpuBoundaries<'_> {
         let ctx = self.ctx;
         let k = ctx.kernel("blocks")?;
         let mut out = Vec::new();
-        self.for_each_chunk(level, &mut |keys, split, base, n, h| {
-            let count: u64 = h[..level as usize].iter().map(|&c| c as u64).sum();
+        self.for_each_chunk(level, &mut |c| {
+            let ChunkLevels { keys, split, base, n, hist } = c;
+            let count: u64 = hist[..level as usize].iter().map(|&c| c as u64).sum();
             if count == 0 {
                 return Ok(());
             }
@@ -323,12 +330,11 @@ fn merge_small(blocks: Vec<Block>, cap: u64) -> Vec<Block> {
     let small = cap / 4;
     let mut out: Vec<Block> = Vec::with_capacity(blocks.len());
     for b in blocks {
-        if let Some(last) = out.last_mut() {
-            if last.len + b.len <= cap && (last.len < small || b.len < small) {
+        if let Some(last) = out.last_mut()
+            && last.len + b.len <= cap && (last.len < small || b.len < small) {
                 last.len += b.len;
                 continue;
             }
-        }
         out.push(b);
     }
     out

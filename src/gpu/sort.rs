@@ -114,7 +114,7 @@ pub fn cpu(keys: &mut Vec<u64>, vals: &mut Vec<u32>) {
         for &k in keys.iter() {
             count[((k >> shift) & 255) as usize] += 1;
         }
-        if count.iter().any(|&c| c == n) {
+        if count.contains(&n) {
             continue;
         }
         let mut offset = [0usize; 256];

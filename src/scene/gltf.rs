@@ -57,14 +57,13 @@ pub fn load(path: &Path, out: &mut SceneBuilder) -> Result<()> {
     let doc = &gltf.document;
     let base = path.parent();
     for b in doc.buffers() {
-        if let gltf::buffer::Source::Uri(uri) = b.source() {
-            if !uri.starts_with("data:") {
+        if let gltf::buffer::Source::Uri(uri) = b.source()
+            && !uri.starts_with("data:") {
                 let file = base.unwrap_or(Path::new(".")).join(percent_decode(uri));
                 if !file.is_file() {
                     return Err(err(format!("buffer {} file {uri:?} not found", b.index())));
                 }
             }
-        }
     }
     let buffers = gltf::import_buffers(doc, base, gltf.blob.clone())
         .map_err(|e| err(format!("cannot load buffer data: {e}")))?;
@@ -89,11 +88,10 @@ fn check_references(root: &gltf::json::Root) -> std::result::Result<(), String> 
     let (nodes, meshes, accessors, views, buffers) =
         (root.nodes.len(), root.meshes.len(), root.accessors.len(), root.buffer_views.len(), root.buffers.len());
     let bad = |what: String, i: usize, n: usize| format!("{what} refers to index {i}, but there are only {n}");
-    if let Some(s) = root.scene {
-        if s.value() >= root.scenes.len() {
+    if let Some(s) = root.scene
+        && s.value() >= root.scenes.len() {
             return Err(bad("the default scene".into(), s.value(), root.scenes.len()));
         }
-    }
     for (k, sc) in root.scenes.iter().enumerate() {
         for n in &sc.nodes {
             if n.value() >= nodes {
@@ -102,11 +100,10 @@ fn check_references(root: &gltf::json::Root) -> std::result::Result<(), String> 
         }
     }
     for (k, node) in root.nodes.iter().enumerate() {
-        if let Some(m) = node.mesh {
-            if m.value() >= meshes {
+        if let Some(m) = node.mesh
+            && m.value() >= meshes {
                 return Err(bad(format!("node {k} mesh"), m.value(), meshes));
             }
-        }
         for c in node.children.iter().flatten() {
             if c.value() >= nodes {
                 return Err(bad(format!("node {k} child"), c.value(), nodes));
@@ -219,9 +216,9 @@ fn primitive(
     {
         return Err(err(format!("{tag}: POSITION is not float VEC3 (quantized positions are not supported)")));
     }
-    check_extent(&acc, buffers, tag).map_err(|w| err(w))?;
+    check_extent(&acc, buffers, tag).map_err(err)?;
     if let Some(ia) = prim.indices() {
-        check_extent(&ia, buffers, tag).map_err(|w| err(w))?;
+        check_extent(&ia, buffers, tag).map_err(err)?;
         if ia.dimensions() != gltf::accessor::Dimensions::Scalar
             || !matches!(ia.data_type(), gltf::accessor::DataType::U8 | gltf::accessor::DataType::U16 | gltf::accessor::DataType::U32)
         {
@@ -292,13 +289,12 @@ fn percent_decode(uri: &str) -> String {
     let mut i = 0;
     while i < b.len() {
         let hex = |c: u8| (c as char).to_digit(16);
-        if b[i] == b'%' && i + 2 < b.len() {
-            if let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
+        if b[i] == b'%' && i + 2 < b.len()
+            && let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
                 out.push((h * 16 + l) as u8);
                 i += 3;
                 continue;
             }
-        }
         out.push(b[i]);
         i += 1;
     }

@@ -15,7 +15,6 @@ pub fn load(path: &Path, out: &mut SceneBuilder) -> Result<()> {
         triangulate: false,
         ignore_points: true,
         ignore_lines: true,
-        ..Default::default()
     };
     let (models, _materials) = tobj::load_obj_buf(&mut r, &options, |_| {
         Err(tobj::LoadError::OpenFileFailed)
