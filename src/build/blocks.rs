@@ -169,14 +169,14 @@ impl GpuBoundaries<'_> {
             let keys = ctx.upload("blocks", bytemuck::cast_slice(&self.keys[base as usize..(base + n + 1) as usize]))?;
             let split = ctx.buffer("blocks", n * 4)?;
             let hist = ctx.buffer("blocks", 64 * 4)?;
-            ctx.write(&hist, 0, &[0u8; 256]);
+            ctx.write("blocking", &hist, 0, &[0u8; 256])?;
             let params = ctx.uniform("blocks", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
             // Slots this entry does not use get their own small buffers:
             // a buffer bound writable twice in one dispatch is an alias.
             let (unused_a, unused_b) = (ctx.buffer("blocks", 16)?, ctx.buffer("blocks", 16)?);
             let mut enc = ctx.encoder();
             let bufs = [&params, &keys, &split, &hist, &unused_a, &unused_b];
-            ctx.dispatch(&mut enc, &k, "split_levels", &bufs, GpuContext::groups(n, 256));
+            ctx.dispatch(&mut enc, &k, "split_levels", &bufs, GpuContext::groups(n, 256))?;
             ctx.run("blocking", enc)?;
             let h: Vec<u32> = ctx.read_pod("blocking", &hist, 64)?;
             f(ChunkLevels { keys: &keys, split: &split, base, n, hist: h.try_into().expect("64 counters") })?;
@@ -227,9 +227,9 @@ impl BoundarySource for GpuBoundaries<'_> {
             let mut enc = ctx.encoder();
             let groups = GpuContext::groups(n, 256);
             let bufs = [&params, keys, split, &unused, &offsets, &found];
-            ctx.dispatch(&mut enc, &k, "flag", &bufs, groups);
+            ctx.dispatch(&mut enc, &k, "flag", &bufs, groups)?;
             scan::record(ctx, &mut enc, &offsets, n, &mut keep)?;
-            ctx.dispatch(&mut enc, &k, "compact", &bufs, groups);
+            ctx.dispatch(&mut enc, &k, "compact", &bufs, groups)?;
             ctx.run("blocking", enc)?;
             out.extend(ctx.read_pod::<Boundary>("blocking", &found, count as usize)?);
             Ok(())

@@ -89,7 +89,7 @@ impl GpuBounds {
         let e = Bounds::EMPTY;
         let init: [f32; 8] = [e.min.x, e.min.y, e.min.z, 0.0, e.max.x, e.max.y, e.max.z, 0.0];
         let result = ctx.buffer("bounds", 32)?;
-        ctx.write(&result, 0, bytemuck::cast_slice(&init));
+        ctx.write("bounds", &result, 0, bytemuck::cast_slice(&init))?;
         Ok(GpuBounds { partials, result })
     }
 
@@ -102,8 +102,8 @@ impl GpuBounds {
         let params = ctx.uniform("bounds", &Params { count: count as u32, groups: GROUPS, _pad: [0; 2] })?;
         let mut enc = ctx.encoder();
         let bufs = [&params, tris, &self.partials, &self.result];
-        ctx.dispatch(&mut enc, &k, "partial", &bufs, GROUPS);
-        ctx.dispatch(&mut enc, &k, "finish", &bufs, 1);
+        ctx.dispatch(&mut enc, &k, "partial", &bufs, GROUPS)?;
+        ctx.dispatch(&mut enc, &k, "finish", &bufs, 1)?;
         ctx.run("bounds", enc)
     }
 

@@ -126,7 +126,7 @@ pub(crate) fn record(
             scale: q.scale.extend(0.0).to_array(),
         },
     )?;
-    ctx.dispatch(enc, &k, "main", &[&params, tris, ids, keys, vals], GpuContext::groups(count, 256));
+    ctx.dispatch(enc, &k, "main", &[&params, tris, ids, keys, vals], GpuContext::groups(count, 256))?;
     keep.push(params);
     Ok(())
 }

@@ -90,7 +90,14 @@ impl GpuContext {
         let subgroup = features
             .contains(wgpu::Features::SUBGROUP)
             .then(|| adapter.get_info().subgroup_min_size.max(1));
-        Self::build(device, queue, name, subgroup, options)
+        let errors: Arc<Mutex<Vec<String>>> = Arc::default();
+        let sink = errors.clone();
+        // A backstop: every call mlbvh makes is in an error scope, but wgpu's
+        // default for an error outside one is to panic.
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock().unwrap_or_else(|p| p.into_inner()).push(e.to_string());
+        }));
+        Self::build(device, queue, name, subgroup, options, errors)
     }
 
     /// Wraps a caller's device and queue (a renderer's own). mlbvh only
@@ -100,7 +107,9 @@ impl GpuContext {
             .features()
             .contains(wgpu::Features::SUBGROUP)
             .then(|| device.adapter_info().subgroup_min_size.max(1));
-        Self::build(device, queue, "caller's device".into(), subgroup, options)
+        // The caller's uncaptured-error handler stays theirs: mlbvh's own
+        // errors are caught by error scopes around each call.
+        Self::build(device, queue, "caller's device".into(), subgroup, options, Arc::default())
     }
 
     fn build(
@@ -109,6 +118,7 @@ impl GpuContext {
         adapter_name: String,
         subgroup_size: Option<u32>,
         options: GpuOptions,
+        errors: Arc<Mutex<Vec<String>>>,
     ) -> Result<GpuContext> {
         if options.budget_bytes < super::super::build::MIN_BUDGET_BYTES {
             return Err(Error::InvalidOption {
@@ -121,11 +131,6 @@ impl GpuContext {
             });
         }
         let limits = device.limits();
-        let errors: Arc<Mutex<Vec<String>>> = Arc::default();
-        let sink = errors.clone();
-        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
-            sink.lock().unwrap_or_else(|p| p.into_inner()).push(e.to_string());
-        }));
         let mut max_binding = limits.max_storage_buffer_binding_size;
         if let Some(cap) = options.max_binding_bytes {
             max_binding = max_binding.min(cap.max(256));
@@ -165,6 +170,21 @@ impl GpuContext {
         &self.queue
     }
 
+    /// Runs `f` inside validation and out-of-memory error scopes; an error
+    /// wgpu reports there comes back as [`Error::Gpu`] for `stage`.
+    pub(crate) fn scoped<T>(&self, stage: &'static str, f: impl FnOnce() -> T) -> Result<T> {
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let memory = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let out = f();
+        let oom = pollster::block_on(memory.pop());
+        let invalid = pollster::block_on(validation.pop());
+        if let Some(e) = oom.or(invalid) {
+            return Err(Error::Gpu { stage, what: e.to_string() });
+        }
+        self.check(stage)?;
+        Ok(out)
+    }
+
     /// The kernel named `name`, compiled on first use.
     pub(crate) fn kernel(&self, name: &'static str) -> Result<Arc<Kernel>> {
         let mut k = self.kernels.lock().unwrap_or_else(|p| p.into_inner());
@@ -173,8 +193,7 @@ impl GpuContext {
         }
         let spec = super::shaders::spec(name);
         let src = super::shaders::source(name);
-        let kernel = Arc::new(Kernel::new(&self.device, name, &src, spec.bindings, spec.entries));
-        self.check(name)?;
+        let kernel = Arc::new(self.scoped(name, || Kernel::new(&self.device, name, &src, spec.bindings, spec.entries))?);
         k.insert(name, kernel.clone());
         Ok(kernel)
     }
@@ -189,12 +208,14 @@ impl GpuContext {
             });
         }
         let charge = self.budget.charge(stage, size)?;
-        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some(stage),
-            size,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
+        let buffer = self.scoped(stage, || {
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(stage),
+                size,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        })?;
         Ok(GpuBuffer::new(buffer, charge))
     }
 
@@ -211,12 +232,14 @@ impl GpuContext {
     fn upload_with(&self, stage: &'static str, data: &[u8], usage: wgpu::BufferUsages) -> Result<GpuBuffer> {
         let size = (data.len() as u64).max(16).next_multiple_of(16);
         let charge = self.budget.charge(stage, size)?;
-        let buffer = self.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some(stage),
-            size,
-            usage,
-            mapped_at_creation: true,
-        });
+        let buffer = self.scoped(stage, || {
+            self.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(stage),
+                size,
+                usage,
+                mapped_at_creation: true,
+            })
+        })?;
         {
             let mut view = buffer.slice(..).get_mapped_range_mut().map_err(|e| Error::Gpu {
                 stage,
@@ -229,8 +252,8 @@ impl GpuContext {
     }
 
     /// Writes `data` into `dst` at `offset` (both multiples of 4).
-    pub(crate) fn write(&self, dst: &GpuBuffer, offset: u64, data: &[u8]) {
-        self.queue.write_buffer(&dst.buffer, offset, data);
+    pub(crate) fn write(&self, stage: &'static str, dst: &GpuBuffer, offset: u64, data: &[u8]) -> Result<()> {
+        self.scoped(stage, || self.queue.write_buffer(&dst.buffer, offset, data))
     }
 
     /// Records one dispatch of `entry` with `buffers` bound in slot order.
@@ -243,10 +266,10 @@ impl GpuContext {
         entry: &'static str,
         buffers: &[&GpuBuffer],
         groups: u32,
-    ) {
+    ) -> Result<()> {
         debug_assert_eq!(buffers.len(), kernel.bindings.len(), "{}::{entry}", kernel.name);
         if groups == 0 {
-            return;
+            return Ok(());
         }
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
@@ -256,11 +279,13 @@ impl GpuContext {
                 resource: b.buffer.as_entire_binding(),
             })
             .collect();
-        let bg = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some(entry),
-            layout: &kernel.layout,
-            entries: &entries,
-        });
+        let bg = self.scoped(kernel.name, || {
+            self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some(entry),
+                layout: &kernel.layout,
+                entries: &entries,
+            })
+        })?;
         let x = groups.min(self.max_workgroups);
         let y = groups.div_ceil(x);
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
@@ -270,6 +295,7 @@ impl GpuContext {
         pass.set_pipeline(&kernel.pipelines[entry]);
         pass.set_bind_group(0, &bg, &[]);
         pass.dispatch_workgroups(x, y, 1);
+        Ok(())
     }
 
     pub(crate) fn encoder(&self) -> wgpu::CommandEncoder {
@@ -279,7 +305,7 @@ impl GpuContext {
 
     /// Submits `encoder` and waits for the GPU to finish it.
     pub(crate) fn run(&self, stage: &'static str, encoder: wgpu::CommandEncoder) -> Result<()> {
-        self.queue.submit([encoder.finish()]);
+        self.scoped(stage, || self.queue.submit([encoder.finish()]))?;
         self.wait(stage)
     }
 
@@ -322,15 +348,15 @@ impl GpuContext {
         }
         let piece = self.staging_bytes().min(len.next_multiple_of(4));
         let charge = self.budget.charge(stage, piece)?;
-        let staging = GpuBuffer::new(
+        let staging = self.scoped(stage, || {
             self.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("staging"),
                 size: piece,
                 usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
-            }),
-            charge,
-        );
+            })
+        })?;
+        let staging = GpuBuffer::new(staging, charge);
         let mut done = 0u64;
         while done < len {
             let n = piece.min(len - done);
@@ -341,9 +367,11 @@ impl GpuContext {
             let slice = staging.buffer.slice(..n4);
             let status: Arc<Mutex<Option<std::result::Result<(), wgpu::BufferAsyncError>>>> = Arc::default();
             let s2 = status.clone();
-            slice.map_async(wgpu::MapMode::Read, move |r| {
-                *s2.lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
-            });
+            self.scoped(stage, || {
+                slice.map_async(wgpu::MapMode::Read, move |r| {
+                    *s2.lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
+                })
+            })?;
             self.wait(stage)?;
             match status.lock().unwrap_or_else(|p| p.into_inner()).take() {
                 Some(Ok(())) => {}

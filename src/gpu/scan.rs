@@ -49,10 +49,10 @@ pub(crate) fn record(
     let params = ctx.uniform("scan", &Params { n: n as u32, add_offsets: (groups > 1) as u32, _pad: [0; 2] })?;
     let sums = ctx.buffer("scan", groups * 4)?;
     if groups > 1 {
-        ctx.dispatch(enc, &k, "reduce", &[&params, data, &sums], groups as u32);
+        ctx.dispatch(enc, &k, "reduce", &[&params, data, &sums], groups as u32)?;
         record(ctx, enc, &sums, groups, keep)?;
     }
-    ctx.dispatch(enc, &k, "scan_blocks", &[&params, data, &sums], groups as u32);
+    ctx.dispatch(enc, &k, "scan_blocks", &[&params, data, &sums], groups as u32)?;
     keep.push(params);
     keep.push(sums);
     Ok(())

@@ -69,9 +69,9 @@ pub(crate) fn record_sort(
     let mut enc = ctx.encoder();
     for pass in 0..KEY_BITS / 8 {
         let params = ctx.uniform("sort", &Params { n: n as u32, shift: pass * 8, tiles: tiles as u32, _pad: 0 })?;
-        ctx.dispatch(&mut enc, &k, "histogram", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32);
+        ctx.dispatch(&mut enc, &k, "histogram", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
         scan::record(ctx, &mut enc, &hist, tiles * 256, &mut keep)?;
-        ctx.dispatch(&mut enc, &k, "scatter", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32);
+        ctx.dispatch(&mut enc, &k, "scatter", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
         keep.push(params);
         std::mem::swap(&mut a, &mut b);
     }
