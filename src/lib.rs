@@ -40,6 +40,8 @@ pub mod gpu;
 pub mod scene;
 
 pub use error::{Error, Result};
+/// The wgpu this crate is built on, for callers that hand it their own device.
+pub use wgpu;
 pub use gpu::{GpuContext, GpuOptions};
 pub use scene::{DropStats, Scene, SceneBuilder, Triangle, TriangleSource};
 

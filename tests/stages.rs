@@ -152,3 +152,35 @@ fn beyond_a_real_128_mib_binding_matches_cpu() {
     assert!(gk == k && gv == v);
     assert!(ctx.budget().peak() <= 512 << 20);
 }
+
+/// A renderer's own device: mlbvh runs on it and leaves its error handler alone.
+#[test]
+fn runs_on_a_callers_device() {
+    if common::gpu().is_none() {
+        return;
+    }
+    let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+    let adapter = pollster::block_on(wgpu::util::initialize_adapter_from_env_or_default(&instance, None)).unwrap();
+    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor::default())).unwrap();
+    let ctx = mlbvh::GpuContext::from_device(device, queue, GpuOptions { budget_bytes: 16 << 20, ..Default::default() }).unwrap();
+    let soup = Soup::new(50_000, 8);
+    let options = mlbvh::build::BlockOptions { gpu_budget: 16 << 20, ..Default::default() };
+    let gpu = mlbvh::build::block_scene(&mlbvh::build::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
+    let cpu = mlbvh::build::block_scene(&mlbvh::build::Device::Cpu, &soup, &options).unwrap();
+    assert_eq!(gpu.digest(), cpu.digest());
+}
+
+#[test]
+fn over_budget_is_a_typed_error() {
+    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 4 << 20, ..Default::default() }) else { return };
+    let keys = vec![1u64; 1 << 20];
+    let vals = vec![0u32; 1 << 20];
+    match sort::gpu(&ctx, &keys, &vals) {
+        Err(mlbvh::Error::Budget { budget, .. }) => assert_eq!(budget, 4 << 20),
+        other => panic!("expected a budget error, got {other:?}"),
+    }
+    assert_eq!(ctx.budget().in_use(), 0, "buffers of the failed call are returned");
+    // The segmented sort fits the same keys into the same budget.
+    assert!(sort::gpu_segmented(&ctx, &keys, &vals).is_ok());
+    assert!(ctx.budget().peak() <= 4 << 20);
+}

@@ -56,7 +56,7 @@ impl Default for WorkingSet {
 
 impl WorkingSet {
     pub fn bytes(&self, triangles: u64) -> u64 {
-        self.fixed_bytes + self.bytes_per_triangle * triangles
+        self.fixed_bytes.saturating_add(self.bytes_per_triangle.saturating_mul(triangles))
     }
     /// Most triangles a block may hold within `budget` bytes (at least 1).
     pub fn capacity(&self, budget: u64) -> u64 {
@@ -266,7 +266,7 @@ pub fn plan(n: u64, src: &mut dyn BoundarySource, cap: u64) -> Result<Blocking> 
     let max_records = (n / 16).max(4096);
     let first = (0..=63u32).rev().find(|&h| below(h) <= max_records).unwrap_or(0);
     // Too few blocks at `first` to possibly fit: go straight to every boundary.
-    let mut top = if (below(first) + 1) * cap < n { 63 } else { first };
+    let mut top = if (below(first) + 1).saturating_mul(cap) < n { 63 } else { first };
     let mut list = src.boundaries(top)?;
     let level = loop {
         if fits(n, &list, top, cap) {
@@ -358,7 +358,7 @@ mod tests {
 
     #[test]
     fn blocks_respect_capacity_and_cover_everything() {
-        let mut keys: Vec<u64> = (0..50_000u64).map(|i| (i * 0x9E37_79B9_7F4A_7C15) >> 1).collect();
+        let mut keys: Vec<u64> = (0..50_000u64).map(|i| i.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 1).collect();
         keys.sort_unstable();
         for cap in [1, 7, 100, 4096, 49_999, 50_000, 1 << 30] {
             let b = plan_cpu(&keys, cap);
