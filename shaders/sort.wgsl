@@ -24,7 +24,7 @@ struct Params {
 const ROUNDS: u32 = 8u;
 
 var<workgroup> counts: array<atomic<u32>, 256>;
-var<workgroup> masks: array<atomic<u32>, 2048>;
+var<workgroup> masks: array<atomic<u32>, 4096>;
 var<workgroup> running: array<u32, 256>;
 
 fn digit(k: vec2<u32>) -> u32 {
@@ -59,13 +59,17 @@ fn scatter(
 ) {
     let tile = flat_group(wid, nwg);
     running[lid] = hist[lid * params.tiles + tile];
-    for (var w = 0u; w < 8u; w = w + 1u) {
-        atomicStore(&masks[lid * 8u + w], 0u);
+    for (var w = 0u; w < 16u; w = w + 1u) {
+        atomicStore(&masks[lid * 16u + w], 0u);
     }
     workgroupBarrier();
     let word = lid >> 5u;
     let bit = 1u << (lid & 31u);
+    // Two mask sets, alternating by round: clearing one set and counting it
+    // into `running` shares a phase with filling the other, so a round
+    // needs two barriers, not three.
     for (var r = 0u; r < ROUNDS; r = r + 1u) {
+        let half = (r & 1u) * 8u;
         let i = tile * 256u * ROUNDS + r * 256u + lid;
         let valid = i < params.n;
         var d = 0u;
@@ -73,13 +77,13 @@ fn scatter(
         if valid {
             key = keys_in[i];
             d = digit(key);
-            atomicOr(&masks[d * 8u + word], bit);
+            atomicOr(&masks[d * 16u + half + word], bit);
         }
         workgroupBarrier();
         if valid {
-            var rank = countOneBits(atomicLoad(&masks[d * 8u + word]) & (bit - 1u));
+            var rank = countOneBits(atomicLoad(&masks[d * 16u + half + word]) & (bit - 1u));
             for (var w = 0u; w < word; w = w + 1u) {
-                rank = rank + countOneBits(atomicLoad(&masks[d * 8u + w]));
+                rank = rank + countOneBits(atomicLoad(&masks[d * 16u + half + w]));
             }
             let dst = running[d] + rank;
             keys_out[dst] = key;
@@ -88,10 +92,9 @@ fn scatter(
         workgroupBarrier();
         var c = 0u;
         for (var w = 0u; w < 8u; w = w + 1u) {
-            c = c + countOneBits(atomicLoad(&masks[lid * 8u + w]));
-            atomicStore(&masks[lid * 8u + w], 0u);
+            c = c + countOneBits(atomicLoad(&masks[lid * 16u + half + w]));
+            atomicStore(&masks[lid * 16u + half + w], 0u);
         }
         running[lid] = running[lid] + c;
-        workgroupBarrier();
     }
 }
