@@ -35,6 +35,7 @@
 //! ```
 
 pub mod build;
+pub mod bvh;
 pub mod error;
 pub mod gpu;
 pub mod scene;

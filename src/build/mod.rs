@@ -10,6 +10,7 @@
 pub mod blocks;
 pub mod bounds;
 pub mod morton;
+pub mod sbvh;
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuOptions, sort};

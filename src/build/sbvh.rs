@@ -1,0 +1,335 @@
+//! Stage 5 (paper §2.3; Stich, Friedrich, Dietrich 2009): one block's SBVH,
+//! the CPU twin. Binned SAH over centroid bounds (object splits) and over
+//! node bounds with triangles clipped to the bin planes (spatial splits,
+//! chopped boxes from the actual triangle), the SBVH overlap test (a
+//! spatial split is tried only when the best object split's children
+//! overlap by more than α × the root's area), reference unsplitting, and a
+//! duplication budget (at most `split_budget` × the block's triangles in
+//! references; when it is spent, object splits only).
+//!
+//! The build is level-synchronous and breadth-first, as a GPU would run
+//! it: every task of a level is decided against the same budget state (in
+//! task order), partitions are stable, and nodes are emitted in task
+//! order, so the output is deterministic.
+
+use crate::bvh::{Aabb, BlockTriangle, Node};
+use crate::scene::Triangle;
+use glam::Vec3;
+
+/// Options of the per-block SBVH build.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SbvhOptions {
+    /// Most references a leaf may hold (1..=255).
+    pub max_leaf: u32,
+    /// Object-split bins per axis (2..=256).
+    pub bins: u32,
+    /// Spatial-split bins per axis (2..=256).
+    pub spatial_bins: u32,
+    /// Overlap threshold α, as a fraction of the root's half area.
+    pub alpha: f32,
+    /// References may reach this multiple of the triangle count (≥ 1).
+    pub split_budget: f32,
+}
+
+impl Default for SbvhOptions {
+    fn default() -> Self {
+        SbvhOptions { max_leaf: 4, bins: 32, spatial_bins: 32, alpha: 1e-5, split_budget: 1.3 }
+    }
+}
+
+/// A block's tree: nodes (root first) and triangles in leaf order.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct BlockTree {
+    pub nodes: Vec<Node>,
+    pub tris: Vec<BlockTriangle>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Ref {
+    b: Aabb,
+    tri: u32,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Task {
+    node: u32,
+    start: usize,
+    count: usize,
+    bounds: Aabb,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Split {
+    axis: usize,
+    bins: u32,
+    /// Object: last bin of the left side. Spatial: the plane position.
+    plane: f32,
+    bin: u32,
+    cost: f32,
+    left: Aabb,
+    right: Aabb,
+    n_left: u32,
+    n_right: u32,
+    spatial: bool,
+}
+
+/// Builds the SBVH of one block on the CPU.
+pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree {
+    let n = tris.len();
+    if n == 0 {
+        return BlockTree::default();
+    }
+    let verts: Vec<[Vec3; 3]> = tris.iter().map(|t| [t.vertex(0), t.vertex(1), t.vertex(2)]).collect();
+    let mut refs: Vec<Ref> = verts.iter().enumerate().map(|(i, v)| Ref { b: Aabb::of_points(v), tri: i as u32 }).collect();
+    let root_bounds = refs.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
+    let min_overlap = opt.alpha * root_bounds.half_area();
+    let max_refs = ((n as f64 * opt.split_budget.max(1.0) as f64) as usize).max(n);
+    let mut total_refs = n;
+    let mut nodes = vec![Node::default()];
+    let mut leaf_refs: Vec<Ref> = Vec::with_capacity(n);
+    let mut tasks = vec![Task { node: 0, start: 0, count: n, bounds: root_bounds }];
+    let mut level = 0;
+    while !tasks.is_empty() {
+        let mut next_refs = Vec::with_capacity(refs.len());
+        let mut next_tasks = Vec::with_capacity(tasks.len() * 2);
+        for t in &tasks {
+            let r = &refs[t.start..t.start + t.count];
+            let area = t.bounds.half_area();
+            let mut best = if t.count > 1 { object_split(r, opt.bins) } else { None };
+            if let Some(o) = best {
+                let overlap = o.left.intersection(o.right).half_area();
+                if overlap > min_overlap && total_refs < max_refs && level < 64 {
+                    if let Some(s) = spatial_split(r, &verts, t.bounds, opt.spatial_bins) {
+                        let dups = (s.n_left + s.n_right) as usize - t.count;
+                        if s.cost < o.cost && total_refs + dups <= max_refs {
+                            best = Some(s);
+                        }
+                    }
+                }
+            }
+            let leaf_cost = area * t.count as f32;
+            let as_leaf = match best {
+                None => t.count <= opt.max_leaf as usize || t.count == 1,
+                Some(s) => t.count <= opt.max_leaf as usize && leaf_cost <= area + s.cost,
+            };
+            let node = &mut nodes[t.node as usize];
+            node.min = t.bounds.min.to_array();
+            node.max = t.bounds.max.to_array();
+            if as_leaf {
+                node.first = leaf_refs.len() as u32;
+                node.count = t.count as u32;
+                leaf_refs.extend_from_slice(r);
+                continue;
+            }
+            // No usable split (identical centroids, over the leaf size):
+            // halve in order, which always makes progress.
+            let halve = || (r[..t.count / 2].to_vec(), r[t.count / 2..].to_vec());
+            let (left, right) = match best {
+                Some(s) if s.spatial => {
+                    let (l, rr) = partition_spatial(r, &verts, &s);
+                    // A side as big as the node would not make progress.
+                    if l.is_empty() || rr.is_empty() || l.len() == t.count || rr.len() == t.count {
+                        object_split(r, opt.bins).map_or_else(halve, |o| partition_object(r, &o))
+                    } else {
+                        (l, rr)
+                    }
+                }
+                Some(s) => partition_object(r, &s),
+                None => halve(),
+            };
+            let (left, right) = if left.is_empty() || right.is_empty() { halve() } else { (left, right) };
+            total_refs += left.len() + right.len() - t.count;
+            let c = nodes.len() as u32;
+            nodes[t.node as usize].first = c;
+            nodes.push(Node::default());
+            nodes.push(Node::default());
+            for (k, side) in [left, right].into_iter().enumerate() {
+                let bounds = side.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
+                next_tasks.push(Task { node: c + k as u32, start: next_refs.len(), count: side.len(), bounds });
+                next_refs.extend(side);
+            }
+        }
+        refs = next_refs;
+        tasks = next_tasks;
+        level += 1;
+    }
+    let tris_out = leaf_refs.iter().map(|r| BlockTriangle::new(&tris[r.tri as usize], ids[r.tri as usize])).collect();
+    BlockTree { nodes, tris: tris_out }
+}
+
+/// Best binned SAH object split over the refs' centroid bounds, if any
+/// axis has extent.
+fn object_split(r: &[Ref], bins: u32) -> Option<Split> {
+    let cb = r.iter().fold(Aabb::EMPTY, |a, x| a.grow(x.b.centroid()));
+    let bins = bins.clamp(2, 256) as usize;
+    let mut best: Option<Split> = None;
+    for axis in 0..3 {
+        let ext = cb.max[axis] - cb.min[axis];
+        if !(ext > 0.0) {
+            continue;
+        }
+        let scale = bins as f32 / ext;
+        let mut bb = vec![Aabb::EMPTY; bins];
+        let mut bc = vec![0u32; bins];
+        for x in r {
+            let k = (((x.b.centroid()[axis] - cb.min[axis]) * scale) as usize).min(bins - 1);
+            bb[k] = bb[k].union(x.b);
+            bc[k] += 1;
+        }
+        sweep(&bb, &bc, &bc, |i, left, right, nl, nr, cost| {
+            if best.is_none_or(|b| cost < b.cost) {
+                best = Some(Split { axis, bins: bins as u32, plane: 0.0, bin: i as u32, cost, left, right, n_left: nl, n_right: nr, spatial: false });
+            }
+        });
+    }
+    best
+}
+
+/// Sweeps bin bounds and counts; calls `f(last left bin, L, R, NL, NR, cost)`
+/// for each plane with both sides non-empty. `enter` counts refs starting
+/// in a bin, `exit` refs ending in it (equal for object bins).
+fn sweep(bb: &[Aabb], enter: &[u32], exit: &[u32], mut f: impl FnMut(usize, Aabb, Aabb, u32, u32, f32)) {
+    let k = bb.len();
+    let mut right_b = vec![Aabb::EMPTY; k];
+    let mut right_n = vec![0u32; k];
+    let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
+    for i in (1..k).rev() {
+        acc = acc.union(bb[i]);
+        cnt += exit[i];
+        right_b[i] = acc;
+        right_n[i] = cnt;
+    }
+    let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
+    for i in 0..k - 1 {
+        acc = acc.union(bb[i]);
+        cnt += enter[i];
+        let (nr, rb) = (right_n[i + 1], right_b[i + 1]);
+        if cnt == 0 || nr == 0 {
+            continue;
+        }
+        let cost = acc.half_area() * cnt as f32 + rb.half_area() * nr as f32;
+        f(i, acc, rb, cnt, nr, cost);
+    }
+}
+
+/// The planes of `bins` spatial bins over `b` on `axis`.
+fn planes(b: Aabb, axis: usize, bins: usize) -> Vec<f32> {
+    let (lo, ext) = (b.min[axis], b.max[axis] - b.min[axis]);
+    (1..bins).map(|k| lo + ext * (k as f32 / bins as f32)).collect()
+}
+
+/// Bin of a ref's min (planes at or below it) and max (planes below it).
+fn bin_range(p: &[f32], lo: f32, hi: f32) -> (usize, usize) {
+    let first = p.partition_point(|&x| x <= lo);
+    let last = p.partition_point(|&x| x < hi).max(first);
+    (first, last)
+}
+
+/// The parts of triangle `v` (clipped to box `b`) on either side of the
+/// plane at `p` on `axis`.
+fn split_box(v: &[Vec3; 3], b: Aabb, axis: usize, p: f32) -> (Aabb, Aabb) {
+    let (mut l, mut r) = (Aabb::EMPTY, Aabb::EMPTY);
+    for e in 0..3 {
+        let (u, w) = (v[e], v[(e + 1) % 3]);
+        let (cu, cw) = (u[axis], w[axis]);
+        if cu <= p {
+            l = l.grow(u);
+        }
+        if cu >= p {
+            r = r.grow(u);
+        }
+        if (cu < p && cw > p) || (cu > p && cw < p) {
+            let mut x = u + (w - u) * ((p - cu) / (cw - cu));
+            x[axis] = p;
+            l = l.grow(x);
+            r = r.grow(x);
+        }
+    }
+    let mut l = l.intersection(b);
+    let mut r = r.intersection(b);
+    l.max[axis] = l.max[axis].min(p);
+    r.min[axis] = r.min[axis].max(p);
+    (l, r)
+}
+
+/// Best binned spatial split over the node bounds.
+fn spatial_split(r: &[Ref], verts: &[[Vec3; 3]], nb: Aabb, bins: u32) -> Option<Split> {
+    let bins = bins.clamp(2, 256) as usize;
+    let mut best: Option<Split> = None;
+    for axis in 0..3 {
+        if !(nb.max[axis] - nb.min[axis] > 0.0) {
+            continue;
+        }
+        let p = planes(nb, axis, bins);
+        let mut bb = vec![Aabb::EMPTY; bins];
+        let mut enter = vec![0u32; bins];
+        let mut exit = vec![0u32; bins];
+        for x in r {
+            let (first, last) = bin_range(&p, x.b.min[axis], x.b.max[axis]);
+            enter[first] += 1;
+            exit[last] += 1;
+            let mut rest = x.b;
+            for (k, &plane) in p.iter().enumerate().take(last).skip(first) {
+                let (l, rr) = split_box(&verts[x.tri as usize], rest, axis, plane);
+                bb[k] = bb[k].union(l);
+                rest = rr;
+            }
+            bb[last] = bb[last].union(rest);
+        }
+        sweep(&bb, &enter, &exit, |i, left, right, nl, nr, cost| {
+            if best.is_none_or(|b| cost < b.cost) {
+                best = Some(Split { axis, bins: bins as u32, plane: p[i], bin: i as u32, cost, left, right, n_left: nl, n_right: nr, spatial: true });
+            }
+        });
+    }
+    best
+}
+
+fn partition_object(r: &[Ref], s: &Split) -> (Vec<Ref>, Vec<Ref>) {
+    // The same bins as `object_split`, recomputed exactly.
+    let cb = r.iter().fold(Aabb::EMPTY, |a, x| a.grow(x.b.centroid()));
+    let bins = s.bins as usize;
+    let scale = bins as f32 / (cb.max[s.axis] - cb.min[s.axis]);
+    let (mut l, mut rr) = (Vec::with_capacity(s.n_left as usize), Vec::with_capacity(s.n_right as usize));
+    for x in r {
+        let k = (((x.b.centroid()[s.axis] - cb.min[s.axis]) * scale) as usize).min(bins - 1);
+        if k <= s.bin as usize { l.push(*x) } else { rr.push(*x) }
+    }
+    (l, rr)
+}
+
+/// Spatial partition: refs wholly on one side go there; a straddling ref
+/// goes wholly to one side when that is cheaper than duplicating it
+/// (reference unsplitting, judged against the split's own boxes and counts
+/// so that every ref decides independently), else it is clipped into both.
+fn partition_spatial(r: &[Ref], verts: &[[Vec3; 3]], s: &Split) -> (Vec<Ref>, Vec<Ref>) {
+    let (a, p) = (s.axis, s.plane);
+    let (al, ar) = (s.left.half_area(), s.right.half_area());
+    let (nl, nr) = (s.n_left as f32, s.n_right as f32);
+    let dup_cost = al * nl + ar * nr;
+    let (mut l, mut rr) = (Vec::with_capacity(s.n_left as usize), Vec::with_capacity(s.n_right as usize));
+    for x in r {
+        if x.b.max[a] <= p && x.b.min[a] < p {
+            l.push(*x);
+        } else if x.b.min[a] >= p {
+            rr.push(*x);
+        } else {
+            let all_left = s.left.union(x.b).half_area() * nl + ar * (nr - 1.0);
+            let all_right = al * (nl - 1.0) + s.right.union(x.b).half_area() * nr;
+            if all_left < dup_cost && all_left <= all_right {
+                l.push(*x);
+            } else if all_right < dup_cost {
+                rr.push(*x);
+            } else {
+                let (lb, rb) = split_box(&verts[x.tri as usize], x.b, a, p);
+                if !lb.is_empty() {
+                    l.push(Ref { b: lb, tri: x.tri });
+                }
+                if !rb.is_empty() {
+                    rr.push(Ref { b: rb, tri: x.tri });
+                }
+            }
+        }
+    }
+    (l, rr)
+}

@@ -1,0 +1,207 @@
+//! The tree layouts shared with WGSL, their validation and the SAH.
+//!
+//! A block's tree is a binary BVH of [`Node`]s, 32 bytes each, with the
+//! two children of an inner node next to each other; its leaves point into
+//! the block's [`BlockTriangle`]s, stored in leaf order (a triangle that a
+//! spatial split duplicated appears once per leaf that references it).
+//!
+//! **SAH**, used wherever mlbvh prints one:
+//! `(Ci·ΣA_inner + Ct·ΣN·A_leaf) / A_root` with half surface areas and
+//! Ci = Ct = 1 ([`sah`]).
+
+use glam::Vec3;
+
+/// A BVH node. `count == 0`: inner node, children at `first` and
+/// `first + 1`. `count > 0`: leaf over `count` triangles from `first`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Node {
+    pub min: [f32; 3],
+    pub first: u32,
+    pub max: [f32; 3],
+    pub count: u32,
+}
+const _: () = assert!(std::mem::size_of::<Node>() == 32);
+
+impl Node {
+    pub fn is_leaf(&self) -> bool {
+        self.count > 0
+    }
+    pub fn aabb(&self) -> Aabb {
+        Aabb { min: Vec3::from_array(self.min), max: Vec3::from_array(self.max) }
+    }
+}
+
+/// A triangle of a block in leaf order, with its original triangle id.
+/// Three 16-byte rows, as WGSL reads `array<vec4<f32>>`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BlockTriangle {
+    pub v0: [f32; 3],
+    pub id: u32,
+    pub v1: [f32; 3],
+    pub _pad1: u32,
+    pub v2: [f32; 3],
+    pub _pad2: u32,
+}
+const _: () = assert!(std::mem::size_of::<BlockTriangle>() == 48);
+
+impl BlockTriangle {
+    pub fn new(t: &crate::Triangle, id: u32) -> Self {
+        BlockTriangle { v0: t.v[0], id, v1: t.v[1], _pad1: 0, v2: t.v[2], _pad2: 0 }
+    }
+    pub fn vertices(&self) -> [Vec3; 3] {
+        [Vec3::from_array(self.v0), Vec3::from_array(self.v1), Vec3::from_array(self.v2)]
+    }
+}
+
+/// An axis-aligned box; empty when `min > max` on an axis.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Aabb {
+    pub min: Vec3,
+    pub max: Vec3,
+}
+
+impl Aabb {
+    pub const EMPTY: Aabb = Aabb { min: Vec3::splat(f32::INFINITY), max: Vec3::splat(f32::NEG_INFINITY) };
+
+    pub fn of_points(p: &[Vec3]) -> Aabb {
+        p.iter().fold(Aabb::EMPTY, |b, &q| b.grow(q))
+    }
+    pub fn grow(self, p: Vec3) -> Aabb {
+        Aabb { min: self.min.min(p), max: self.max.max(p) }
+    }
+    pub fn union(self, o: Aabb) -> Aabb {
+        Aabb { min: self.min.min(o.min), max: self.max.max(o.max) }
+    }
+    pub fn intersection(self, o: Aabb) -> Aabb {
+        Aabb { min: self.min.max(o.min), max: self.max.min(o.max) }
+    }
+    pub fn is_empty(&self) -> bool {
+        self.min.cmpgt(self.max).any()
+    }
+    /// Half the surface area; 0 for an empty box.
+    pub fn half_area(&self) -> f32 {
+        if self.is_empty() {
+            return 0.0;
+        }
+        let d = self.max - self.min;
+        d.x * d.y + d.y * d.z + d.z * d.x
+    }
+    pub fn centroid(&self) -> Vec3 {
+        (self.min + self.max) * 0.5
+    }
+    pub fn contains(&self, o: &Aabb) -> bool {
+        o.is_empty() || (self.min.cmple(o.min).all() && self.max.cmpge(o.max).all())
+    }
+}
+
+/// SAH of a tree: `(ΣA_inner + ΣN·A_leaf) / A_root` (half areas, Ci = Ct = 1).
+pub fn sah(nodes: &[Node]) -> f64 {
+    let Some(root) = nodes.first() else { return 0.0 };
+    let (inner, leaf) = sah_sums(nodes);
+    let a = root.aabb().half_area() as f64;
+    if a > 0.0 { (inner + leaf) / a } else { 0.0 }
+}
+
+/// `(ΣA_inner, ΣN·A_leaf)` in absolute half areas, for combining trees.
+pub fn sah_sums(nodes: &[Node]) -> (f64, f64) {
+    let (mut inner, mut leaf) = (0.0f64, 0.0f64);
+    for n in nodes {
+        let a = n.aabb().half_area() as f64;
+        if n.is_leaf() { leaf += a * n.count as f64 } else { inner += a }
+    }
+    (inner, leaf)
+}
+
+/// Statistics of a valid tree.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TreeStats {
+    pub nodes: usize,
+    pub leaves: usize,
+    pub references: usize,
+    pub max_depth: usize,
+    pub mean_leaf_depth: f64,
+    pub max_leaf_size: usize,
+    pub sah: f64,
+}
+
+/// Checks a tree over `tris`: every node reached once, children inside
+/// their parent, leaves covering their triangles, every triangle slot
+/// referenced exactly once, and (when given) every id of `ids` referenced.
+pub fn validate(nodes: &[Node], tris: &[BlockTriangle], ids: Option<&[u32]>) -> Result<TreeStats, String> {
+    if nodes.is_empty() {
+        return if tris.is_empty() { Ok(TreeStats::default()) } else { Err("no nodes but triangles".into()) };
+    }
+    let mut seen = vec![false; nodes.len()];
+    let mut slot = vec![false; tris.len()];
+    let mut stats = TreeStats { nodes: nodes.len(), sah: sah(nodes), ..Default::default() };
+    let mut depth_sum = 0usize;
+    let mut leaf_box = vec![Aabb::EMPTY; tris.len()];
+    let mut stack = vec![(0u32, 0usize)];
+    while let Some((i, depth)) = stack.pop() {
+        let n = nodes.get(i as usize).ok_or(format!("node index {i} out of range"))?;
+        if std::mem::replace(&mut seen[i as usize], true) {
+            return Err(format!("node {i} reached twice"));
+        }
+        stats.max_depth = stats.max_depth.max(depth);
+        let b = n.aabb();
+        if n.is_leaf() {
+            stats.leaves += 1;
+            depth_sum += depth;
+            stats.max_leaf_size = stats.max_leaf_size.max(n.count as usize);
+            let (s, e) = (n.first as usize, n.first as usize + n.count as usize);
+            if e > tris.len() {
+                return Err(format!("leaf {i} triangles {s}..{e} out of range"));
+            }
+            for k in s..e {
+                if std::mem::replace(&mut slot[k], true) {
+                    return Err(format!("triangle slot {k} in two leaves"));
+                }
+                leaf_box[k] = b;
+            }
+        } else {
+            let c = n.first as usize;
+            if c == 0 || c + 1 >= nodes.len() {
+                return Err(format!("node {i} children {c}, {} out of range", c + 1));
+            }
+            for k in [c, c + 1] {
+                if !b.contains(&nodes[k].aabb()) {
+                    return Err(format!("node {k} is not inside its parent {i}"));
+                }
+                stack.push((k as u32, depth + 1));
+            }
+        }
+    }
+    if let Some(k) = seen.iter().position(|s| !s) {
+        return Err(format!("node {k} is unreachable"));
+    }
+    if let Some(k) = slot.iter().position(|s| !s) {
+        return Err(format!("triangle slot {k} is in no leaf"));
+    }
+    // A triangle split by spatial splits lies in several leaves, each
+    // holding a clipped part: together their boxes must cover the whole
+    // triangle (its vertices lie exactly on one side of every plane).
+    let mut by_id: Vec<(u32, usize)> = tris.iter().enumerate().map(|(k, t)| (t.id, k)).collect();
+    by_id.sort_unstable();
+    for run in by_id.chunk_by(|a, b| a.0 == b.0) {
+        let cover = run.iter().fold(Aabb::EMPTY, |a, &(_, k)| a.union(leaf_box[k]));
+        let t = Aabb::of_points(&tris[run[0].1].vertices());
+        if !cover.contains(&t) {
+            return Err(format!("the leaves of triangle {} do not contain it", run[0].0));
+        }
+    }
+    stats.references = tris.len();
+    stats.mean_leaf_depth = depth_sum as f64 / stats.leaves.max(1) as f64;
+    if let Some(ids) = ids {
+        let mut have: Vec<u32> = tris.iter().map(|t| t.id).collect();
+        have.sort_unstable();
+        have.dedup();
+        let mut want = ids.to_vec();
+        want.sort_unstable();
+        if let Some(id) = want.iter().find(|id| have.binary_search(id).is_err()) {
+            return Err(format!("triangle {id} is referenced by no leaf"));
+        }
+    }
+    Ok(stats)
+}

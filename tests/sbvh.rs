@@ -1,0 +1,104 @@
+//! The per-block SBVH (CPU twin): valid trees, deterministic bytes, and
+//! quality against obvhs on the bundled meshes.
+
+mod common;
+
+use glam::{Vec3, Vec3A};
+use mlbvh::build::sbvh::{SbvhOptions, build_cpu};
+use mlbvh::bvh::{self, Node};
+use mlbvh::{Scene, Triangle, TriangleSource};
+
+fn load(file: &str) -> (Vec<Triangle>, Vec<u32>) {
+    let s = Scene::load(common::data(file)).unwrap();
+    let (mut t, mut i) = (Vec::new(), Vec::new());
+    s.for_each_chunk(&mut |c| {
+        t.extend_from_slice(c.triangles);
+        i.extend_from_slice(c.ids);
+        Ok(())
+    })
+    .unwrap();
+    (t, i)
+}
+
+/// SAH of obvhs's `medium_build()` BVH2 over the same triangles, with
+/// mlbvh's SAH definition.
+fn obvhs_sah(tris: &[Triangle]) -> f64 {
+    let o: Vec<obvhs::triangle::Triangle> = tris
+        .iter()
+        .map(|t| obvhs::triangle::Triangle { v0: Vec3A::from_array(t.v[0]), v1: Vec3A::from_array(t.v[1]), v2: Vec3A::from_array(t.v[2]) })
+        .collect();
+    let mut d = std::time::Duration::ZERO;
+    let b = obvhs::bvh2::builder::build_bvh2_from_tris(&o, obvhs::BvhBuildParams::medium_build(), &mut d);
+    let nodes: Vec<Node> = b
+        .nodes
+        .iter()
+        .map(|n| Node { min: n.aabb.min.to_array(), first: 0, max: n.aabb.max.to_array(), count: n.prim_count })
+        .collect();
+    bvh::sah(&nodes)
+}
+
+#[test]
+fn sbvh_is_valid_deterministic_and_beats_obvhs_medium() {
+    for file in ["good/bunny.obj", "good/dragon_vrip_res4.ply.gz", "good/clearcoat/ClearCoatTest.gltf"] {
+        let (tris, ids) = load(file);
+        let opt = SbvhOptions::default();
+        let a = build_cpu(&tris, &ids, &opt);
+        let stats = bvh::validate(&a.nodes, &a.tris, Some(&ids)).unwrap_or_else(|e| panic!("{file}: {e}"));
+        assert!(stats.references as f64 <= tris.len() as f64 * opt.split_budget as f64 + 1.0, "{file}: split budget");
+        assert!(stats.max_leaf_size <= opt.max_leaf as usize);
+        let b = build_cpu(&tris, &ids, &opt);
+        assert!(bytemuck::cast_slice::<Node, u8>(&a.nodes) == bytemuck::cast_slice::<Node, u8>(&b.nodes), "{file}: nodes differ between runs");
+        assert!(a.tris == b.tris, "{file}: triangles differ between runs");
+        let theirs = obvhs_sah(&tris);
+        assert!(stats.sah <= theirs, "{file}: SAH {} worse than obvhs medium {theirs}", stats.sah);
+    }
+}
+
+#[test]
+fn no_split_budget_means_object_splits_only() {
+    let (tris, ids) = load("good/dragon_vrip_res4.ply.gz");
+    let t = build_cpu(&tris, &ids, &SbvhOptions { split_budget: 1.0, ..Default::default() });
+    let s = bvh::validate(&t.nodes, &t.tris, Some(&ids)).unwrap();
+    assert_eq!(s.references, tris.len());
+}
+
+fn tri(p: Vec3, s: f32) -> Triangle {
+    Triangle::new(p, p + Vec3::X * s, p + Vec3::new(0.0, s, s * 0.5))
+}
+
+#[test]
+fn pathological_blocks_build_valid_trees() {
+    let cases: Vec<Vec<Triangle>> = vec![
+        vec![],
+        vec![tri(Vec3::ZERO, 1.0)],
+        vec![tri(Vec3::ZERO, 1.0), tri(Vec3::ONE, 1.0)],
+        vec![tri(Vec3::splat(2.0), 1.0); 1000],
+        (0..5000).map(|i| tri(Vec3::new(i as f32, 0.0, 0.0), 0.5)).collect(),
+        (0..3000).map(|i| tri(Vec3::new((i % 3) as f32 * 3e37, 1e-30 * i as f32, -2e38), 1e36)).collect(),
+        // Long thin triangles across the whole block: spatial splits pay.
+        (0..2000).map(|i| Triangle::new(Vec3::new(0.0, i as f32, 0.0), Vec3::new(1000.0, i as f32 + 0.5, 0.0), Vec3::new(500.0, i as f32, 1.0))).collect(),
+    ];
+    for (k, tris) in cases.iter().enumerate() {
+        let ids: Vec<u32> = (0..tris.len() as u32).collect();
+        let t = build_cpu(tris, &ids, &SbvhOptions::default());
+        let s = bvh::validate(&t.nodes, &t.tris, Some(&ids)).unwrap_or_else(|e| panic!("case {k}: {e}"));
+        assert!(s.max_leaf_size <= 4, "case {k}");
+    }
+}
+
+#[test]
+fn validate_finds_broken_trees() {
+    let (tris, ids) = load("good/dragon_vrip_res4.ply.gz");
+    let t = build_cpu(&tris, &ids, &SbvhOptions::default());
+    let mut nodes = t.nodes.clone();
+    let leaf = nodes.iter().position(|n| n.is_leaf()).unwrap();
+    nodes[leaf].max[0] = nodes[leaf].min[0] - 1.0;
+    assert!(bvh::validate(&nodes, &t.tris, Some(&ids)).is_err());
+    let mut nodes = t.nodes.clone();
+    nodes[0].first = 0;
+    assert!(bvh::validate(&nodes, &t.tris, Some(&ids)).is_err());
+    assert!(bvh::validate(&t.nodes, &t.tris[1..], Some(&ids)).is_err());
+    let mut more = ids.clone();
+    more.push(u32::MAX);
+    assert!(bvh::validate(&t.nodes, &t.tris, Some(&more)).is_err());
+}
