@@ -90,36 +90,45 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
     let mut tasks = vec![Task { node: 0, start: 0, count: n, bounds: root_bounds }];
     let mut level = 0;
     while !tasks.is_empty() {
-        let mut next_refs = Vec::with_capacity(refs.len());
-        let mut next_tasks = Vec::with_capacity(tasks.len() * 2);
-        for t in &tasks {
+        // 1. Every task finds its best object split and, when the overlap
+        //    test asks for one and budget is left, its best spatial split.
+        let spatial_allowed = total_refs < max_refs && level < 64;
+        let found: Vec<(Option<Split>, Option<Split>)> = par_map(&tasks, |t| {
+            let r = &refs[t.start..t.start + t.count];
+            let o = if t.count > 1 { object_split(r, opt.bins) } else { None };
+            let s = match o {
+                Some(o) if spatial_allowed && o.left.intersection(o.right).half_area() > min_overlap => {
+                    spatial_split(r, &verts, t.bounds, opt.spatial_bins).filter(|s| s.cost < o.cost)
+                }
+                _ => None,
+            };
+            (o, s)
+        });
+        // 2. In task order, spatial splits draw on the duplication budget
+        //    (by their binned counts, an upper bound of what they add).
+        let mut budget = total_refs;
+        let chosen: Vec<Option<Split>> = tasks
+            .iter()
+            .zip(&found)
+            .map(|(t, (o, s))| match s {
+                Some(s) if budget + (s.n_left + s.n_right) as usize - t.count <= max_refs => {
+                    budget += (s.n_left + s.n_right) as usize - t.count;
+                    Some(*s)
+                }
+                _ => *o,
+            })
+            .collect();
+        // 3. Leaf or split, and the split's stable partition.
+        let work: Vec<(&Task, Option<Split>)> = tasks.iter().zip(chosen).collect();
+        let parts: Vec<Option<(Vec<Ref>, Vec<Ref>)>> = par_map(&work, |&(t, best)| {
             let r = &refs[t.start..t.start + t.count];
             let area = t.bounds.half_area();
-            let mut best = if t.count > 1 { object_split(r, opt.bins) } else { None };
-            if let Some(o) = best {
-                let overlap = o.left.intersection(o.right).half_area();
-                if overlap > min_overlap && total_refs < max_refs && level < 64 {
-                    if let Some(s) = spatial_split(r, &verts, t.bounds, opt.spatial_bins) {
-                        let dups = (s.n_left + s.n_right) as usize - t.count;
-                        if s.cost < o.cost && total_refs + dups <= max_refs {
-                            best = Some(s);
-                        }
-                    }
-                }
-            }
-            let leaf_cost = area * t.count as f32;
             let as_leaf = match best {
                 None => t.count <= opt.max_leaf as usize || t.count == 1,
-                Some(s) => t.count <= opt.max_leaf as usize && leaf_cost <= area + s.cost,
+                Some(s) => t.count <= opt.max_leaf as usize && area * t.count as f32 <= area + s.cost,
             };
-            let node = &mut nodes[t.node as usize];
-            node.min = t.bounds.min.to_array();
-            node.max = t.bounds.max.to_array();
             if as_leaf {
-                node.first = leaf_refs.len() as u32;
-                node.count = t.count as u32;
-                leaf_refs.extend_from_slice(r);
-                continue;
+                return None;
             }
             // No usable split (identical centroids, over the leaf size):
             // halve in order, which always makes progress.
@@ -137,7 +146,21 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
                 Some(s) => partition_object(r, &s),
                 None => halve(),
             };
-            let (left, right) = if left.is_empty() || right.is_empty() { halve() } else { (left, right) };
+            Some(if left.is_empty() || right.is_empty() { halve() } else { (left, right) })
+        });
+        // 4. Emit nodes and the next level's tasks in task order.
+        let mut next_refs = Vec::with_capacity(budget);
+        let mut next_tasks = Vec::with_capacity(tasks.len() * 2);
+        for (t, part) in tasks.iter().zip(parts) {
+            let node = &mut nodes[t.node as usize];
+            node.min = t.bounds.min.to_array();
+            node.max = t.bounds.max.to_array();
+            let Some((left, right)) = part else {
+                node.first = leaf_refs.len() as u32;
+                node.count = t.count as u32;
+                leaf_refs.extend_from_slice(&refs[t.start..t.start + t.count]);
+                continue;
+            };
             total_refs += left.len() + right.len() - t.count;
             let c = nodes.len() as u32;
             nodes[t.node as usize].first = c;
@@ -155,6 +178,20 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
     }
     let tris_out = leaf_refs.iter().map(|r| BlockTriangle::new(&tris[r.tri as usize], ids[r.tri as usize])).collect();
     BlockTree { nodes, tris: tris_out }
+}
+
+/// `items.iter().map(f)` on all cores, in order. Small inputs stay on
+/// this thread.
+fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if threads == 1 || items.len() < 2 {
+        return items.iter().map(f).collect();
+    }
+    let per = items.len().div_ceil(threads);
+    std::thread::scope(|s| {
+        let handles: Vec<_> = items.chunks(per).map(|c| s.spawn(|| c.iter().map(&f).collect::<Vec<R>>())).collect();
+        handles.into_iter().flat_map(|h| h.join().expect("SBVH worker panicked")).collect()
+    })
 }
 
 /// Best binned SAH object split over the refs' centroid bounds, if any
