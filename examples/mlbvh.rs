@@ -42,6 +42,38 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Build a scene into a .mlbvh file.
+    Build {
+        /// Scene file (.obj, .gltf, .glb, .ply, optionally .gz) or synthetic:N[:SEED].
+        scene: String,
+        /// Output file.
+        #[arg(short, long)]
+        output: std::path::PathBuf,
+        /// GPU memory budget each block's build must fit, e.g. 16MiB.
+        #[arg(long, default_value = "256MiB", value_parser = parse_size)]
+        gpu_budget: u64,
+        /// Most triangle references per leaf (1..=255).
+        #[arg(long, default_value_t = 4)]
+        leaf_size: u32,
+        /// Where the stages run. The per-block SBVH has no GPU pass yet, so
+        /// the build runs on the CPU backend.
+        #[arg(long, default_value = "cpu")]
+        backend: Backend,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print a .mlbvh file's header, block table summary, SAH and depths.
+    Info {
+        file: std::path::PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Check every checksum and every block's structure of a .mlbvh file.
+    Verify {
+        file: std::path::PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn parse_size(s: &str) -> Result<u64, String> {
@@ -173,7 +205,101 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             }
             Ok(())
         }
+        Command::Build { scene, output, gpu_budget, leaf_size, backend, json } => {
+            let t = Instant::now();
+            let input = Input::load(&scene)?;
+            let load = t.elapsed().as_secs_f64();
+            let src = input.source();
+            let dropped = input.dropped();
+            eprintln!("loaded {scene}: {} triangles ({} dropped) in {load:.2} s", src.len(), dropped.total());
+            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
+            if let Some(n) = notice {
+                eprintln!("notice: {n}");
+            }
+            let options = mlbvh::build::file::BuildOptions {
+                blocks: BlockOptions { gpu_budget, ..Default::default() },
+                sbvh: mlbvh::build::sbvh::SbvhOptions { max_leaf: leaf_size, ..Default::default() },
+            };
+            let bar = Bar::new();
+            let r = mlbvh::build::file::build_file(&device, src, &options, &output, &bar)?;
+            bar.clear();
+            let s = r.seconds;
+            eprintln!(
+                "{}: {} triangles in {} blocks, {} references ({:.3}x), {} nodes, SAH {:.2}, {}",
+                output.display(), r.triangles, r.blocks, r.references, r.references as f64 / r.triangles as f64, r.nodes, r.sah, mib(r.file_bytes)
+            );
+            eprintln!(
+                "seconds: load {load:.2}, blocking {:.2}, distribute {:.2}, sbvh {:.2}, write {:.2} (overlapped), top {:.3}, total {:.2}",
+                s.bounds + s.morton + s.sort + s.blocking, s.distribute, s.sbvh, s.write, s.top, s.total
+            );
+            if json {
+                println!("{}", json!({
+                    "scene": scene,
+                    "output": output,
+                    "triangles": r.triangles,
+                    "dropped": { "non_finite": dropped.non_finite, "degenerate": dropped.degenerate },
+                    "blocks": r.blocks,
+                    "references": r.references,
+                    "nodes": r.nodes,
+                    "sah": r.sah,
+                    "file_bytes": r.file_bytes,
+                    "peak_gpu_bytes": r.peak_gpu_bytes,
+                    "budget_bytes": gpu_budget,
+                    "backend": device.name(),
+                    "seconds": { "load": load, "bounds": s.bounds, "morton": s.morton, "sort": s.sort, "blocking": s.blocking,
+                                 "distribute": s.distribute, "sbvh": s.sbvh, "write": s.write, "top": s.top, "total": s.total + load },
+                }));
+            }
+            Ok(())
+        }
+        Command::Info { file, json } => {
+            let f = mlbvh::format::MlbvhFile::open(&file)?;
+            let h = *f.header();
+            let b = f.blocks();
+            let tri: Vec<u32> = b.iter().map(|e| e.triangles).collect();
+            let bytes: Vec<u64> = b.iter().map(|e| e.length).collect();
+            let (tmin, tmax) = (tri.iter().min().copied().unwrap_or(0), tri.iter().max().copied().unwrap_or(0));
+            let (bmin, bmax) = (bytes.iter().min().copied().unwrap_or(0), bytes.iter().max().copied().unwrap_or(0));
+            let top_depth = depth(f.top());
+            eprintln!("{}: mlbvh version {}, {} bytes", file.display(), h.version, h.file_len);
+            eprintln!("{} triangles ({} input), {} references, {} blocks, {} top-level nodes (depth {top_depth})", h.triangles, h.input_triangles, h.references, h.blocks, h.top_nodes);
+            eprintln!("block triangles {tmin}..{tmax}, block sections {}..{}", mib(bmin), mib(bmax));
+            eprintln!("scene {:?} .. {:?}; SAH {:.2}; leaf size {}, split budget {}, built for a {} GPU budget", h.scene_min, h.scene_max, h.sah, h.leaf_size, h.split_budget, mib(h.gpu_budget));
+            if json {
+                println!("{}", json!({
+                    "version": h.version, "file_bytes": h.file_len, "triangles": h.triangles, "input_triangles": h.input_triangles,
+                    "references": h.references, "blocks": h.blocks, "top_nodes": h.top_nodes, "top_depth": top_depth,
+                    "block_triangles": { "min": tmin, "max": tmax }, "block_bytes": { "min": bmin, "max": bmax },
+                    "scene": { "min": h.scene_min, "max": h.scene_max }, "sah": h.sah, "leaf_size": h.leaf_size,
+                    "split_budget": h.split_budget, "gpu_budget": h.gpu_budget,
+                }));
+            }
+            Ok(())
+        }
+        Command::Verify { file, json } => {
+            let f = mlbvh::format::MlbvhFile::open(&file)?;
+            f.verify()?;
+            eprintln!("{}: sound ({} blocks checked)", file.display(), f.header().blocks);
+            if json {
+                println!("{}", json!({ "file": file, "ok": true, "blocks": f.header().blocks }));
+            }
+            Ok(())
+        }
     }
+}
+
+fn depth(nodes: &[mlbvh::bvh::Node]) -> usize {
+    let mut best = 0;
+    let mut stack = vec![(0usize, 0usize)];
+    while let Some((i, d)) = stack.pop() {
+        let Some(n) = nodes.get(i) else { continue };
+        best = best.max(d);
+        if !n.is_leaf() {
+            stack.push((n.first as usize, d + 1));
+            stack.push((n.first as usize + 1, d + 1));
+        }
+    }
+    best
 }
 
 /// A one-line progress display on stderr, only when it is a terminal.

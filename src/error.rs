@@ -50,6 +50,12 @@ pub enum Error {
         in_use: u64,
         budget: u64,
     },
+    /// A `.mlbvh` file's header, table or top-level tree is not sound.
+    #[error("{path}: {what}")]
+    Format { path: PathBuf, what: String },
+    /// One block of a `.mlbvh` file is not sound (checksum or structure).
+    #[error("{path}: block {block}: {what}")]
+    CorruptBlock { path: PathBuf, block: u32, what: String },
     /// An option is out of range.
     #[error("invalid option {name}: {what}")]
     InvalidOption { name: &'static str, what: String },

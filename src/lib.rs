@@ -37,6 +37,7 @@
 pub mod build;
 pub mod bvh;
 pub mod error;
+pub mod format;
 pub mod gpu;
 pub mod scene;
 

@@ -8,9 +8,11 @@
 //! segments on the GPU and merged on the host.
 
 pub mod blocks;
+pub mod file;
 pub mod bounds;
 pub mod morton;
 pub mod sbvh;
+pub mod top;
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuOptions, sort};

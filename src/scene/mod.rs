@@ -96,6 +96,10 @@ pub trait TriangleSource {
     fn is_empty(&self) -> bool {
         self.len() == 0
     }
+    /// Input triangles, kept and dropped: one past the largest id.
+    fn input_triangles(&self) -> u64 {
+        self.len()
+    }
     /// Calls `f` for each chunk in id order. Chunks hold at most
     /// [`CHUNK_TRIANGLES`] triangles.
     fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()>;
@@ -166,6 +170,9 @@ impl Scene {
 impl TriangleSource for Scene {
     fn len(&self) -> u64 {
         self.len
+    }
+    fn input_triangles(&self) -> u64 {
+        self.input_triangles
     }
     fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()> {
         for (t, ids) in &self.chunks {

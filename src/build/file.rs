@@ -1,0 +1,195 @@
+//! The whole build (paper Algorithm 2): blocking, one SBVH per block
+//! streamed to the file by a writer thread while the next block builds,
+//! the top-level LBVH over the block roots, and the atomic commit.
+
+use super::sbvh::{self, SbvhOptions};
+use super::{BlockOptions, Device, Progress, block_scene_with, top};
+use crate::bvh::{self, Aabb};
+use crate::error::{Error, Result};
+use crate::format::{self, Header, Writer};
+use crate::scene::{Triangle, TriangleSource};
+use std::path::Path;
+use std::time::Instant;
+
+/// Options of [`build_file`].
+#[derive(Clone, Copy, Debug)]
+pub struct BuildOptions {
+    pub blocks: BlockOptions,
+    pub sbvh: SbvhOptions,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions { blocks: BlockOptions::default(), sbvh: SbvhOptions::default() }
+    }
+}
+
+/// What a build did.
+#[derive(Clone, Debug, Default)]
+pub struct BuildReport {
+    pub triangles: u64,
+    pub blocks: u32,
+    pub references: u64,
+    /// Block nodes plus top-level nodes.
+    pub nodes: u64,
+    pub sah: f64,
+    pub file_bytes: u64,
+    pub peak_gpu_bytes: u64,
+    pub seconds: BuildSeconds,
+}
+
+/// Seconds per phase. `write` runs on its own thread, overlapping `sbvh`;
+/// `total` is wall time.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct BuildSeconds {
+    pub bounds: f64,
+    pub morton: f64,
+    pub sort: f64,
+    pub blocking: f64,
+    pub distribute: f64,
+    pub sbvh: f64,
+    pub top: f64,
+    pub write: f64,
+    pub total: f64,
+}
+
+/// Builds `source` into the `.mlbvh` file `out`.
+///
+/// ```
+/// use mlbvh::build::{Device, file::{build_file, BuildOptions}};
+/// let scene = mlbvh::scene::synthetic::Soup::new(20_000, 3);
+/// let out = std::env::temp_dir().join("doc-example.mlbvh");
+/// let report = build_file(&Device::Cpu, &scene, &BuildOptions::default(), &out, &mlbvh::build::NoProgress)?;
+/// assert_eq!(report.triangles, 20_000);
+/// mlbvh::format::MlbvhFile::open(&out)?.verify()?;
+/// # std::fs::remove_file(out).ok();
+/// # Ok::<(), mlbvh::Error>(())
+/// ```
+pub fn build_file(
+    device: &Device,
+    source: &dyn TriangleSource,
+    options: &BuildOptions,
+    out: &Path,
+    progress: &dyn Progress,
+) -> Result<BuildReport> {
+    let t0 = Instant::now();
+    if let Device::Gpu(_) = device {
+        return Err(Error::InvalidOption {
+            name: "backend",
+            what: "the per-block SBVH has no GPU pass yet; build with the CPU backend".into(),
+        });
+    }
+    let o = &options.sbvh;
+    if !(1..=255).contains(&o.max_leaf) {
+        return Err(Error::InvalidOption { name: "leaf size", what: format!("{} is not in 1..=255", o.max_leaf) });
+    }
+    if !(o.split_budget >= 1.0 && o.split_budget <= 4.0) {
+        return Err(Error::InvalidOption { name: "split budget", what: format!("{} is not in 1..=4", o.split_budget) });
+    }
+    if source.is_empty() {
+        return Err(Error::EmptyScene { name: out.display().to_string(), input: 0, non_finite: 0, degenerate: 0 });
+    }
+    // Open the output first: an unwritable path fails before any work.
+    let mut writer = Writer::create(out)?;
+    let blocked = block_scene_with(device, source, &options.blocks, progress)?;
+    let mut s = BuildSeconds {
+        bounds: blocked.seconds.bounds,
+        morton: blocked.seconds.morton,
+        sort: blocked.seconds.sort,
+        blocking: blocked.seconds.blocking,
+        ..Default::default()
+    };
+
+    // Each block's triangles, in id order, from one pass over the source.
+    let t = Instant::now();
+    let nblocks = blocked.blocks().len();
+    let max_id = blocked.ids.iter().copied().max().unwrap_or(0) as usize;
+    let mut block_of = vec![u32::MAX; max_id + 1];
+    for b in 0..nblocks {
+        for &id in blocked.block_ids(b) {
+            block_of[id as usize] = b as u32;
+        }
+    }
+    let mut tris: Vec<Vec<Triangle>> = blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
+    let mut ids: Vec<Vec<u32>> = blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
+    source.for_each_chunk(&mut |c| {
+        for (t, &id) in c.triangles.iter().zip(c.ids) {
+            let b = block_of[id as usize] as usize;
+            tris[b].push(*t);
+            ids[b].push(id);
+        }
+        Ok(())
+    })?;
+    drop(block_of);
+    s.distribute = t.elapsed().as_secs_f64();
+
+    // Build block k while the writer thread writes block k-1.
+    let t = Instant::now();
+    let (tx, rx) = std::sync::mpsc::sync_channel::<sbvh::BlockTree>(1);
+    let mut roots = Vec::with_capacity(nblocks);
+    let mut sums = Vec::with_capacity(nblocks);
+    let mut nodes = 0u64;
+    let mut refs = 0u64;
+    let mut build_secs = 0.0;
+    let written = std::thread::scope(|scope| -> Result<(Writer, f64)> {
+        let w = scope.spawn(move || -> Result<(Writer, f64)> {
+            let mut busy = 0.0;
+            for tree in rx {
+                let t = Instant::now();
+                writer.add_block(&tree.nodes, &tree.tris)?;
+                busy += t.elapsed().as_secs_f64();
+            }
+            Ok((writer, busy))
+        });
+        for b in 0..nblocks {
+            let tb = Instant::now();
+            let tree = sbvh::build_cpu(&tris[b], &ids[b], o);
+            build_secs += tb.elapsed().as_secs_f64();
+            roots.push(tree.nodes.first().map_or(Aabb::EMPTY, |n| n.aabb()));
+            sums.push(bvh::sah_sums(&tree.nodes));
+            nodes += tree.nodes.len() as u64;
+            refs += tree.tris.len() as u64;
+            tris[b] = Vec::new();
+            progress.update("sbvh", b as u64 + 1, nblocks as u64);
+            if tx.send(tree).is_err() {
+                break;
+            }
+        }
+        drop(tx);
+        w.join().map_err(|_| Error::io(out, std::io::Error::other("writer thread panicked")))?
+    });
+    let (writer, write_secs) = written?;
+    s.sbvh = build_secs;
+    s.write = write_secs;
+    let _ = t;
+
+    let t = Instant::now();
+    let top_nodes = top::build_cpu(&roots);
+    s.top = t.elapsed().as_secs_f64();
+    let sah = format::mlbvh_sah(&top_nodes, &sums);
+    let scene = top_nodes.first().map_or(Aabb::EMPTY, |n| n.aabb());
+    let header = Header {
+        input_triangles: source.input_triangles().max(max_id as u64 + 1),
+        triangles: blocked.ids.len() as u64,
+        flags: if refs > blocked.ids.len() as u64 { format::FLAG_SPATIAL_SPLITS } else { 0 },
+        scene_min: scene.min.to_array(),
+        scene_max: scene.max.to_array(),
+        sah,
+        leaf_size: o.max_leaf,
+        split_budget: o.split_budget,
+        gpu_budget: options.blocks.gpu_budget,
+        ..bytemuck::Zeroable::zeroed()
+    };
+    let file_bytes = writer.finish(&top_nodes, header)?;
+    s.total = t0.elapsed().as_secs_f64();
+    Ok(BuildReport {
+        triangles: blocked.ids.len() as u64,
+        blocks: nblocks as u32,
+        references: refs,
+        nodes: nodes + top_nodes.len() as u64,
+        sah,
+        file_bytes,
+        peak_gpu_bytes: blocked.peak_gpu_bytes,
+        seconds: s,
+    })
+}

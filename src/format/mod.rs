@@ -1,0 +1,89 @@
+//! The `.mlbvh` file, version 1 (specified in `docs/FORMAT.md`): a header,
+//! each block's tree as one 4 KiB-aligned self-contained section, the
+//! top-level tree and the block table, all checksummed (XXH3-64).
+//!
+//! [`Writer`] streams blocks out as they are built and commits the file
+//! atomically; [`MlbvhFile`] validates header, table and top tree on open
+//! and loads any block on demand, checking its checksum.
+
+mod reader;
+mod writer;
+
+pub use reader::{BlockData, MlbvhFile};
+pub use writer::Writer;
+
+use crate::bvh::Node;
+
+pub const MAGIC: [u8; 8] = *b"MLBVH\0\r\n";
+pub const VERSION: u32 = 1;
+/// Block sections start on this boundary.
+pub const ALIGN: u64 = 4096;
+/// Header flag: references were duplicated by spatial splits.
+pub const FLAG_SPATIAL_SPLITS: u32 = 1;
+
+/// The file header (256 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Header {
+    pub magic: [u8; 8],
+    pub version: u32,
+    pub flags: u32,
+    pub input_triangles: u64,
+    pub triangles: u64,
+    pub references: u64,
+    pub blocks: u32,
+    pub top_nodes: u32,
+    pub scene_min: [f32; 3],
+    pub scene_max: [f32; 3],
+    pub top_offset: u64,
+    pub table_offset: u64,
+    pub file_len: u64,
+    pub top_checksum: u64,
+    pub table_checksum: u64,
+    pub sah: f64,
+    pub leaf_size: u32,
+    pub split_budget: f32,
+    pub gpu_budget: u64,
+    pub reserved: [u8; 112],
+    pub checksum: u64,
+}
+const _: () = assert!(std::mem::size_of::<Header>() == 256);
+
+impl Header {
+    /// XXH3 of the header bytes before the checksum field.
+    pub fn compute_checksum(&self) -> u64 {
+        checksum(&bytemuck::bytes_of(self)[..248])
+    }
+}
+
+/// One block table entry (64 bytes).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct BlockEntry {
+    pub offset: u64,
+    pub length: u64,
+    pub triangles: u32,
+    pub references: u32,
+    pub nodes: u32,
+    pub reserved: u32,
+    pub min: [f32; 3],
+    pub max: [f32; 3],
+    pub checksum: u64,
+}
+const _: () = assert!(std::mem::size_of::<BlockEntry>() == 64);
+
+/// The checksum used throughout the format.
+pub fn checksum(bytes: &[u8]) -> u64 {
+    xxhash_rust::xxh3::xxh3_64(bytes)
+}
+
+/// SAH of a whole MLBVH (see `docs/FORMAT.md`): top-level inner nodes and
+/// every block's nodes, over the top root's area. `blocks` holds each
+/// block's `(ΣA_inner, ΣN·A_leaf)` from [`crate::bvh::sah_sums`].
+pub fn mlbvh_sah(top: &[Node], blocks: &[(f64, f64)]) -> f64 {
+    let Some(root) = top.first() else { return 0.0 };
+    let a = root.aabb().half_area() as f64;
+    let top_inner: f64 = top.iter().filter(|n| !n.is_leaf()).map(|n| n.aabb().half_area() as f64).sum();
+    let (inner, leaf) = blocks.iter().fold((0.0, 0.0), |(i, l), b| (i + b.0, l + b.1));
+    if a > 0.0 { (top_inner + inner + leaf) / a } else { 0.0 }
+}
