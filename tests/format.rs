@@ -1,0 +1,136 @@
+//! The `.mlbvh` file: round trip, byte-identical rebuilds, corruption
+//! found and named, atomic writes, quality against obvhs.
+
+mod common;
+
+use mlbvh::build::file::{BuildOptions, build_file};
+use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::format::MlbvhFile;
+use mlbvh::scene::synthetic::Soup;
+use mlbvh::{Error, Scene, TriangleSource};
+use std::path::PathBuf;
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mlbvh-format-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+fn small_build(name: &str) -> (PathBuf, Vec<u8>) {
+    let soup = Soup::new(60_000, 4);
+    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    let out = tmp(name);
+    let r = build_file(&Device::Cpu, &soup, &options, &out, &NoProgress).unwrap();
+    assert!(r.blocks >= 4, "want several blocks, got {}", r.blocks);
+    let bytes = std::fs::read(&out).unwrap();
+    (out, bytes)
+}
+
+#[test]
+fn round_trip_and_byte_identical_rebuild() {
+    let (a, bytes_a) = small_build("a.mlbvh");
+    let (_, bytes_b) = small_build("b.mlbvh");
+    assert!(bytes_a == bytes_b, "two builds differ");
+    let f = MlbvhFile::open(&a).unwrap();
+    f.verify().unwrap();
+    let h = f.header();
+    assert_eq!(h.triangles, 60_000);
+    let mut ids = Vec::new();
+    for i in 0..h.blocks {
+        let b = f.read_block(i).unwrap();
+        mlbvh::bvh::validate(&b.nodes, &b.tris, None).unwrap();
+        ids.extend(b.tris.iter().map(|t| t.id));
+    }
+    ids.sort_unstable();
+    ids.dedup();
+    assert_eq!(ids, (0..60_000).collect::<Vec<u32>>(), "every kept triangle is referenced");
+    assert!(matches!(f.read_block(h.blocks), Err(Error::CorruptBlock { .. })));
+}
+
+#[test]
+fn truncation_anywhere_is_detected() {
+    let (src, bytes) = small_build("t.mlbvh");
+    let cut = tmp("cut.mlbvh");
+    let step = (bytes.len() / 97).max(1);
+    for len in (0..bytes.len()).step_by(step).chain([bytes.len() - 1]) {
+        std::fs::write(&cut, &bytes[..len]).unwrap();
+        let r = MlbvhFile::open(&cut).and_then(|f| f.verify());
+        assert!(r.is_err(), "truncated to {len} bytes but accepted");
+    }
+    std::fs::remove_file(src).ok();
+}
+
+#[test]
+fn a_flipped_byte_in_a_block_names_that_block() {
+    let (_, bytes) = small_build("f.mlbvh");
+    let f = MlbvhFile::open(tmp("f.mlbvh")).unwrap();
+    let entries = f.blocks().to_vec();
+    let bad = tmp("flip.mlbvh");
+    for (i, e) in entries.iter().enumerate() {
+        for at in [e.offset, e.offset + e.length / 2, e.offset + e.length - 1] {
+            let mut b = bytes.clone();
+            b[at as usize] ^= 0x40;
+            std::fs::write(&bad, &b).unwrap();
+            let f = MlbvhFile::open(&bad).unwrap();
+            match f.verify() {
+                Err(Error::CorruptBlock { block, .. }) => assert_eq!(block as usize, i),
+                other => panic!("byte {at} of block {i}: {other:?}"),
+            }
+            assert!(matches!(f.read_block(i as u32), Err(Error::CorruptBlock { .. })));
+        }
+    }
+    // The header, top tree and table are checked on open.
+    let h = f.header();
+    for at in [3u64, 100, 250, h.top_offset, h.table_offset + 5] {
+        let mut b = bytes.clone();
+        b[at as usize] ^= 1;
+        std::fs::write(&bad, &b).unwrap();
+        assert!(matches!(MlbvhFile::open(&bad), Err(Error::Format { .. })), "byte {at}");
+    }
+}
+
+#[test]
+fn bad_output_and_empty_scene_leave_no_file() {
+    let soup = Soup::new(100, 1);
+    let r = build_file(&Device::Cpu, &soup, &BuildOptions::default(), std::path::Path::new("/nonexistent-dir/x.mlbvh"), &NoProgress);
+    assert!(matches!(r, Err(Error::Io { .. })), "{r:?}");
+    let empty = Soup::new(0, 1);
+    // Its own folder: other tests write beside `tmp()` at the same time.
+    let dir = std::env::temp_dir().join(format!("mlbvh-format-empty-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("empty.mlbvh");
+    assert!(build_file(&Device::Cpu, &empty, &BuildOptions::default(), &out, &NoProgress).is_err());
+    assert!(!out.exists());
+    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".tmp-")), "temporary file left behind");
+}
+
+/// The MLBVH, read as one tree, against obvhs `medium_build()` over the
+/// whole scene; the bundled dragon cut into blocks at 4 MiB.
+#[test]
+fn mlbvh_sah_beats_obvhs_medium_on_the_dragon() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    let out = tmp("dragon.mlbvh");
+    let r = build_file(&Device::Cpu, &scene, &options, &out, &NoProgress).unwrap();
+    assert!(r.blocks >= 8, "{} blocks", r.blocks);
+    let mut tris = Vec::new();
+    scene.for_each_chunk(&mut |c| {
+        tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
+            v0: glam::Vec3A::from_array(t.v[0]),
+            v1: glam::Vec3A::from_array(t.v[1]),
+            v2: glam::Vec3A::from_array(t.v[2]),
+        }));
+        Ok(())
+    })
+    .unwrap();
+    let mut d = std::time::Duration::ZERO;
+    let b = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut d);
+    let nodes: Vec<mlbvh::bvh::Node> = b
+        .nodes
+        .iter()
+        .map(|n| mlbvh::bvh::Node { min: n.aabb.min.to_array(), first: 0, max: n.aabb.max.to_array(), count: n.prim_count })
+        .collect();
+    let theirs = mlbvh::bvh::sah(&nodes);
+    assert!(r.sah <= theirs, "MLBVH SAH {} vs obvhs medium {theirs}", r.sah);
+    std::fs::remove_file(out).ok();
+}
