@@ -1,0 +1,113 @@
+//! Closest hits of a plain CPU traversal of a built `.mlbvh` (top tree,
+//! then each entered block's tree) equal obvhs's for 100k random rays.
+
+mod common;
+
+use glam::{Vec3, Vec3A};
+use mlbvh::build::file::{BuildOptions, build_file};
+use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::bvh::Node;
+use mlbvh::format::{BlockData, MlbvhFile};
+use mlbvh::{Scene, TriangleSource};
+use obvhs::ray::Ray;
+use obvhs::triangle::Triangle as OTri;
+
+fn slab(n: &Node, o: Vec3, inv: Vec3, tmax: f32) -> bool {
+    let t0 = (Vec3::from_array(n.min) - o) * inv;
+    let t1 = (Vec3::from_array(n.max) - o) * inv;
+    let near = t0.min(t1).max_element().max(0.0);
+    let far = t0.max(t1).min_element().min(tmax);
+    near <= far
+}
+
+fn otri(v: [Vec3; 3]) -> OTri {
+    OTri { v0: Vec3A::from(v[0]), v1: Vec3A::from(v[1]), v2: Vec3A::from(v[2]) }
+}
+
+/// Closest (t, triangle id) through every block the ray's box test enters.
+fn trace(top: &[Node], blocks: &[BlockData], o: Vec3, d: Vec3) -> (f32, u32) {
+    let inv = d.recip();
+    let ray = Ray::new(Vec3A::from(o), Vec3A::from(d), 0.0, f32::INFINITY);
+    let mut best = (f32::INFINITY, u32::MAX);
+    let mut stack = vec![0usize];
+    while let Some(i) = stack.pop() {
+        let n = &top[i];
+        if !slab(n, o, inv, best.0) {
+            continue;
+        }
+        if !n.is_leaf() {
+            stack.extend([n.first as usize, n.first as usize + 1]);
+            continue;
+        }
+        let b = &blocks[n.first as usize];
+        let mut s = vec![0usize];
+        while let Some(k) = s.pop() {
+            let m = &b.nodes[k];
+            if !slab(m, o, inv, best.0) {
+                continue;
+            }
+            if m.is_leaf() {
+                for t in &b.tris[m.first as usize..(m.first + m.count) as usize] {
+                    let h = otri(t.vertices()).intersect(&ray);
+                    if h < best.0 || (h == best.0 && h < f32::INFINITY && t.id < best.1) {
+                        best = (h, t.id);
+                    }
+                }
+            } else {
+                s.extend([m.first as usize, m.first as usize + 1]);
+            }
+        }
+    }
+    best
+}
+
+#[test]
+fn closest_hits_equal_obvhs_for_100k_random_rays() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let out = std::env::temp_dir().join(format!("mlbvh-hits-{}.mlbvh", std::process::id()));
+    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    build_file(&Device::Cpu, &scene, &options, &out, &NoProgress).unwrap();
+    let f = MlbvhFile::open(&out).unwrap();
+    let blocks: Vec<BlockData> = (0..f.header().blocks).map(|i| f.read_block(i).unwrap()).collect();
+    assert!(blocks.len() >= 8);
+
+    let (mut tris, mut ids) = (Vec::new(), Vec::new());
+    scene.for_each_chunk(&mut |c| {
+        tris.extend(c.triangles.iter().map(|t| otri([t.vertex(0), t.vertex(1), t.vertex(2)])));
+        ids.extend_from_slice(c.ids);
+        Ok(())
+    })
+    .unwrap();
+    let mut d = std::time::Duration::ZERO;
+    let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut d);
+
+    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+    let ext = hi - lo;
+    let mut x = 0x2545_f491_4f6c_dd1du64;
+    let mut r = || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let (mut hits, mut ties) = (0, 0);
+    for _ in 0..100_000 {
+        let o = lo - ext * 0.5 + Vec3::new(r(), r(), r()) * ext * 2.0;
+        let target = lo + Vec3::new(r(), r(), r()) * ext;
+        let dir = (target - o).normalize();
+        let mine = trace(f.top(), &blocks, o, dir);
+        let mut hit = obvhs::ray::RayHit::none();
+        let ray = Ray::new(Vec3A::from(o), Vec3A::from(dir), 0.0, f32::INFINITY);
+        bvh.ray_traverse(ray, &mut hit, |ray, i| tris[bvh.primitive_indices[i] as usize].intersect(ray));
+        let theirs = if hit.t < f32::INFINITY { (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize]) } else { (f32::INFINITY, u32::MAX) };
+        assert_eq!(mine.0, theirs.0, "distance differs: ray from {o} along {dir}");
+        if mine.1 != theirs.1 {
+            ties += 1; // same t, another triangle: a shared edge or vertex
+        }
+        hits += (mine.0 < f32::INFINITY) as u32;
+    }
+    assert!(hits > 10_000, "only {hits} rays hit");
+    assert!(ties < 100, "{ties} id mismatches at equal t");
+    eprintln!("{hits} of 100000 rays hit; {ties} ties at equal t");
+    std::fs::remove_file(out).ok();
+}
