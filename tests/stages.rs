@@ -184,3 +184,39 @@ fn over_budget_is_a_typed_error() {
     assert!(sort::gpu_segmented(&ctx, &keys, &vals).is_ok());
     assert!(ctx.budget().peak() <= 4 << 20);
 }
+
+#[test]
+fn top_level_lbvh_matches_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    use mlbvh::build::top;
+    use mlbvh::bvh::Aabb;
+    let mut x = 7u64;
+    let mut r = || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 40) as f32 / (1u64 << 24) as f32
+    };
+    let mut cases: Vec<Vec<Aabb>> = Vec::new();
+    for n in [1usize, 2, 3, 100, 5000] {
+        cases.push(
+            (0..n)
+                .map(|_| {
+                    let p = glam::Vec3::new(r(), r(), r()) * 100.0;
+                    Aabb { min: p, max: p + glam::Vec3::new(r(), r(), r()) * 5.0 + 0.01 }
+                })
+                .collect(),
+        );
+    }
+    let same = Aabb { min: glam::Vec3::ZERO, max: glam::Vec3::ONE };
+    cases.push(vec![same; 77]);
+    for boxes in &cases {
+        let cpu = top::build_cpu(boxes);
+        let gpu = top::build_gpu(&ctx, boxes).unwrap();
+        assert!(
+            bytemuck::cast_slice::<_, u8>(&gpu) == bytemuck::cast_slice::<_, u8>(&cpu),
+            "top-level tree differs for {} boxes",
+            boxes.len()
+        );
+    }
+}

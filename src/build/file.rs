@@ -12,16 +12,10 @@ use std::path::Path;
 use std::time::Instant;
 
 /// Options of [`build_file`].
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 pub struct BuildOptions {
     pub blocks: BlockOptions,
     pub sbvh: SbvhOptions,
-}
-
-impl Default for BuildOptions {
-    fn default() -> Self {
-        BuildOptions { blocks: BlockOptions::default(), sbvh: SbvhOptions::default() }
-    }
 }
 
 /// What a build did.

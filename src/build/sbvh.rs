@@ -202,7 +202,8 @@ fn object_split(r: &[Ref], bins: u32) -> Option<Split> {
     let mut best: Option<Split> = None;
     for axis in 0..3 {
         let ext = cb.max[axis] - cb.min[axis];
-        if !(ext > 0.0) {
+        // Also skips NaN extents.
+        if ext.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             continue;
         }
         let scale = bins as f32 / ext;
@@ -294,7 +295,7 @@ fn spatial_split(r: &[Ref], verts: &[[Vec3; 3]], nb: Aabb, bins: u32) -> Option<
     let bins = bins.clamp(2, 256) as usize;
     let mut best: Option<Split> = None;
     for axis in 0..3 {
-        if !(nb.max[axis] - nb.min[axis] > 0.0) {
+        if (nb.max[axis] - nb.min[axis]).partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
             continue;
         }
         let p = planes(nb, axis, bins);

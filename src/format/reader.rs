@@ -88,12 +88,7 @@ impl MlbvhFile {
                 return Err(bad(format!("block table entry {i} is inconsistent")));
             }
         }
-        for (i, n) in top.iter().enumerate() {
-            let ok = if n.is_leaf() { n.count == 1 && n.first < header.blocks } else { (n.first as usize) + 1 < top.len() && n.first as usize > i };
-            if !ok {
-                return Err(bad(format!("top-level node {i} has bad links")));
-            }
-        }
+        check_top(&top, header.blocks).map_err(bad)?;
         Ok(MlbvhFile { path, file: Mutex::new(file), header, top, table })
     }
 
@@ -145,4 +140,36 @@ impl MlbvhFile {
         }
         Ok(())
     }
+}
+
+/// The top-level tree must be a tree over all blocks: every node reached
+/// once from the root, every block in exactly one leaf.
+fn check_top(top: &[Node], blocks: u32) -> std::result::Result<(), String> {
+    if top.is_empty() {
+        return if blocks == 0 { Ok(()) } else { Err("no top-level tree".into()) };
+    }
+    let mut seen = vec![false; top.len()];
+    let mut block_seen = vec![false; blocks as usize];
+    let mut stack = vec![0usize];
+    while let Some(i) = stack.pop() {
+        if std::mem::replace(&mut seen[i], true) {
+            return Err(format!("top-level node {i} is reached twice"));
+        }
+        let n = &top[i];
+        if n.is_leaf() {
+            if n.count != 1 || n.first >= blocks || std::mem::replace(&mut block_seen[n.first as usize], true) {
+                return Err(format!("top-level leaf {i} has a bad block link"));
+            }
+        } else {
+            let c = n.first as usize;
+            if c == 0 || c + 1 >= top.len() {
+                return Err(format!("top-level node {i} has bad child links"));
+            }
+            stack.extend([c, c + 1]);
+        }
+    }
+    if seen.iter().any(|s| !s) || block_seen.iter().any(|s| !s) {
+        return Err("top-level tree does not cover every node and block".into());
+    }
+    Ok(())
 }

@@ -21,6 +21,7 @@ pub const ALL: &[Spec] = &[
     Spec { name: "scan", bindings: &[U, W, W], entries: &["reduce", "scan_blocks"] },
     Spec { name: "sort", bindings: &[U, R, R, W, W, W], entries: &["histogram", "scatter"] },
     Spec { name: "blocks", bindings: &[U, R, W, W, W, W], entries: &["split_levels", "flag", "compact"] },
+    Spec { name: "top", bindings: &[U, R, W, W, W, W, W], entries: &["codes", "radix", "refit", "finish"] },
 ];
 
 fn raw(name: &str) -> Option<&'static str> {
@@ -32,6 +33,7 @@ fn raw(name: &str) -> Option<&'static str> {
         "scan.wgsl" => include_str!("../../shaders/scan.wgsl"),
         "sort.wgsl" => include_str!("../../shaders/sort.wgsl"),
         "blocks.wgsl" => include_str!("../../shaders/blocks.wgsl"),
+        "top.wgsl" => include_str!("../../shaders/top.wgsl"),
         _ => return None,
     })
 }
