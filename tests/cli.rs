@@ -69,3 +69,48 @@ fn bad_inputs_exit_nonzero_with_one_line() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("gpu budget"));
 }
+
+#[test]
+fn build_info_verify_and_a_corrupted_block() {
+    let dir = std::env::temp_dir().join(format!("mlbvh-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("d.mlbvh");
+    let scene = common::data("good/dragon_vrip_res4.ply.gz");
+    let r = cli().args(["build", scene.to_str().unwrap(), "-o", out.to_str().unwrap(), "--gpu-budget", "4MiB", "--json"]).output().unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let j = json_of(&r);
+    for key in ["triangles", "dropped", "blocks", "references", "nodes", "sah", "file_bytes", "peak_gpu_bytes", "budget_bytes", "backend", "seconds"] {
+        assert!(j.get(key).is_some(), "build JSON lacks {key}");
+    }
+    assert_eq!(j["triangles"], 11_102);
+    assert_eq!(j["file_bytes"].as_u64().unwrap(), std::fs::metadata(&out).unwrap().len());
+    let i = json_of(&cli().args(["info", out.to_str().unwrap(), "--json"]).output().unwrap());
+    assert_eq!(i["triangles"], 11_102);
+    assert_eq!(i["sah"], j["sah"]);
+    assert!(cli().args(["verify", out.to_str().unwrap()]).output().unwrap().status.success());
+
+    // Flip a byte inside the last block: verify names it and fails.
+    let f = mlbvh::format::MlbvhFile::open(&out).unwrap();
+    let last = f.blocks().len() - 1;
+    let at = f.blocks()[last].offset + 40;
+    drop(f);
+    let mut bytes = std::fs::read(&out).unwrap();
+    bytes[at as usize] ^= 0xff;
+    std::fs::write(&out, &bytes).unwrap();
+    let v = cli().args(["verify", out.to_str().unwrap()]).output().unwrap();
+    assert!(!v.status.success());
+    let err = String::from_utf8_lossy(&v.stderr);
+    assert!(err.contains(&format!("block {last}")), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+
+    // Unwritable output and bad input: one line, no file.
+    let bad = cli().args(["build", scene.to_str().unwrap(), "-o", "/nonexistent-dir/x.mlbvh"]).output().unwrap();
+    assert!(!bad.status.success());
+    assert_eq!(String::from_utf8_lossy(&bad.stderr).lines().filter(|l| l.starts_with("mlbvh:")).count(), 1);
+    let broken = common::data("bad/IndexOutOfRange.gltf");
+    let out2 = dir.join("broken.mlbvh");
+    let b = cli().args(["build", broken.to_str().unwrap(), "-o", out2.to_str().unwrap()]).output().unwrap();
+    assert!(!b.status.success());
+    assert!(!out2.exists());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -17,6 +17,13 @@ use crate::scene::Triangle;
 use glam::Vec3;
 
 /// Options of the per-block SBVH build.
+///
+/// Defaults, by measurement on the bundled dragon (202k triangles, one
+/// block, CPU twin): `alpha = 1e-4` gives SAH 42.93 against 42.89 at
+/// Stich's 1e-5 in half the time (0.54 s vs 1.13 s); `1e-3` 42.94 in 0.41 s.
+/// `max_leaf = 4`: the SAH picks leaves itself (2 → 43.01, 4 and 8 → 42.89),
+/// so the cap only bounds a leaf's work in traversal; 4 is the smallest
+/// cap that costs no SAH.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SbvhOptions {
     /// Most references a leaf may hold (1..=255).
@@ -33,7 +40,7 @@ pub struct SbvhOptions {
 
 impl Default for SbvhOptions {
     fn default() -> Self {
-        SbvhOptions { max_leaf: 4, bins: 32, spatial_bins: 32, alpha: 1e-5, split_budget: 1.3 }
+        SbvhOptions { max_leaf: 4, bins: 32, spatial_bins: 32, alpha: 1e-4, split_budget: 1.3 }
     }
 }
 
