@@ -67,10 +67,10 @@ fn build(c: &mut Criterion) {
         g.throughput(Throughput::Elements(n)).sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
         g.bench_function("mlbvh-cpu", |x| x.iter(|| build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap()));
         g.bench_function("obvhs-medium", |x| {
-            x.iter(|| obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Duration::ZERO))
+            x.iter(|| obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Duration::default()))
         });
         g.bench_function("obvhs-slow", |x| {
-            x.iter(|| obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::slow_build(), &mut Duration::ZERO))
+            x.iter(|| obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::slow_build(), &mut Duration::default()))
         });
         g.finish();
     }

@@ -228,9 +228,10 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 "{}: {} triangles in {} blocks, {} references ({:.3}x), {} nodes, SAH {:.2}, {}",
                 output.display(), r.triangles, r.blocks, r.references, r.references as f64 / r.triangles as f64, r.nodes, r.sah, mib(r.file_bytes)
             );
+            let saved = (s.sbvh + s.write - s.build_write).max(0.0);
             eprintln!(
-                "seconds: load {load:.2}, blocking {:.2}, distribute {:.2}, sbvh {:.2}, write {:.2} (overlapped), top {:.3}, total {:.2}",
-                s.bounds + s.morton + s.sort + s.blocking, s.distribute, s.sbvh, s.write, s.top, s.total
+                "seconds: load {load:.2}, blocking {:.2}, distribute {:.2}, sbvh {:.2}, write {:.2} (on its own thread: sbvh+write took {:.2} wall, {saved:.2} s hidden), top {:.3}, total {:.2}",
+                s.bounds + s.morton + s.sort + s.blocking, s.distribute, s.sbvh, s.write, s.build_write, s.top, s.total
             );
             if json {
                 println!("{}", json!({
@@ -247,7 +248,9 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     "budget_bytes": gpu_budget,
                     "backend": device.name(),
                     "seconds": { "load": load, "bounds": s.bounds, "morton": s.morton, "sort": s.sort, "blocking": s.blocking,
-                                 "distribute": s.distribute, "sbvh": s.sbvh, "write": s.write, "top": s.top, "total": s.total + load },
+                                 "distribute": s.distribute, "sbvh": s.sbvh, "write": s.write, "sbvh_and_write_wall": s.build_write,
+                                 "top": s.top, "total": s.total + load },
+                    "write_overlap_seconds": (s.sbvh + s.write - s.build_write).max(0.0),
                 }));
             }
             Ok(())
@@ -261,15 +264,19 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let (tmin, tmax) = (tri.iter().min().copied().unwrap_or(0), tri.iter().max().copied().unwrap_or(0));
             let (bmin, bmax) = (bytes.iter().min().copied().unwrap_or(0), bytes.iter().max().copied().unwrap_or(0));
             let top_depth = depth(f.top());
+            let depths: Vec<u32> = b.iter().map(|e| e.depth).collect();
+            let (dmin, dmax) = (depths.iter().min().copied().unwrap_or(0), depths.iter().max().copied().unwrap_or(0));
+            let dmean = depths.iter().map(|&d| d as f64).sum::<f64>() / depths.len().max(1) as f64;
             eprintln!("{}: mlbvh version {}, {} bytes", file.display(), h.version, h.file_len);
             eprintln!("{} triangles ({} input), {} references, {} blocks, {} top-level nodes (depth {top_depth})", h.triangles, h.input_triangles, h.references, h.blocks, h.top_nodes);
-            eprintln!("block triangles {tmin}..{tmax}, block sections {}..{}", mib(bmin), mib(bmax));
+            eprintln!("block triangles {tmin}..{tmax}, block sections {}..{}, block depths {dmin}..{dmax} (mean {dmean:.1})", mib(bmin), mib(bmax));
             eprintln!("scene {:?} .. {:?}; SAH {:.2}; leaf size {}, split budget {}, built for a {} GPU budget", h.scene_min, h.scene_max, h.sah, h.leaf_size, h.split_budget, mib(h.gpu_budget));
             if json {
                 println!("{}", json!({
                     "version": h.version, "file_bytes": h.file_len, "triangles": h.triangles, "input_triangles": h.input_triangles,
                     "references": h.references, "blocks": h.blocks, "top_nodes": h.top_nodes, "top_depth": top_depth,
                     "block_triangles": { "min": tmin, "max": tmax }, "block_bytes": { "min": bmin, "max": bmax },
+                    "block_depth": { "min": dmin, "max": dmax, "mean": dmean }, "max_depth": top_depth as u32 + dmax,
                     "scene": { "min": h.scene_min, "max": h.scene_max }, "sah": h.sah, "leaf_size": h.leaf_size,
                     "split_budget": h.split_budget, "gpu_budget": h.gpu_budget,
                 }));

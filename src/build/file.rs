@@ -33,7 +33,9 @@ pub struct BuildReport {
 }
 
 /// Seconds per phase. `write` runs on its own thread, overlapping `sbvh`;
-/// `total` is wall time.
+/// `build_write` is the wall time of the two together, so
+/// `sbvh + write - build_write` is the time the overlap saved. `total` is
+/// wall time.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct BuildSeconds {
     pub bounds: f64,
@@ -44,6 +46,7 @@ pub struct BuildSeconds {
     pub sbvh: f64,
     pub top: f64,
     pub write: f64,
+    pub build_write: f64,
     pub total: f64,
 }
 
@@ -155,7 +158,7 @@ pub fn build_file(
     let (writer, write_secs) = written?;
     s.sbvh = build_secs;
     s.write = write_secs;
-    let _ = t;
+    s.build_write = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
     let top_nodes = top::build_cpu(&roots);

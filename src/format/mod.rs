@@ -65,7 +65,8 @@ pub struct BlockEntry {
     pub triangles: u32,
     pub references: u32,
     pub nodes: u32,
-    pub reserved: u32,
+    /// Depth of the block's deepest leaf (root = 0).
+    pub depth: u32,
     pub min: [f32; 3],
     pub max: [f32; 3],
     pub checksum: u64,

@@ -134,7 +134,10 @@ impl MlbvhFile {
             let stats = crate::bvh::validate(&b.nodes, &b.tris, None)
                 .map_err(|what| Error::CorruptBlock { path: self.path.clone(), block: i, what })?;
             let e = &self.table[i as usize];
-            if b.nodes.first().is_some_and(|r| r.min != e.min || r.max != e.max) || stats.references != e.references as usize {
+            if b.nodes.first().is_some_and(|r| r.min != e.min || r.max != e.max)
+                || stats.references != e.references as usize
+                || stats.max_depth != e.depth as usize
+            {
                 return Err(Error::CorruptBlock { path: self.path.clone(), block: i, what: "does not match its table entry".into() });
             }
         }
