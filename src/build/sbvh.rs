@@ -206,22 +206,23 @@ fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> 
 fn object_split(r: &[Ref], bins: u32) -> Option<Split> {
     let cb = r.iter().fold(Aabb::EMPTY, |a, x| a.grow(x.b.centroid()));
     let bins = bins.clamp(2, 256) as usize;
+    // One pass bins all three axes; an axis without extent (or NaN) is skipped.
+    let ext = cb.max - cb.min;
+    let live: [bool; 3] = std::array::from_fn(|a| ext[a].partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater));
+    let scale: [f32; 3] = std::array::from_fn(|a| if live[a] { bins as f32 / ext[a] } else { 0.0 });
+    let mut bb = [vec![Aabb::EMPTY; bins], vec![Aabb::EMPTY; bins], vec![Aabb::EMPTY; bins]];
+    let mut bc = [vec![0u32; bins], vec![0u32; bins], vec![0u32; bins]];
+    for x in r {
+        let c = x.b.centroid();
+        for axis in (0..3).filter(|&a| live[a]) {
+            let k = (((c[axis] - cb.min[axis]) * scale[axis]) as usize).min(bins - 1);
+            bb[axis][k] = bb[axis][k].union(x.b);
+            bc[axis][k] += 1;
+        }
+    }
     let mut best: Option<Split> = None;
-    for axis in 0..3 {
-        let ext = cb.max[axis] - cb.min[axis];
-        // Also skips NaN extents.
-        if ext.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
-            continue;
-        }
-        let scale = bins as f32 / ext;
-        let mut bb = vec![Aabb::EMPTY; bins];
-        let mut bc = vec![0u32; bins];
-        for x in r {
-            let k = (((x.b.centroid()[axis] - cb.min[axis]) * scale) as usize).min(bins - 1);
-            bb[k] = bb[k].union(x.b);
-            bc[k] += 1;
-        }
-        sweep(&bb, &bc, &bc, |i, left, right, nl, nr, cost| {
+    for axis in (0..3).filter(|&a| live[a]) {
+        sweep(&bb[axis], &bc[axis], &bc[axis], |i, left, right, nl, nr, cost| {
             if best.is_none_or(|b| cost < b.cost) {
                 best = Some(Split { axis, bins: bins as u32, plane: 0.0, bin: i as u32, cost, left, right, n_left: nl, n_right: nr, spatial: false });
             }

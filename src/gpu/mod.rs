@@ -3,8 +3,8 @@
 //! the shared primitives [`scan`] and [`sort`].
 //!
 //! Stage code never touches raw wgpu plumbing beyond
-//! [`GpuContext::dispatch`]; every buffer comes from
-//! [`GpuContext::buffer`] or [`GpuContext::upload`] and counts against the
+//! `GpuContext::dispatch`; every buffer comes from
+//! `GpuContext::buffer` or `GpuContext::upload` and counts against the
 //! [`Budget`].
 
 mod budget;
