@@ -7,10 +7,10 @@
 //! duplication budget (at most `split_budget` × the block's triangles in
 //! references; when it is spent, object splits only).
 //!
-//! The build is level-synchronous and breadth-first, as a GPU would run
-//! it: every task of a level is decided against the same budget state (in
-//! task order), partitions are stable, and nodes are emitted in task
-//! order, so the output is deterministic.
+//! The build is level-synchronous and breadth-first, as the GPU runs it
+//! (`shaders/sbvh.wgsl`): every task of a level is decided against the
+//! same budget state (a prefix sum in task order), partitions are stable,
+//! and nodes are emitted in task order, so the output is deterministic.
 
 use crate::bvh::{Aabb, BlockTriangle, Node};
 use crate::scene::Triangle;
@@ -105,26 +105,33 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
             let o = if t.count > 1 { object_split(r, opt.bins) } else { None };
             let s = match o {
                 Some(o) if spatial_allowed && o.left.intersection(o.right).half_area() > min_overlap => {
-                    spatial_split(r, &verts, t.bounds, opt.spatial_bins).filter(|s| s.cost < o.cost)
+                    // A side holding every ref would not make progress; the
+                    // binned counts bound the partition's sides from above.
+                    spatial_split(r, &verts, t.bounds, opt.spatial_bins)
+                        .filter(|s| s.cost < o.cost && (s.n_left as usize) < t.count && (s.n_right as usize) < t.count)
                 }
                 _ => None,
             };
             (o, s)
         });
-        // 2. In task order, spatial splits draw on the duplication budget
-        //    (by their binned counts, an upper bound of what they add).
-        let mut budget = total_refs;
+        // 2. Spatial splits draw on the duplication budget by their binned
+        //    counts (an upper bound of what they add): a task's split is
+        //    taken when every candidate before it in task order, taken or
+        //    not, and its own still fit. A prefix sum, as on the GPU.
+        let mut before = 0usize;
         let chosen: Vec<Option<Split>> = tasks
             .iter()
             .zip(&found)
             .map(|(t, (o, s))| match s {
-                Some(s) if budget + (s.n_left + s.n_right) as usize - t.count <= max_refs => {
-                    budget += (s.n_left + s.n_right) as usize - t.count;
-                    Some(*s)
+                Some(s) => {
+                    let dups = (s.n_left + s.n_right) as usize - t.count;
+                    before += dups;
+                    if total_refs + before <= max_refs { Some(*s) } else { *o }
                 }
-                _ => *o,
+                None => *o,
             })
             .collect();
+        let budget = total_refs + before;
         // 3. Leaf or split, and the split's stable partition.
         let work: Vec<(&Task, Option<Split>)> = tasks.iter().zip(chosen).collect();
         let parts: Vec<Option<(Vec<Ref>, Vec<Ref>)>> = par_map(&work, |&(t, best)| {
