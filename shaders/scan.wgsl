@@ -1,4 +1,5 @@
-// Exclusive prefix sum of u32, in place, 1024 elements a workgroup.
+// Exclusive prefix sum of u32, in place, 1024 elements a workgroup, over
+// data[offset .. offset + n].
 // `reduce` writes each block's total to sums[g]; the host scans `sums`
 // (recursively, with these same entries) and `scan_blocks` then scans
 // each block and adds sums[g] when add_offsets is set.
@@ -7,7 +8,7 @@
 struct Params {
     n: u32,
     add_offsets: u32,
-    _pad0: u32,
+    offset: u32,
     _pad1: u32,
 }
 
@@ -18,7 +19,16 @@ struct Params {
 var<workgroup> sh: array<u32, 256>;
 
 fn load(i: u32) -> u32 {
-    return select(0u, data[i], i < params.n);
+    if i < params.n {
+        return data[params.offset + i];
+    }
+    return 0u;
+}
+
+fn store(i: u32, v: u32) {
+    if i < params.n {
+        data[params.offset + i] = v;
+    }
 }
 
 @compute @workgroup_size(256)
@@ -71,11 +81,11 @@ fn scan_blocks(
     if params.add_offsets != 0u {
         acc = acc + sums[g];
     }
-    if base < params.n { data[base] = acc; }
+    store(base, acc);
     acc = acc + v0;
-    if base + 1u < params.n { data[base + 1u] = acc; }
+    store(base + 1u, acc);
     acc = acc + v1;
-    if base + 2u < params.n { data[base + 2u] = acc; }
+    store(base + 2u, acc);
     acc = acc + v2;
-    if base + 3u < params.n { data[base + 3u] = acc; }
+    store(base + 3u, acc);
 }

@@ -386,3 +386,147 @@ fn partition_spatial(r: &[Ref], verts: &[[Vec3; 3]], s: &Split) -> (Vec<Ref>, Ve
     }
     (l, rr)
 }
+
+/// GPU bytes [`build_gpu`] allocates for a block of `n` triangles.
+pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
+    let r = max_refs(n as usize, opt) as u64;
+    48 * n + r * (2 * 32 + 2 * 16 + DECISION_BYTES + 32 + 2 * 32) + 8 * (r + 1) + 4 * (4 * (r + 1) + 4) + 4096
+}
+
+/// Bytes of one task's decision record in `sbvh.wgsl`.
+const DECISION_BYTES: u64 = 144;
+
+fn max_refs(n: usize, opt: &SbvhOptions) -> usize {
+    ((n as f64 * opt.split_budget.max(1.0) as f64) as usize).max(n)
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct GpuParams {
+    n_tasks: u32,
+    n_refs: u32,
+    ref_in: u32,
+    ref_out: u32,
+    task_in: u32,
+    task_out: u32,
+    leaf_base: u32,
+    node_base: u32,
+    total_refs: u32,
+    max_refs: u32,
+    max_leaf: u32,
+    bins: u32,
+    sbins: u32,
+    min_overlap: f32,
+    spatial_allowed: u32,
+    _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<GpuParams>() == 64);
+
+/// A reference as `sbvh.wgsl` stores it.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+struct GpuRef {
+    min: [f32; 3],
+    tri: u32,
+    max: [f32; 3],
+    task: u32,
+}
+const _: () = assert!(std::mem::size_of::<GpuRef>() == 32);
+
+/// Builds the SBVH of one block with the `sbvh.wgsl` passes: one round of
+/// passes per tree level, the host only sizing and dispatching them.
+/// Same algorithm as [`build_cpu`]; deterministic run to run.
+pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> crate::Result<BlockTree> {
+    use crate::gpu::{GpuContext, scan};
+    let n = tris.len();
+    if n == 0 {
+        return Ok(BlockTree::default());
+    }
+    if !(2..=32).contains(&opt.bins) || !(2..=32).contains(&opt.spatial_bins) {
+        return Err(crate::Error::InvalidOption { name: "bins", what: "the GPU SBVH supports 2..=32 object and spatial bins".into() });
+    }
+    let r = max_refs(n, opt) as u64;
+    let stage = "sbvh";
+    let rows: Vec<BlockTriangle> = tris.iter().zip(ids).map(|(t, &id)| BlockTriangle::new(t, id)).collect();
+    let tri_buf = ctx.upload(stage, bytemuck::cast_slice(&rows))?;
+    let refs = ctx.buffer(stage, 2 * r * 32)?;
+    let init: Vec<GpuRef> = tris
+        .iter()
+        .enumerate()
+        .map(|(i, t)| {
+            let b = Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)]);
+            GpuRef { min: b.min.to_array(), tri: i as u32, max: b.max.to_array(), task: 0 }
+        })
+        .collect();
+    ctx.write(stage, &refs, 0, bytemuck::cast_slice(&init))?;
+    let root_bounds = init.iter().fold(Aabb::EMPTY, |a, x| a.union(Aabb { min: Vec3::from_array(x.min), max: Vec3::from_array(x.max) }));
+    drop(init);
+    let tasks = ctx.buffer(stage, 2 * r * 16)?;
+    ctx.write(stage, &tasks, 0, bytemuck::cast_slice(&[0u32, n as u32, 0, 0]))?;
+    let decisions = ctx.buffer(stage, r * DECISION_BYTES)?;
+    let flags = ctx.buffer(stage, 8 * (r + 1))?;
+    let tcount = ctx.buffer(stage, 4 * (4 * (r + 1) + 4))?;
+    let leaf_out = ctx.buffer(stage, r * 32)?;
+    let nodes = ctx.buffer(stage, 2 * r * 32)?;
+    let k = ctx.kernel("sbvh")?;
+    let min_overlap = opt.alpha * root_bounds.half_area();
+    let (mut n_tasks, mut n_refs) = (1u64, n as u64);
+    let (mut leaf_total, mut node_total) = (0u64, 1u64);
+    let mut level = 0u32;
+    let mut flip = false;
+    while n_tasks > 0 {
+        let (rin, rout) = if flip { (r, 0) } else { (0, r) };
+        let total_refs = leaf_total + n_refs;
+        let params = ctx.uniform(
+            stage,
+            &GpuParams {
+                n_tasks: n_tasks as u32,
+                n_refs: n_refs as u32,
+                ref_in: rin as u32,
+                ref_out: rout as u32,
+                task_in: rin as u32,
+                task_out: rout as u32,
+                leaf_base: leaf_total as u32,
+                node_base: node_total as u32,
+                total_refs: total_refs as u32,
+                max_refs: r as u32,
+                max_leaf: opt.max_leaf,
+                bins: opt.bins,
+                sbins: opt.spatial_bins,
+                min_overlap,
+                spatial_allowed: (total_refs < r && level < 64) as u32,
+                _pad: 0,
+            },
+        )?;
+        let b = [&params, &tri_buf, &refs, &tasks, &decisions, &flags, &tcount, &leaf_out, &nodes];
+        let mut keep = Vec::new();
+        let mut enc = ctx.encoder();
+        let per_task = GpuContext::groups(n_tasks, 256);
+        let per_ref = GpuContext::groups(n_refs, 256);
+        ctx.dispatch(&mut enc, &k, "decide", &b, n_tasks as u32)?;
+        scan::record_at(ctx, &mut enc, &tcount, 0, n_tasks + 1, &mut keep)?;
+        ctx.dispatch(&mut enc, &k, "choose", &b, per_task)?;
+        ctx.dispatch(&mut enc, &k, "mark", &b, per_ref)?;
+        scan::record_at(ctx, &mut enc, &flags, 0, 2 * (n_refs + 1), &mut keep)?;
+        ctx.dispatch(&mut enc, &k, "finalize", &b, per_task)?;
+        scan::record_at(ctx, &mut enc, &tcount, n_tasks + 1, 3 * (n_tasks + 1), &mut keep)?;
+        ctx.dispatch(&mut enc, &k, "emit", &b, per_task)?;
+        ctx.dispatch(&mut enc, &k, "scatter", &b, per_ref)?;
+        ctx.run(stage, enc)?;
+        let totals: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read(stage, &tcount, 16 * (n_tasks + 1), 12)?);
+        let (out, leaves, splits) = (totals[0] as u64, totals[1] as u64, totals[2] as u64);
+        leaf_total += leaves;
+        node_total += 2 * splits;
+        n_refs = out;
+        n_tasks = 2 * splits;
+        flip = !flip;
+        level += 1;
+        if leaf_total + n_refs > r || node_total > 2 * r {
+            return Err(crate::Error::Gpu { stage, what: format!("level {level}: {} references over the budget of {r}", leaf_total + n_refs) });
+        }
+    }
+    let node_vec: Vec<Node> = ctx.read_pod(stage, &nodes, node_total as usize)?;
+    let leaf_refs: Vec<GpuRef> = ctx.read_pod(stage, &leaf_out, leaf_total as usize)?;
+    let tris_out = leaf_refs.iter().map(|x| rows[x.tri as usize]).collect();
+    Ok(BlockTree { nodes: node_vec, tris: tris_out })
+}

@@ -16,7 +16,8 @@ pub const BLOCK: u64 = 1024;
 struct Params {
     n: u32,
     add_offsets: u32,
-    _pad: [u32; 2],
+    offset: u32,
+    _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 
@@ -41,12 +42,24 @@ pub(crate) fn record(
     n: u64,
     keep: &mut Vec<GpuBuffer>,
 ) -> Result<()> {
+    record_at(ctx, enc, data, 0, n, keep)
+}
+
+/// [`record`] over `data[offset..offset + n]` (offset in u32 elements).
+pub(crate) fn record_at(
+    ctx: &GpuContext,
+    enc: &mut wgpu::CommandEncoder,
+    data: &GpuBuffer,
+    offset: u64,
+    n: u64,
+    keep: &mut Vec<GpuBuffer>,
+) -> Result<()> {
     let k = ctx.kernel("scan")?;
     let groups = n.div_ceil(BLOCK);
     if groups == 0 {
         return Ok(());
     }
-    let params = ctx.uniform("scan", &Params { n: n as u32, add_offsets: (groups > 1) as u32, _pad: [0; 2] })?;
+    let params = ctx.uniform("scan", &Params { n: n as u32, add_offsets: (groups > 1) as u32, offset: offset as u32, _pad: 0 })?;
     let sums = ctx.buffer("scan", groups * 4)?;
     if groups > 1 {
         ctx.dispatch(enc, &k, "reduce", &[&params, data, &sums], groups as u32)?;

@@ -22,6 +22,7 @@ pub const ALL: &[Spec] = &[
     Spec { name: "sort", bindings: &[U, R, R, W, W, W], entries: &["histogram", "scatter"] },
     Spec { name: "blocks", bindings: &[U, R, W, W, W, W], entries: &["split_levels", "flag", "compact"] },
     Spec { name: "top", bindings: &[U, R, W, W, W, W, W], entries: &["codes", "radix", "refit", "finish"] },
+    Spec { name: "sbvh", bindings: &[U, R, W, W, W, W, W, W, W], entries: &["decide", "choose", "mark", "finalize", "emit", "scatter"] },
 ];
 
 fn raw(name: &str) -> Option<&'static str> {
@@ -34,6 +35,7 @@ fn raw(name: &str) -> Option<&'static str> {
         "sort.wgsl" => include_str!("../../shaders/sort.wgsl"),
         "blocks.wgsl" => include_str!("../../shaders/blocks.wgsl"),
         "top.wgsl" => include_str!("../../shaders/top.wgsl"),
+        "sbvh.wgsl" => include_str!("../../shaders/sbvh.wgsl"),
         _ => return None,
     })
 }

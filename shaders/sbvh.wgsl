@@ -1,0 +1,676 @@
+// Stage 5: one block's SBVH, one tree level per round of these passes; the
+// same algorithm as build::sbvh on the CPU (see its module doc).
+//   decide    one workgroup per task: bounds, centroid bounds, object bins,
+//             the best object split, the overlap test, spatial bins with
+//             triangles clipped to the planes, the best spatial split.
+//             Bins are workgroup atomics (counts, and min/max of
+//             order-preserving integer encodings), so the result does not
+//             depend on thread order. Writes its estimated duplicates.
+//   choose    per task, after a scan of the duplicates: spatial if the
+//             budget allows, else object; leaf or split.
+//   flags     per ref: goes left, right or both (unsplitting, clipping).
+//   finalize  per task, after a scan of the flags: side counts; a split
+//             with an empty side halves in order instead.
+//   emit      per task, after a scan of the task counts: the node, its
+//             children's tasks, and the level's totals.
+//   scatter   per ref: to its leaf's slot, or to its child's range.
+#include "common.wgsl"
+
+struct Params {
+    n_tasks: u32,
+    n_refs: u32,
+    ref_in: u32,
+    ref_out: u32,
+    task_in: u32,
+    task_out: u32,
+    leaf_base: u32,
+    node_base: u32,
+    total_refs: u32,
+    max_refs: u32,
+    max_leaf: u32,
+    bins: u32,
+    sbins: u32,
+    min_overlap: f32,
+    spatial_allowed: u32,
+    _pad: u32,
+}
+
+struct Ref {
+    min: vec3<f32>,
+    tri: u32,
+    max: vec3<f32>,
+    task: u32,
+}
+
+struct Task {
+    start: u32,
+    count: u32,
+    node: u32,
+    _pad: u32,
+}
+
+struct Node {
+    min: vec3<f32>,
+    first: u32,
+    max: vec3<f32>,
+    count: u32,
+}
+
+// mode: 0 leaf, 1 object, 2 spatial, 3 halve.
+struct Decision {
+    bmin: vec3<f32>,
+    mode: u32,
+    bmax: vec3<f32>,
+    count: u32,
+    cmin: vec3<f32>,
+    o_axis: u32,
+    o_scale: f32,
+    o_bin: u32,
+    o_cost: f32,
+    o_valid: u32,
+    s_lmin: vec3<f32>,
+    s_axis: u32,
+    s_lmax: vec3<f32>,
+    s_valid: u32,
+    s_rmin: vec3<f32>,
+    s_nl: u32,
+    s_rmax: vec3<f32>,
+    s_nr: u32,
+    s_plane: f32,
+    s_cost: f32,
+    nl: u32,
+    nr: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> tris: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> refs: array<Ref>;
+@group(0) @binding(3) var<storage, read_write> tasks: array<Task>;
+@group(0) @binding(4) var<storage, read_write> decisions: array<Decision>;
+@group(0) @binding(5) var<storage, read_write> flags: array<u32>;
+@group(0) @binding(6) var<storage, read_write> tcount: array<u32>;
+@group(0) @binding(7) var<storage, read_write> leaf_out: array<Ref>;
+@group(0) @binding(8) var<storage, read_write> nodes: array<Node>;
+
+const MAXB: u32 = 32u;
+const EMPTY_MIN: u32 = 0xffffffffu;
+
+// Workgroup state of `decide`.
+var<workgroup> w_box: array<atomic<u32>, 12>;           // node box, centroid box
+var<workgroup> w_cnt: array<atomic<u32>, 96>;           // object counts [axis][bin]
+var<workgroup> w_obox: array<atomic<u32>, 576>;         // object boxes [axis][bin][6]
+var<workgroup> w_enter: array<atomic<u32>, 96>;
+var<workgroup> w_exit: array<atomic<u32>, 96>;
+var<workgroup> w_sbox: array<atomic<u32>, 576>;
+var<workgroup> w_cost: array<f32, 96>;
+var<workgroup> w_ok: array<u32, 96>;
+var<workgroup> w_spatial: u32;
+var<workgroup> w_obest: u32;
+
+fn vert(t: u32, k: u32) -> vec3<f32> {
+    return tris[3u * t + k].xyz;
+}
+
+fn half_area(lo: vec3<f32>, hi: vec3<f32>) -> f32 {
+    if lo.x > hi.x || lo.y > hi.y || lo.z > hi.z {
+        return 0.0;
+    }
+    let d = hi - lo;
+    return d.x * d.y + d.y * d.z + d.z * d.x;
+}
+
+fn init_box(b: u32, k: u32) {
+    // 6 words from b*6: min (3, start at the largest encoding), max (3, at 0).
+    atomicStore(&w_obox[b * 6u + k], select(0u, EMPTY_MIN, k < 3u));
+}
+
+fn grow_obj(slot: u32, lo: vec3<f32>, hi: vec3<f32>) {
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        atomicMin(&w_obox[slot * 6u + a], to_ordered(lo[a]));
+        atomicMax(&w_obox[slot * 6u + 3u + a], to_ordered(hi[a]));
+    }
+}
+
+fn grow_sp(slot: u32, lo: vec3<f32>, hi: vec3<f32>) {
+    if lo.x > hi.x || lo.y > hi.y || lo.z > hi.z {
+        return; // an empty part adds nothing
+    }
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        atomicMin(&w_sbox[slot * 6u + a], to_ordered(lo[a]));
+        atomicMax(&w_sbox[slot * 6u + 3u + a], to_ordered(hi[a]));
+    }
+}
+
+// The parts of triangle t (clipped to [lo, hi]) on either side of the
+// plane p on `axis`: (lmin, lmax, rmin, rmax). Empty parts have min > max.
+fn split_box(t: u32, lo: vec3<f32>, hi: vec3<f32>, axis: u32, p: f32) -> array<vec3<f32>, 4> {
+    var lmin = vec3<f32>(F32_MAX);
+    var lmax = vec3<f32>(-F32_MAX);
+    var rmin = vec3<f32>(F32_MAX);
+    var rmax = vec3<f32>(-F32_MAX);
+    for (var e = 0u; e < 3u; e = e + 1u) {
+        let u = vert(t, e);
+        let w = vert(t, (e + 1u) % 3u);
+        let cu = u[axis];
+        let cw = w[axis];
+        if cu <= p {
+            lmin = min(lmin, u);
+            lmax = max(lmax, u);
+        }
+        if cu >= p {
+            rmin = min(rmin, u);
+            rmax = max(rmax, u);
+        }
+        if (cu < p && cw > p) || (cu > p && cw < p) {
+            var x = u + (w - u) * ((p - cu) / (cw - cu));
+            x[axis] = p;
+            lmin = min(lmin, x);
+            lmax = max(lmax, x);
+            rmin = min(rmin, x);
+            rmax = max(rmax, x);
+        }
+    }
+    lmin = max(lmin, lo);
+    lmax = min(lmax, hi);
+    rmin = max(rmin, lo);
+    rmax = min(rmax, hi);
+    lmax[axis] = min(lmax[axis], p);
+    rmin[axis] = max(rmin[axis], p);
+    return array<vec3<f32>, 4>(lmin, lmax, rmin, rmax);
+}
+
+fn plane(lo: f32, ext: f32, k: u32) -> f32 {
+    return lo + ext * (f32(k + 1u) / f32(params.sbins));
+}
+
+fn decode_box(which: u32, slot: u32) -> array<vec3<f32>, 2> {
+    var lo = vec3<f32>(0.0);
+    var hi = vec3<f32>(0.0);
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        if which == 0u {
+            lo[a] = from_ordered(atomicLoad(&w_obox[slot * 6u + a]));
+            hi[a] = from_ordered(atomicLoad(&w_obox[slot * 6u + 3u + a]));
+        } else {
+            lo[a] = from_ordered(atomicLoad(&w_sbox[slot * 6u + a]));
+            hi[a] = from_ordered(atomicLoad(&w_sbox[slot * 6u + 3u + a]));
+        }
+    }
+    return array<vec3<f32>, 2>(lo, hi);
+}
+
+fn is_empty_bin(which: u32, slot: u32) -> bool {
+    if which == 0u {
+        return atomicLoad(&w_obox[slot * 6u]) == EMPTY_MIN;
+    }
+    return atomicLoad(&w_sbox[slot * 6u]) == EMPTY_MIN;
+}
+
+// Sweep candidate c = axis * (bins - 1) + i: boxes and counts left of
+// plane i and right of it. which: 0 object, 1 spatial.
+fn sweep(which: u32, axis: u32, i: u32, bins: u32) -> array<vec4<f32>, 3> {
+    var llo = vec3<f32>(F32_MAX);
+    var lhi = vec3<f32>(-F32_MAX);
+    var rlo = vec3<f32>(F32_MAX);
+    var rhi = vec3<f32>(-F32_MAX);
+    var nl = 0u;
+    var nr = 0u;
+    for (var k = 0u; k < bins; k = k + 1u) {
+        let slot = axis * MAXB + k;
+        let left = k <= i;
+        if which == 0u {
+            let c = atomicLoad(&w_cnt[slot]);
+            if left { nl = nl + c; } else { nr = nr + c; }
+        } else {
+            if left { nl = nl + atomicLoad(&w_enter[slot]); } else { nr = nr + atomicLoad(&w_exit[slot]); }
+        }
+        if !is_empty_bin(which, slot) {
+            let b = decode_box(which, slot);
+            if left {
+                llo = min(llo, b[0]);
+                lhi = max(lhi, b[1]);
+            } else {
+                rlo = min(rlo, b[0]);
+                rhi = max(rhi, b[1]);
+            }
+        }
+    }
+    return array<vec4<f32>, 3>(vec4<f32>(llo, bitcast<f32>(nl)), vec4<f32>(lhi, bitcast<f32>(nr)), vec4<f32>(rlo, 0.0));
+}
+
+@compute @workgroup_size(256)
+fn decide(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let t = flat_group(wid, nwg);
+    if t >= params.n_tasks {
+        return;
+    }
+    let task = tasks[params.task_in + t];
+    let first = params.ref_in + task.start;
+    let end = first + task.count;
+    for (var k = lid; k < 576u; k = k + 256u) {
+        init_box(k / 6u, k % 6u);
+        atomicStore(&w_sbox[k], select(0u, EMPTY_MIN, k % 6u < 3u));
+    }
+    for (var k = lid; k < 96u; k = k + 256u) {
+        atomicStore(&w_cnt[k], 0u);
+        atomicStore(&w_enter[k], 0u);
+        atomicStore(&w_exit[k], 0u);
+    }
+    if lid < 12u {
+        atomicStore(&w_box[lid], select(0u, EMPTY_MIN, lid % 6u < 3u));
+    }
+    workgroupBarrier();
+    for (var i = first + lid; i < end; i = i + 256u) {
+        let r = refs[i];
+        let c = (r.min + r.max) * 0.5;
+        for (var a = 0u; a < 3u; a = a + 1u) {
+            atomicMin(&w_box[a], to_ordered(r.min[a]));
+            atomicMax(&w_box[3u + a], to_ordered(r.max[a]));
+            atomicMin(&w_box[6u + a], to_ordered(c[a]));
+            atomicMax(&w_box[9u + a], to_ordered(c[a]));
+        }
+    }
+    workgroupBarrier();
+    var nb_lo = vec3<f32>(0.0);
+    var nb_hi = vec3<f32>(0.0);
+    var cb_lo = vec3<f32>(0.0);
+    var cb_hi = vec3<f32>(0.0);
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        nb_lo[a] = from_ordered(atomicLoad(&w_box[a]));
+        nb_hi[a] = from_ordered(atomicLoad(&w_box[3u + a]));
+        cb_lo[a] = from_ordered(atomicLoad(&w_box[6u + a]));
+        cb_hi[a] = from_ordered(atomicLoad(&w_box[9u + a]));
+    }
+    let bins = params.bins;
+    let ext = cb_hi - cb_lo;
+    var scale = vec3<f32>(0.0);
+    var live = vec3<bool>(false);
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        live[a] = ext[a] > 0.0;
+        if live[a] {
+            scale[a] = f32(bins) / ext[a];
+        }
+    }
+    if task.count > 1u {
+        for (var i = first + lid; i < end; i = i + 256u) {
+            let r = refs[i];
+            let c = (r.min + r.max) * 0.5;
+            for (var a = 0u; a < 3u; a = a + 1u) {
+                if live[a] {
+                    let k = min(bins - 1u, u32((c[a] - cb_lo[a]) * scale[a]));
+                    atomicAdd(&w_cnt[a * MAXB + k], 1u);
+                    grow_obj(a * MAXB + k, r.min, r.max);
+                }
+            }
+        }
+    }
+    workgroupBarrier();
+    // Object candidates: one thread each.
+    let ncand = 3u * (bins - 1u);
+    if lid < ncand {
+        let axis = lid / (bins - 1u);
+        let i = lid % (bins - 1u);
+        w_ok[lid] = 0u;
+        if live[axis] && task.count > 1u {
+            let s = sweep(0u, axis, i, bins);
+            let nl = bitcast<u32>(s[0].w);
+            let nr = bitcast<u32>(s[1].w);
+            if nl > 0u && nr > 0u {
+                w_cost[lid] = half_area(s[0].xyz, s[1].xyz) * f32(nl) + half_area(s[2].xyz, decode_right_hi(0u, axis, i, bins)) * f32(nr);
+                w_ok[lid] = 1u;
+            }
+        }
+    }
+    workgroupBarrier();
+    if lid == 0u {
+        var best = 0xffffffffu;
+        for (var c = 0u; c < ncand; c = c + 1u) {
+            if w_ok[c] == 1u && (best == 0xffffffffu || w_cost[c] < w_cost[best]) {
+                best = c;
+            }
+        }
+        w_obest = best;
+        var spatial = 0u;
+        if best != 0xffffffffu && params.spatial_allowed != 0u {
+            let axis = best / (bins - 1u);
+            let i = best % (bins - 1u);
+            let s = sweep(0u, axis, i, bins);
+            let rhi = decode_right_hi(0u, axis, i, bins);
+            let olo = max(s[0].xyz, s[2].xyz);
+            let ohi = min(s[1].xyz, rhi);
+            if half_area(olo, ohi) > params.min_overlap {
+                spatial = 1u;
+            }
+        }
+        w_spatial = spatial;
+    }
+    workgroupBarrier();
+    let do_spatial = workgroupUniformLoad(&w_spatial);
+    let sext = nb_hi - nb_lo;
+    if do_spatial == 1u {
+        let sb = params.sbins;
+        for (var i = first + lid; i < end; i = i + 256u) {
+            let r = refs[i];
+            for (var a = 0u; a < 3u; a = a + 1u) {
+                if !(sext[a] > 0.0) {
+                    continue;
+                }
+                var fb = 0u;
+                var lb = 0u;
+                for (var k = 0u; k + 1u < sb; k = k + 1u) {
+                    let p = plane(nb_lo[a], sext[a], k);
+                    fb = fb + select(0u, 1u, p <= r.min[a]);
+                    lb = lb + select(0u, 1u, p < r.max[a]);
+                }
+                lb = max(lb, fb);
+                atomicAdd(&w_enter[a * MAXB + fb], 1u);
+                atomicAdd(&w_exit[a * MAXB + lb], 1u);
+                var rlo = r.min;
+                var rhi = r.max;
+                for (var k = fb; k < lb; k = k + 1u) {
+                    let parts = split_box(r.tri, rlo, rhi, a, plane(nb_lo[a], sext[a], k));
+                    grow_sp(a * MAXB + k, parts[0], parts[1]);
+                    rlo = parts[2];
+                    rhi = parts[3];
+                }
+                grow_sp(a * MAXB + lb, rlo, rhi);
+            }
+        }
+    }
+    workgroupBarrier();
+    let sc = 3u * (params.sbins - 1u);
+    if do_spatial == 1u && lid < sc {
+        let axis = lid / (params.sbins - 1u);
+        let i = lid % (params.sbins - 1u);
+        w_ok[lid] = 0u;
+        if sext[axis] > 0.0 {
+            let s = sweep(1u, axis, i, params.sbins);
+            let nl = bitcast<u32>(s[0].w);
+            let nr = bitcast<u32>(s[1].w);
+            if nl > 0u && nr > 0u {
+                w_cost[lid] = half_area(s[0].xyz, s[1].xyz) * f32(nl) + half_area(s[2].xyz, decode_right_hi(1u, axis, i, params.sbins)) * f32(nr);
+                w_ok[lid] = 1u;
+            }
+        }
+    }
+    workgroupBarrier();
+    if lid == 0u {
+        var d: Decision;
+        d.bmin = nb_lo;
+        d.bmax = nb_hi;
+        d.count = task.count;
+        d.mode = 0u;
+        d.cmin = cb_lo;
+        d.o_valid = 0u;
+        d.s_valid = 0u;
+        d.nl = 0u;
+        d.nr = 0u;
+        let ob = w_obest;
+        if ob != 0xffffffffu {
+            d.o_valid = 1u;
+            d.o_axis = ob / (bins - 1u);
+            d.o_bin = ob % (bins - 1u);
+            d.o_scale = scale[d.o_axis];
+            let s = sweep(0u, d.o_axis, d.o_bin, bins);
+            d.o_cost = half_area(s[0].xyz, s[1].xyz) * f32(bitcast<u32>(s[0].w)) + half_area(s[2].xyz, decode_right_hi(0u, d.o_axis, d.o_bin, bins)) * f32(bitcast<u32>(s[1].w));
+        }
+        var dups = 0u;
+        if do_spatial == 1u {
+            var best = 0xffffffffu;
+            for (var c = 0u; c < sc; c = c + 1u) {
+                if w_ok[c] == 1u && (best == 0xffffffffu || w_cost[c] < w_cost[best]) {
+                    best = c;
+                }
+            }
+            if best != 0xffffffffu {
+                let axis = best / (params.sbins - 1u);
+                let i = best % (params.sbins - 1u);
+                let s = sweep(1u, axis, i, params.sbins);
+                let nl = bitcast<u32>(s[0].w);
+                let nr = bitcast<u32>(s[1].w);
+                let rhi = decode_right_hi(1u, axis, i, params.sbins);
+                let cost = half_area(s[0].xyz, s[1].xyz) * f32(nl) + half_area(s[2].xyz, rhi) * f32(nr);
+                if cost < d.o_cost && nl < task.count && nr < task.count {
+                    d.s_valid = 1u;
+                    d.s_axis = axis;
+                    d.s_plane = plane(nb_lo[axis], sext[axis], i);
+                    d.s_cost = cost;
+                    d.s_lmin = s[0].xyz;
+                    d.s_lmax = s[1].xyz;
+                    d.s_rmin = s[2].xyz;
+                    d.s_rmax = rhi;
+                    d.s_nl = nl;
+                    d.s_nr = nr;
+                    dups = nl + nr - task.count;
+                }
+            }
+        }
+        decisions[t] = d;
+        tcount[t] = dups;
+        if t == 0u {
+            tcount[params.n_tasks] = 0u;
+        }
+    }
+}
+
+// The right side's max corner of a sweep candidate (sweep returns only
+// three vectors, to stay small).
+fn decode_right_hi(which: u32, axis: u32, i: u32, bins: u32) -> vec3<f32> {
+    var rhi = vec3<f32>(-F32_MAX);
+    for (var k = i + 1u; k < bins; k = k + 1u) {
+        let slot = axis * MAXB + k;
+        if !is_empty_bin(which, slot) {
+            rhi = max(rhi, decode_box(which, slot)[1]);
+        }
+    }
+    return rhi;
+}
+
+@compute @workgroup_size(256)
+fn choose(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let t = flat_group(wid, nwg) * 256u + lid;
+    if t >= params.n_tasks {
+        return;
+    }
+    var d = decisions[t];
+    let before = tcount[t + 1u];
+    var chosen = 0u;
+    var cost = 0.0;
+    if d.s_valid == 1u && params.total_refs + before <= params.max_refs {
+        chosen = 2u;
+        cost = d.s_cost;
+    } else if d.o_valid == 1u {
+        chosen = 1u;
+        cost = d.o_cost;
+    }
+    let area = half_area(d.bmin, d.bmax);
+    var leaf = false;
+    if chosen == 0u {
+        leaf = d.count <= params.max_leaf || d.count == 1u;
+    } else {
+        leaf = d.count <= params.max_leaf && area * f32(d.count) <= area + cost;
+    }
+    if leaf {
+        d.mode = 0u;
+    } else if chosen == 0u {
+        d.mode = 3u;
+    } else {
+        d.mode = chosen;
+    }
+    decisions[t] = d;
+}
+
+// Which side(s) ref i goes to under its task's split: bit 0 left, bit 1
+// right. Object: by centroid bin. Spatial: wholly on one side, or a
+// straddler kept whole on one side when cheaper (unsplitting), or clipped
+// into both (each only if its part is not empty).
+fn sides(r: Ref, d: Decision) -> u32 {
+    if d.mode == 1u {
+        let c = (r.min[d.o_axis] + r.max[d.o_axis]) * 0.5;
+        let k = min(params.bins - 1u, u32((c - d.cmin[d.o_axis]) * d.o_scale));
+        return select(2u, 1u, k <= d.o_bin);
+    }
+    let a = d.s_axis;
+    let p = d.s_plane;
+    if r.max[a] <= p && r.min[a] < p {
+        return 1u;
+    }
+    if r.min[a] >= p {
+        return 2u;
+    }
+    let al = half_area(d.s_lmin, d.s_lmax);
+    let ar = half_area(d.s_rmin, d.s_rmax);
+    let nl = f32(d.s_nl);
+    let nr = f32(d.s_nr);
+    let dup = al * nl + ar * nr;
+    let all_left = half_area(min(d.s_lmin, r.min), max(d.s_lmax, r.max)) * nl + ar * (nr - 1.0);
+    let all_right = al * (nl - 1.0) + half_area(min(d.s_rmin, r.min), max(d.s_rmax, r.max)) * nr;
+    if all_left < dup && all_left <= all_right {
+        return 1u;
+    }
+    if all_right < dup {
+        return 2u;
+    }
+    let parts = split_box(r.tri, r.min, r.max, a, p);
+    var s = 0u;
+    if !(parts[0].x > parts[1].x || parts[0].y > parts[1].y || parts[0].z > parts[1].z) {
+        s = s | 1u;
+    }
+    if !(parts[2].x > parts[3].x || parts[2].y > parts[3].y || parts[2].z > parts[3].z) {
+        s = s | 2u;
+    }
+    return s | 4u; // 4: duplicated, boxes are the clipped parts
+}
+
+@compute @workgroup_size(256)
+fn mark(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    let n1 = params.n_refs + 1u;
+    if i == 0u {
+        flags[params.n_refs] = 0u;
+        flags[n1 + params.n_refs] = 0u;
+    }
+    if i >= params.n_refs {
+        return;
+    }
+    let r = refs[params.ref_in + i];
+    let d = decisions[r.task];
+    var s = 0u;
+    if d.mode == 1u || d.mode == 2u {
+        s = sides(r, d);
+    }
+    flags[i] = s & 1u;
+    flags[n1 + i] = (s >> 1u) & 1u;
+}
+
+@compute @workgroup_size(256)
+fn finalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let t = flat_group(wid, nwg) * 256u + lid;
+    let t1 = params.n_tasks + 1u;
+    if t == 0u {
+        tcount[t1 + params.n_tasks] = 0u;
+        tcount[2u * t1 + params.n_tasks] = 0u;
+        tcount[3u * t1 + params.n_tasks] = 0u;
+    }
+    if t >= params.n_tasks {
+        return;
+    }
+    var d = decisions[t];
+    let task = tasks[params.task_in + t];
+    let n1 = params.n_refs + 1u;
+    if d.mode == 1u || d.mode == 2u {
+        d.nl = flags[task.start + task.count] - flags[task.start];
+        d.nr = flags[n1 + task.start + task.count] - flags[n1 + task.start];
+        if d.nl == 0u || d.nr == 0u {
+            d.mode = 3u;
+        }
+    }
+    if d.mode == 3u {
+        d.nl = d.count / 2u;
+        d.nr = d.count - d.nl;
+    }
+    let split = d.mode != 0u;
+    tcount[t1 + t] = select(0u, d.nl + d.nr, split);
+    tcount[2u * t1 + t] = select(d.count, 0u, split);
+    tcount[3u * t1 + t] = select(0u, 1u, split);
+    decisions[t] = d;
+}
+
+struct Offsets {
+    out: u32,
+    leaf: u32,
+    split: u32,
+}
+
+fn offsets(t: u32) -> Offsets {
+    let t1 = params.n_tasks + 1u;
+    return Offsets(tcount[t1 + t] - tcount[t1], tcount[2u * t1 + t] - tcount[2u * t1], tcount[3u * t1 + t] - tcount[3u * t1]);
+}
+
+@compute @workgroup_size(256)
+fn emit(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let t = flat_group(wid, nwg) * 256u + lid;
+    if t == 0u {
+        let all = offsets(params.n_tasks);
+        let base = 4u * (params.n_tasks + 1u);
+        tcount[base] = all.out;
+        tcount[base + 1u] = all.leaf;
+        tcount[base + 2u] = all.split;
+    }
+    if t >= params.n_tasks {
+        return;
+    }
+    let d = decisions[t];
+    let task = tasks[params.task_in + t];
+    let o = offsets(t);
+    if d.mode == 0u {
+        nodes[task.node] = Node(d.bmin, params.leaf_base + o.leaf, d.bmax, d.count);
+        return;
+    }
+    let child = params.node_base + 2u * o.split;
+    nodes[task.node] = Node(d.bmin, child, d.bmax, 0u);
+    tasks[params.task_out + 2u * o.split] = Task(o.out, d.nl, child, 0u);
+    tasks[params.task_out + 2u * o.split + 1u] = Task(o.out + d.nl, d.nr, child + 1u, 0u);
+}
+
+@compute @workgroup_size(256)
+fn scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if i >= params.n_refs {
+        return;
+    }
+    let r = refs[params.ref_in + i];
+    let t = r.task;
+    let d = decisions[t];
+    let task = tasks[params.task_in + t];
+    let o = offsets(t);
+    let local = i - task.start;
+    if d.mode == 0u {
+        leaf_out[params.leaf_base + o.leaf + local] = r;
+        return;
+    }
+    let left_task = 2u * o.split;
+    if d.mode == 3u {
+        var x = r;
+        x.task = left_task + select(0u, 1u, local >= d.nl);
+        refs[params.ref_out + o.out + local] = x;
+        return;
+    }
+    let s = sides(r, d);
+    let n1 = params.n_refs + 1u;
+    var lbox = array<vec3<f32>, 4>(r.min, r.max, r.min, r.max);
+    if (s & 4u) != 0u {
+        lbox = split_box(r.tri, r.min, r.max, d.s_axis, d.s_plane);
+    }
+    if (s & 1u) != 0u {
+        let rank = flags[i] - flags[task.start];
+        refs[params.ref_out + o.out + rank] = Ref(lbox[0], r.tri, lbox[1], left_task);
+    }
+    if (s & 2u) != 0u {
+        let rank = flags[n1 + i] - flags[n1 + task.start];
+        refs[params.ref_out + o.out + d.nl + rank] = Ref(lbox[2], r.tri, lbox[3], left_task + 1u);
+    }
+}
