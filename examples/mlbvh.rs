@@ -55,9 +55,8 @@ enum Command {
         /// Most triangle references per leaf (1..=255).
         #[arg(long, default_value_t = 4)]
         leaf_size: u32,
-        /// Where the stages run. The per-block SBVH has no GPU pass yet, so
-        /// the build runs on the CPU backend.
-        #[arg(long, default_value = "cpu")]
+        /// Where the stages run.
+        #[arg(long, default_value = "auto")]
         backend: Backend,
         #[arg(long)]
         json: bool,
@@ -159,7 +158,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let sizes: Vec<u64> = r.blocks().iter().map(|b| b.len).collect();
             let (min, max) = (sizes.iter().copied().min().unwrap_or(0), sizes.iter().copied().max().unwrap_or(0));
             let mean = if sizes.is_empty() { 0.0 } else { sizes.iter().sum::<u64>() as f64 / sizes.len() as f64 };
-            let max_block_bytes = if sizes.is_empty() { 0 } else { options.working_set.bytes(max) };
+            let max_block_bytes = if sizes.is_empty() { 0 } else { options.working_set.bytes(max, gpu_budget) };
             let s = r.seconds;
             let digest = format!("{:016x}", r.digest());
             eprintln!(
@@ -216,6 +215,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             if let Some(n) = notice {
                 eprintln!("notice: {n}");
             }
+            eprintln!("backend {} on {}", device.name(), device.adapter());
             let options = mlbvh::build::file::BuildOptions {
                 blocks: BlockOptions { gpu_budget, ..Default::default() },
                 sbvh: mlbvh::build::sbvh::SbvhOptions { max_leaf: leaf_size, ..Default::default() },
@@ -247,6 +247,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     "peak_gpu_bytes": r.peak_gpu_bytes,
                     "budget_bytes": gpu_budget,
                     "backend": device.name(),
+                    "adapter": device.adapter(),
                     "seconds": { "load": load, "bounds": s.bounds, "morton": s.morton, "sort": s.sort, "blocking": s.blocking,
                                  "distribute": s.distribute, "sbvh": s.sbvh, "write": s.write, "sbvh_and_write_wall": s.build_write,
                                  "top": s.top, "total": s.total + load },

@@ -20,7 +20,7 @@ fn check_blocks(r: &Blocked, source: &dyn TriangleSource, options: &BlockOptions
     for b in r.blocks() {
         assert_eq!(b.start, next, "blocks are not consecutive");
         assert!(b.len >= 1 && b.len <= cap, "block of {} triangles over capacity {cap}", b.len);
-        assert!(options.working_set.bytes(b.len) <= options.gpu_budget);
+        assert!(options.working_set.bytes(b.len, options.gpu_budget) <= options.gpu_budget);
         next += b.len;
     }
     assert_eq!(next, source.len());

@@ -23,22 +23,28 @@
 //! a quarter of the capacity is merged with an adjacent block when the
 //! union fits.
 //!
-//! **Working set.** [`WorkingSet`] estimates the GPU bytes of building one
-//! block's SBVH (the next stage): a fixed part for bins, task queues,
-//! parameters and staging, and a part per triangle:
-//! - the triangle and its id: 40 B;
-//! - references (AABB + index, 32 B) with a duplication budget of 1.3x for
-//!   spatial splits, double-buffered for partitioning: 2 x 1.3 x 32 = 84 B;
-//! - nodes: at most 2 per reference, 32 B each: 2 x 1.3 x 32 = 84 B;
-//! - per-reference task ids and prefix-sum scratch: 1.3 x 8 = 12 B (rounded).
-//!
-//! 220 B a triangle plus 1 MiB: a 16 MiB budget holds blocks of up to
-//! 71,493 triangles.
+//! **Working set.** [`WorkingSet`] is the GPU memory the next stage, the
+//! per-block SBVH (`build::sbvh::build_gpu`), allocates for a block of n
+//! triangles with a split budget of 1.3 (r = 1.3 n references at most):
+//! - the triangles in leaf-row layout: 48 B each;
+//! - references (box + triangle + task, 32 B) double-buffered by level: 64 B
+//!   per reference; the references of finished leaves: 32 B;
+//! - tasks (16 B) double-buffered and one 144 B decision per task, at most
+//!   one task per reference: 176 B;
+//! - nodes (32 B, at most 2 per reference): 64 B;
+//! - side flags and per-task counts for the prefix sums: 24 B;
+//! that is 48 + 1.3 × 360 = 516 B a triangle (520 here, for scan scratch),
+//! plus the readback staging buffer (1/16 of the budget, 64 KiB to 4 MiB)
+//! and 64 KiB of parameters. A 16 MiB budget holds blocks of up to 30,118
+//! triangles. The estimate is an upper bound: the build charges what it
+//! really allocates to the same budget and fails, rather than overrun it.
 
 use crate::error::Result;
 use crate::gpu::{GpuBuffer, GpuContext, scan};
 
-/// GPU bytes of building one block, as a function of its triangle count.
+/// GPU bytes of building one block, as a function of its triangle count
+/// (see the module doc): `fixed_bytes + staging(budget) + n ×
+/// bytes_per_triangle`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct WorkingSet {
     pub fixed_bytes: u64,
@@ -48,19 +54,21 @@ pub struct WorkingSet {
 impl Default for WorkingSet {
     fn default() -> Self {
         WorkingSet {
-            fixed_bytes: 1 << 20,
-            bytes_per_triangle: 220,
+            fixed_bytes: 64 << 10,
+            bytes_per_triangle: 520,
         }
     }
 }
 
 impl WorkingSet {
-    pub fn bytes(&self, triangles: u64) -> u64 {
-        self.fixed_bytes.saturating_add(self.bytes_per_triangle.saturating_mul(triangles))
+    /// Estimated bytes of building a block of `triangles` under `budget`.
+    pub fn bytes(&self, triangles: u64, budget: u64) -> u64 {
+        (self.fixed_bytes + crate::gpu::staging_bytes_for(budget)).saturating_add(self.bytes_per_triangle.saturating_mul(triangles))
     }
     /// Most triangles a block may hold within `budget` bytes (at least 1).
     pub fn capacity(&self, budget: u64) -> u64 {
-        (budget.saturating_sub(self.fixed_bytes) / self.bytes_per_triangle.max(1)).max(1)
+        let fixed = self.fixed_bytes + crate::gpu::staging_bytes_for(budget);
+        (budget.saturating_sub(fixed) / self.bytes_per_triangle.max(1)).max(1)
     }
 }
 
@@ -402,8 +410,11 @@ mod tests {
     #[test]
     fn working_set_capacity() {
         let w = WorkingSet::default();
-        assert_eq!(w.capacity(16 << 20), 71_493);
-        assert!(w.bytes(71_493) <= 16 << 20);
-        assert!(w.bytes(71_494) > 16 << 20);
+        assert_eq!(w.capacity(16 << 20), 30_118);
+        assert!(w.bytes(30_118, 16 << 20) <= 16 << 20);
+        assert!(w.bytes(30_119, 16 << 20) > 16 << 20);
+        // The estimate covers what the SBVH really allocates.
+        let o = crate::build::sbvh::SbvhOptions::default();
+        assert!(crate::build::sbvh::gpu_bytes(30_118, &o) + crate::gpu::staging_bytes_for(16 << 20) <= w.bytes(30_118, 16 << 20));
     }
 }

@@ -70,12 +70,6 @@ pub fn build_file(
     progress: &dyn Progress,
 ) -> Result<BuildReport> {
     let t0 = Instant::now();
-    if let Device::Gpu(_) = device {
-        return Err(Error::InvalidOption {
-            name: "backend",
-            what: "the per-block SBVH has no GPU pass yet; build with the CPU backend".into(),
-        });
-    }
     let o = &options.sbvh;
     if !(1..=255).contains(&o.max_leaf) {
         return Err(Error::InvalidOption { name: "leaf size", what: format!("{} is not in 1..=255", o.max_leaf) });
@@ -140,7 +134,10 @@ pub fn build_file(
         });
         for b in 0..nblocks {
             let tb = Instant::now();
-            let tree = sbvh::build_cpu(&tris[b], &ids[b], o);
+            let tree = match device {
+                Device::Gpu(ctx) => sbvh::build_gpu(ctx, &tris[b], &ids[b], o)?,
+                Device::Cpu => sbvh::build_cpu(&tris[b], &ids[b], o),
+            };
             build_secs += tb.elapsed().as_secs_f64();
             roots.push(tree.nodes.first().map_or(Aabb::EMPTY, |n| n.aabb()));
             sums.push(bvh::sah_sums(&tree.nodes));
@@ -161,7 +158,10 @@ pub fn build_file(
     s.build_write = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let top_nodes = top::build_cpu(&roots);
+    let top_nodes = match device {
+        Device::Gpu(ctx) => top::build_gpu(ctx, &roots)?,
+        Device::Cpu => top::build_cpu(&roots),
+    };
     s.top = t.elapsed().as_secs_f64();
     let sah = format::mlbvh_sah(&top_nodes, &sums);
     let scene = top_nodes.first().map_or(Aabb::EMPTY, |n| n.aabb());
@@ -186,7 +186,7 @@ pub fn build_file(
         nodes: nodes + top_nodes.len() as u64,
         sah,
         file_bytes,
-        peak_gpu_bytes: blocked.peak_gpu_bytes,
+        peak_gpu_bytes: device.gpu().map_or(0, |g| g.budget().peak()),
         seconds: s,
     })
 }

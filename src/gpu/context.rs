@@ -32,6 +32,12 @@ impl Default for GpuOptions {
     }
 }
 
+/// Bytes of the readback staging buffer under a budget: a sixteenth of it,
+/// 64 KiB to 4 MiB.
+pub fn staging_bytes_for(budget: u64) -> u64 {
+    (budget / 16).clamp(64 << 10, 4 << 20) & !255
+}
+
 /// A wgpu device with mlbvh's budget, limits and kernels.
 pub struct GpuContext {
     pub(crate) device: wgpu::Device,
@@ -336,7 +342,7 @@ impl GpuContext {
     /// Bytes of the staging buffer used for readback: small, so readback
     /// never dominates the budget.
     pub(crate) fn staging_bytes(&self) -> u64 {
-        (self.budget.limit() / 16).clamp(64 << 10, 4 << 20) & !255
+        staging_bytes_for(self.budget.limit())
     }
 
     /// Reads `len` bytes of `src` from `offset` back to the host, through a

@@ -15,5 +15,5 @@ pub mod shaders;
 pub mod sort;
 
 pub use budget::{Budget, GpuBuffer};
-pub use context::{GpuContext, GpuOptions};
+pub use context::{GpuContext, GpuOptions, staging_bytes_for};
 pub use kernel::{Binding, Kernel};
