@@ -106,6 +106,7 @@ var<workgroup> w_cost: array<f32, 96>;
 var<workgroup> w_ok: array<u32, 96>;
 var<workgroup> w_spatial: u32;
 var<workgroup> w_obest: u32;
+var<workgroup> w_ocost: f32;
 
 fn vert(t: u32, k: u32) -> vec3<f32> {
     return tris[3u * t + k].xyz;
@@ -205,39 +206,78 @@ fn is_empty_bin(which: u32, slot: u32) -> bool {
     return atomicLoad(&w_sbox[slot * 6u]) == EMPTY_MIN;
 }
 
-// Sweep candidate c = axis * (bins - 1) + i: boxes and counts left of
-// plane i and right of it. which: 0 object, 1 spatial.
-fn sweep(which: u32, axis: u32, i: u32, bins: u32) -> array<vec4<f32>, 3> {
-    var llo = vec3<f32>(F32_MAX);
-    var lhi = vec3<f32>(-F32_MAX);
-    var rlo = vec3<f32>(F32_MAX);
-    var rhi = vec3<f32>(-F32_MAX);
-    var nl = 0u;
-    var nr = 0u;
+// Sweep tables of one kind of bins (0 object, 1 spatial), built by one
+// thread an axis: p = bins 0..=k merged (left of the plane after bin k),
+// q = bins k..end merged (right of the plane before bin k).
+var<workgroup> p_lo: array<vec3<f32>, 96>;
+var<workgroup> p_hi: array<vec3<f32>, 96>;
+var<workgroup> p_n: array<u32, 96>;
+var<workgroup> q_lo: array<vec3<f32>, 96>;
+var<workgroup> q_hi: array<vec3<f32>, 96>;
+var<workgroup> q_n: array<u32, 96>;
+
+fn build_tables(which: u32, axis: u32, bins: u32) {
+    var lo = vec3<f32>(F32_MAX);
+    var hi = vec3<f32>(-F32_MAX);
+    var n = 0u;
     for (var k = 0u; k < bins; k = k + 1u) {
         let slot = axis * MAXB + k;
-        let left = k <= i;
-        if which == 0u {
-            let c = atomicLoad(&w_cnt[slot]);
-            if left { nl = nl + c; } else { nr = nr + c; }
-        } else {
-            if left { nl = nl + atomicLoad(&w_enter[slot]); } else { nr = nr + atomicLoad(&w_exit[slot]); }
-        }
         if !is_empty_bin(which, slot) {
             let b = decode_box(which, slot);
-            if left {
-                llo = min(llo, b[0]);
-                lhi = max(lhi, b[1]);
-            } else {
-                rlo = min(rlo, b[0]);
-                rhi = max(rhi, b[1]);
-            }
+            lo = min(lo, b[0]);
+            hi = max(hi, b[1]);
         }
+        n = n + select(atomicLoad(&w_enter[slot]), atomicLoad(&w_cnt[slot]), which == 0u);
+        p_lo[slot] = lo;
+        p_hi[slot] = hi;
+        p_n[slot] = n;
     }
-    return array<vec4<f32>, 3>(vec4<f32>(llo, bitcast<f32>(nl)), vec4<f32>(lhi, bitcast<f32>(nr)), vec4<f32>(rlo, 0.0));
+    lo = vec3<f32>(F32_MAX);
+    hi = vec3<f32>(-F32_MAX);
+    n = 0u;
+    for (var j = 0u; j < bins; j = j + 1u) {
+        let k = bins - 1u - j;
+        let slot = axis * MAXB + k;
+        if !is_empty_bin(which, slot) {
+            let b = decode_box(which, slot);
+            lo = min(lo, b[0]);
+            hi = max(hi, b[1]);
+        }
+        n = n + select(atomicLoad(&w_exit[slot]), atomicLoad(&w_cnt[slot]), which == 0u);
+        q_lo[slot] = lo;
+        q_hi[slot] = hi;
+        q_n[slot] = n;
+    }
 }
 
+// SAH cost of the plane after bin i on `axis` (valid when both sides
+// hold references).
+fn cand_cost(axis: u32, i: u32) -> f32 {
+    let l = axis * MAXB + i;
+    return half_area(p_lo[l], p_hi[l]) * f32(p_n[l]) + half_area(q_lo[l + 1u], q_hi[l + 1u]) * f32(q_n[l + 1u]);
+}
+
+fn cand_ok(axis: u32, i: u32) -> bool {
+    let l = axis * MAXB + i;
+    return p_n[l] > 0u && q_n[l + 1u] > 0u;
+}
+
+// The level-0 references: each triangle's box, task 0.
 @compute @workgroup_size(256)
+fn init_refs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if i >= params.n_refs {
+        return;
+    }
+    let a = vert(i, 0u);
+    let b = vert(i, 1u);
+    let c = vert(i, 2u);
+    refs[i] = Ref(min(min(a, b), c), i, max(max(a, b), c), 0u);
+}
+
+const WG: u32 = 64u;
+
+@compute @workgroup_size(64)
 fn decide(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -250,11 +290,11 @@ fn decide(
     let task = tasks[params.task_in + t];
     let first = params.ref_in + task.start;
     let end = first + task.count;
-    for (var k = lid; k < 576u; k = k + 256u) {
+    for (var k = lid; k < 576u; k = k + WG) {
         init_box(k / 6u, k % 6u);
         atomicStore(&w_sbox[k], select(0u, EMPTY_MIN, k % 6u < 3u));
     }
-    for (var k = lid; k < 96u; k = k + 256u) {
+    for (var k = lid; k < 96u; k = k + WG) {
         atomicStore(&w_cnt[k], 0u);
         atomicStore(&w_enter[k], 0u);
         atomicStore(&w_exit[k], 0u);
@@ -263,7 +303,7 @@ fn decide(
         atomicStore(&w_box[lid], select(0u, EMPTY_MIN, lid % 6u < 3u));
     }
     workgroupBarrier();
-    for (var i = first + lid; i < end; i = i + 256u) {
+    for (var i = first + lid; i < end; i = i + WG) {
         let r = refs[i];
         let c = (r.min + r.max) * 0.5;
         for (var a = 0u; a < 3u; a = a + 1u) {
@@ -295,7 +335,7 @@ fn decide(
         }
     }
     if task.count > 1u {
-        for (var i = first + lid; i < end; i = i + 256u) {
+        for (var i = first + lid; i < end; i = i + WG) {
             let r = refs[i];
             let c = (r.min + r.max) * 0.5;
             for (var a = 0u; a < 3u; a = a + 1u) {
@@ -308,20 +348,19 @@ fn decide(
         }
     }
     workgroupBarrier();
+    if lid < 3u {
+        build_tables(0u, lid, bins);
+    }
+    workgroupBarrier();
     // Object candidates: one thread each.
     let ncand = 3u * (bins - 1u);
-    if lid < ncand {
-        let axis = lid / (bins - 1u);
-        let i = lid % (bins - 1u);
-        w_ok[lid] = 0u;
-        if live[axis] && task.count > 1u {
-            let s = sweep(0u, axis, i, bins);
-            let nl = bitcast<u32>(s[0].w);
-            let nr = bitcast<u32>(s[1].w);
-            if nl > 0u && nr > 0u {
-                w_cost[lid] = half_area(s[0].xyz, s[1].xyz) * f32(nl) + half_area(s[2].xyz, decode_right_hi(0u, axis, i, bins)) * f32(nr);
-                w_ok[lid] = 1u;
-            }
+    for (var c = lid; c < ncand; c = c + WG) {
+        let axis = c / (bins - 1u);
+        let i = c % (bins - 1u);
+        w_ok[c] = 0u;
+        if live[axis] && task.count > 1u && cand_ok(axis, i) {
+            w_cost[c] = cand_cost(axis, i);
+            w_ok[c] = 1u;
         }
     }
     workgroupBarrier();
@@ -334,14 +373,14 @@ fn decide(
         }
         w_obest = best;
         var spatial = 0u;
-        if best != 0xffffffffu && params.spatial_allowed != 0u {
+        if best != 0xffffffffu {
             let axis = best / (bins - 1u);
             let i = best % (bins - 1u);
-            let s = sweep(0u, axis, i, bins);
-            let rhi = decode_right_hi(0u, axis, i, bins);
-            let olo = max(s[0].xyz, s[2].xyz);
-            let ohi = min(s[1].xyz, rhi);
-            if half_area(olo, ohi) > params.min_overlap {
+            let l = axis * MAXB + i;
+            w_ocost = cand_cost(axis, i);
+            let olo = max(p_lo[l], q_lo[l + 1u]);
+            let ohi = min(p_hi[l], q_hi[l + 1u]);
+            if params.spatial_allowed != 0u && half_area(olo, ohi) > params.min_overlap {
                 spatial = 1u;
             }
         }
@@ -352,7 +391,7 @@ fn decide(
     let sext = nb_hi - nb_lo;
     if do_spatial == 1u {
         let sb = params.sbins;
-        for (var i = first + lid; i < end; i = i + 256u) {
+        for (var i = first + lid; i < end; i = i + WG) {
             let r = refs[i];
             for (var a = 0u; a < 3u; a = a + 1u) {
                 if !(sext[a] > 0.0) {
@@ -381,19 +420,18 @@ fn decide(
         }
     }
     workgroupBarrier();
+    if do_spatial == 1u && lid < 3u {
+        build_tables(1u, lid, params.sbins);
+    }
+    workgroupBarrier();
     let sc = 3u * (params.sbins - 1u);
-    if do_spatial == 1u && lid < sc {
-        let axis = lid / (params.sbins - 1u);
-        let i = lid % (params.sbins - 1u);
-        w_ok[lid] = 0u;
-        if sext[axis] > 0.0 {
-            let s = sweep(1u, axis, i, params.sbins);
-            let nl = bitcast<u32>(s[0].w);
-            let nr = bitcast<u32>(s[1].w);
-            if nl > 0u && nr > 0u {
-                w_cost[lid] = half_area(s[0].xyz, s[1].xyz) * f32(nl) + half_area(s[2].xyz, decode_right_hi(1u, axis, i, params.sbins)) * f32(nr);
-                w_ok[lid] = 1u;
-            }
+    for (var c = lid; do_spatial == 1u && c < sc; c = c + WG) {
+        let axis = c / (params.sbins - 1u);
+        let i = c % (params.sbins - 1u);
+        w_ok[c] = 0u;
+        if sext[axis] > 0.0 && cand_ok(axis, i) {
+            w_cost[c] = cand_cost(axis, i);
+            w_ok[c] = 1u;
         }
     }
     workgroupBarrier();
@@ -414,8 +452,7 @@ fn decide(
             d.o_axis = ob / (bins - 1u);
             d.o_bin = ob % (bins - 1u);
             d.o_scale = scale[d.o_axis];
-            let s = sweep(0u, d.o_axis, d.o_bin, bins);
-            d.o_cost = half_area(s[0].xyz, s[1].xyz) * f32(bitcast<u32>(s[0].w)) + half_area(s[2].xyz, decode_right_hi(0u, d.o_axis, d.o_bin, bins)) * f32(bitcast<u32>(s[1].w));
+            d.o_cost = w_ocost;
         }
         var dups = 0u;
         if do_spatial == 1u {
@@ -428,20 +465,19 @@ fn decide(
             if best != 0xffffffffu {
                 let axis = best / (params.sbins - 1u);
                 let i = best % (params.sbins - 1u);
-                let s = sweep(1u, axis, i, params.sbins);
-                let nl = bitcast<u32>(s[0].w);
-                let nr = bitcast<u32>(s[1].w);
-                let rhi = decode_right_hi(1u, axis, i, params.sbins);
-                let cost = half_area(s[0].xyz, s[1].xyz) * f32(nl) + half_area(s[2].xyz, rhi) * f32(nr);
+                let l = axis * MAXB + i;
+                let nl = p_n[l];
+                let nr = q_n[l + 1u];
+                let cost = cand_cost(axis, i);
                 if cost < d.o_cost && nl < task.count && nr < task.count {
                     d.s_valid = 1u;
                     d.s_axis = axis;
                     d.s_plane = plane(nb_lo[axis], sext[axis], i);
                     d.s_cost = cost;
-                    d.s_lmin = s[0].xyz;
-                    d.s_lmax = s[1].xyz;
-                    d.s_rmin = s[2].xyz;
-                    d.s_rmax = rhi;
+                    d.s_lmin = p_lo[l];
+                    d.s_lmax = p_hi[l];
+                    d.s_rmin = q_lo[l + 1u];
+                    d.s_rmax = q_hi[l + 1u];
                     d.s_nl = nl;
                     d.s_nr = nr;
                     dups = nl + nr - task.count;
@@ -454,19 +490,6 @@ fn decide(
             tcount[params.n_tasks] = 0u;
         }
     }
-}
-
-// The right side's max corner of a sweep candidate (sweep returns only
-// three vectors, to stay small).
-fn decode_right_hi(which: u32, axis: u32, i: u32, bins: u32) -> vec3<f32> {
-    var rhi = vec3<f32>(-F32_MAX);
-    for (var k = i + 1u; k < bins; k = k + 1u) {
-        let slot = axis * MAXB + k;
-        if !is_empty_bin(which, slot) {
-            rhi = max(rhi, decode_box(which, slot)[1]);
-        }
-    }
-    return rhi;
 }
 
 @compute @workgroup_size(256)

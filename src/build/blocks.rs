@@ -35,7 +35,7 @@
 //! - side flags and per-task counts for the prefix sums: 24 B;
 //! that is 48 + 1.3 × 360 = 516 B a triangle (520 here, for scan scratch),
 //! plus the readback staging buffer (1/16 of the budget, 64 KiB to 4 MiB)
-//! and 64 KiB of parameters. A 16 MiB budget holds blocks of up to 30,118
+//! and 64 KiB of parameters. A 16 MiB budget holds blocks of up to 30,121
 //! triangles. The estimate is an upper bound: the build charges what it
 //! really allocates to the same budget and fails, rather than overrun it.
 
@@ -410,11 +410,11 @@ mod tests {
     #[test]
     fn working_set_capacity() {
         let w = WorkingSet::default();
-        assert_eq!(w.capacity(16 << 20), 30_118);
-        assert!(w.bytes(30_118, 16 << 20) <= 16 << 20);
-        assert!(w.bytes(30_119, 16 << 20) > 16 << 20);
+        assert_eq!(w.capacity(16 << 20), 30_121);
+        assert!(w.bytes(30_121, 16 << 20) <= 16 << 20);
+        assert!(w.bytes(30_122, 16 << 20) > 16 << 20);
         // The estimate covers what the SBVH really allocates.
         let o = crate::build::sbvh::SbvhOptions::default();
-        assert!(crate::build::sbvh::gpu_bytes(30_118, &o) + crate::gpu::staging_bytes_for(16 << 20) <= w.bytes(30_118, 16 << 20));
+        assert!(crate::build::sbvh::gpu_bytes(30_121, &o) + crate::gpu::staging_bytes_for(16 << 20) <= w.bytes(30_121, 16 << 20));
     }
 }

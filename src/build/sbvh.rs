@@ -450,17 +450,7 @@ pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], o
     let rows: Vec<BlockTriangle> = tris.iter().zip(ids).map(|(t, &id)| BlockTriangle::new(t, id)).collect();
     let tri_buf = ctx.upload(stage, bytemuck::cast_slice(&rows))?;
     let refs = ctx.buffer(stage, 2 * r * 32)?;
-    let init: Vec<GpuRef> = tris
-        .iter()
-        .enumerate()
-        .map(|(i, t)| {
-            let b = Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)]);
-            GpuRef { min: b.min.to_array(), tri: i as u32, max: b.max.to_array(), task: 0 }
-        })
-        .collect();
-    ctx.write(stage, &refs, 0, bytemuck::cast_slice(&init))?;
-    let root_bounds = init.iter().fold(Aabb::EMPTY, |a, x| a.union(Aabb { min: Vec3::from_array(x.min), max: Vec3::from_array(x.max) }));
-    drop(init);
+    let root_bounds = tris.iter().fold(Aabb::EMPTY, |a, t| a.union(Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)])));
     let tasks = ctx.buffer(stage, 2 * r * 16)?;
     ctx.write(stage, &tasks, 0, bytemuck::cast_slice(&[0u32, n as u32, 0, 0]))?;
     let decisions = ctx.buffer(stage, r * DECISION_BYTES)?;
@@ -501,6 +491,9 @@ pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], o
         let b = [&params, &tri_buf, &refs, &tasks, &decisions, &flags, &tcount, &leaf_out, &nodes];
         let mut keep = Vec::new();
         let mut enc = ctx.encoder();
+        if level == 0 {
+            ctx.dispatch(&mut enc, &k, "init_refs", &b, GpuContext::groups(n as u64, 256))?;
+        }
         let per_task = GpuContext::groups(n_tasks, 256);
         let per_ref = GpuContext::groups(n_refs, 256);
         ctx.dispatch(&mut enc, &k, "decide", &b, n_tasks as u32)?;
