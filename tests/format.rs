@@ -134,3 +134,41 @@ fn mlbvh_sah_beats_obvhs_medium_on_the_dragon() {
     assert!(r.sah <= theirs, "MLBVH SAH {} vs obvhs medium {theirs}", r.sah);
     std::fs::remove_file(out).ok();
 }
+
+/// The whole build on the GPU: valid, byte-identical run to run, SAH within
+/// 1% of the CPU backend's (float rounding such as FMA contraction may tip
+/// a split decision; at 16 MiB the two files are identical), and never past
+/// the GPU budget, from 16 MiB to 512 MiB.
+#[test]
+fn gpu_build_writes_the_cpu_file_within_budget() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    for budget in [16u64 << 20, 64 << 20, 512 << 20] {
+        let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: budget, ..Default::default() }) else { return };
+        let gpu = Device::Gpu(Box::new(ctx));
+        let options = BuildOptions { blocks: BlockOptions { gpu_budget: budget, ..Default::default() }, ..Default::default() };
+        let (a, b) = (tmp(&format!("gpu-{budget}.mlbvh")), tmp(&format!("cpu-{budget}.mlbvh")));
+        let rg = build_file(&gpu, &scene, &options, &a, &NoProgress).unwrap();
+        let first = std::fs::read(&a).unwrap();
+        build_file(&gpu, &scene, &options, &a, &NoProgress).unwrap();
+        assert!(std::fs::read(&a).unwrap() == first, "two GPU builds differ at {budget}");
+        let rc = build_file(&Device::Cpu, &scene, &options, &b, &NoProgress).unwrap();
+        assert!(rg.peak_gpu_bytes <= budget, "peak {} over budget {budget}", rg.peak_gpu_bytes);
+        assert!(rg.peak_gpu_bytes > 0);
+        assert_eq!(rg.blocks, rc.blocks);
+        assert!((rg.sah - rc.sah).abs() <= 0.01 * rc.sah, "SAH GPU {} vs CPU {} at {budget}", rg.sah, rc.sah);
+        if budget == 16 << 20 {
+            assert!(first == std::fs::read(&b).unwrap(), "GPU and CPU files differ at 16 MiB");
+        }
+        let f = MlbvhFile::open(&a).unwrap();
+        f.verify().unwrap();
+        let mut ids = Vec::new();
+        for i in 0..f.header().blocks {
+            ids.extend(f.read_block(i).unwrap().tris.iter().map(|t| t.id));
+        }
+        ids.sort_unstable();
+        ids.dedup();
+        assert_eq!(ids.len(), 202_520, "every triangle referenced");
+        std::fs::remove_file(a).ok();
+        std::fs::remove_file(b).ok();
+    }
+}

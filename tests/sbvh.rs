@@ -102,3 +102,41 @@ fn validate_finds_broken_trees() {
     more.push(u32::MAX);
     assert!(bvh::validate(&t.nodes, &t.tris, Some(&more)).is_err());
 }
+
+/// The WGSL SBVH against its CPU twin: valid, the same tree bit for bit
+/// (so SAH equal, well inside 1%), and byte-identical run to run.
+#[test]
+fn gpu_sbvh_equals_cpu_twin() {
+    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 512 << 20, ..Default::default() }) else { return };
+    let opt = SbvhOptions::default();
+    let mut cases: Vec<(String, Vec<Triangle>, Vec<u32>)> = ["good/dragon_vrip_res4.ply.gz", "good/clearcoat/ClearCoatTest.gltf"]
+        .iter()
+        .map(|f| {
+            let (t, i) = load(f);
+            (f.to_string(), t, i)
+        })
+        .collect();
+    let synthetic: Vec<Vec<Triangle>> = vec![
+        vec![tri(Vec3::ZERO, 1.0)],
+        vec![tri(Vec3::ZERO, 1.0), tri(Vec3::ONE, 1.0)],
+        vec![tri(Vec3::splat(2.0), 1.0); 300],
+        (0..2000).map(|i| tri(Vec3::new(i as f32, 0.0, 0.0), 0.5)).collect(),
+        (0..2000).map(|i| Triangle::new(Vec3::new(0.0, i as f32, 0.0), Vec3::new(1000.0, i as f32 + 0.5, 0.0), Vec3::new(500.0, i as f32, 1.0))).collect(),
+    ];
+    for (k, t) in synthetic.into_iter().enumerate() {
+        let ids = (0..t.len() as u32).collect();
+        cases.push((format!("synthetic {k}"), t, ids));
+    }
+    for (name, tris, ids) in &cases {
+        let cpu = build_cpu(tris, ids, &opt);
+        let gpu = mlbvh::build::sbvh::build_gpu(&ctx, tris, ids, &opt).unwrap();
+        let s = bvh::validate(&gpu.nodes, &gpu.tris, Some(ids)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let c = bvh::validate(&cpu.nodes, &cpu.tris, Some(ids)).unwrap();
+        assert!((s.sah - c.sah).abs() <= 0.01 * c.sah, "{name}: GPU SAH {} vs CPU {}", s.sah, c.sah);
+        assert!(gpu == cpu, "{name}: GPU tree differs from the CPU twin");
+        let again = mlbvh::build::sbvh::build_gpu(&ctx, tris, ids, &opt).unwrap();
+        assert!(bytemuck::cast_slice::<Node, u8>(&again.nodes) == bytemuck::cast_slice::<Node, u8>(&gpu.nodes), "{name}: rerun differs");
+        assert!(again.tris == gpu.tris);
+    }
+    assert!(ctx.budget().peak() <= 512 << 20);
+}
