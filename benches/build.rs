@@ -1,9 +1,13 @@
-//! Build throughput (Mtris/s, criterion's Melem/s) and SAH of the MLBVH
-//! (CPU backend; the per-block SBVH has no GPU pass yet) against obvhs
-//! `medium_build()` and `slow_build()` over the whole scene, in the same
-//! run: the bundled dragon (202k triangles) and a generated 1M-triangle
-//! scene, each cut into blocks at a 16 MiB budget. SAH is printed once per
-//! row with the definition in docs/FORMAT.md.
+//! Build throughput (Mtris/s) and SAH of the MLBVH on the GPU backend
+//! (whatever adapter wgpu picks; lavapipe here) and the CPU backend,
+//! against obvhs `medium_build()` and `slow_build()` over the whole scene,
+//! in the same run: the bundled dragon (202k triangles) and a generated
+//! 1M-triangle scene, each cut into blocks at a 16 MiB budget.
+//!
+//! First a table from one timed run of each builder (with the SAH of
+//! docs/FORMAT.md), then criterion rows (Melem/s = Mtris/s); the GPU's
+//! criterion row runs on the dragon only, as a 1M-triangle GPU build on
+//! lavapipe takes tens of seconds an iteration.
 //!
 //! `cargo bench --bench build`
 
@@ -12,8 +16,8 @@ use glam::Vec3A;
 use mlbvh::build::file::{BuildOptions, build_file};
 use mlbvh::build::{BlockOptions, Device, NoProgress};
 use mlbvh::scene::synthetic::Soup;
-use mlbvh::{Scene, SceneBuilder, TriangleSource};
-use std::time::Duration;
+use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
+use std::time::{Duration, Instant};
 
 fn obvhs_tris(s: &dyn TriangleSource) -> Vec<obvhs::triangle::Triangle> {
     let mut v = Vec::new();
@@ -47,25 +51,39 @@ fn build(c: &mut Criterion) {
     }
     let soup = b.finish().unwrap();
     let out = std::env::temp_dir().join(format!("mlbvh-bench-{}.mlbvh", std::process::id()));
+    let gpu = match GpuContext::new(GpuOptions { budget_bytes: 16 << 20, ..Default::default() }) {
+        Ok(g) => Some(Device::Gpu(Box::new(g))),
+        Err(e) => {
+            eprintln!("GPU rows skipped: {e}");
+            None
+        }
+    };
     for (name, scene) in [("dragon-202k", &dragon), ("soup-1M", &soup)] {
         let n = scene.len_kept();
         let options = BuildOptions { blocks: BlockOptions { gpu_budget: 16 << 20, ..Default::default() }, ..Default::default() };
-        let report = build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap();
         let tris = obvhs_tris(scene);
-        let mut d = Duration::ZERO;
-        let medium = obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut d));
-        let slow = obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::slow_build(), &mut d));
-        eprintln!(
-            "{name}: mlbvh cpu SAH {:.2} ({} blocks, {:.3}x references) | obvhs medium SAH {medium:.2} (ratio {:.3}) | obvhs slow SAH {slow:.2} (ratio {:.3})",
-            report.sah,
-            report.blocks,
-            report.references as f64 / n as f64,
-            report.sah / medium,
-            report.sah / slow
-        );
+        let mut rows = Vec::new();
+        let mut timed = |label: &str, f: &mut dyn FnMut() -> f64| {
+            let t = Instant::now();
+            let sah = f();
+            rows.push((label.to_string(), t.elapsed().as_secs_f64(), sah));
+        };
+        if let Some(g) = &gpu {
+            timed("mlbvh gpu", &mut || build_file(g, scene, &options, &out, &NoProgress).unwrap().sah);
+        }
+        timed("mlbvh cpu", &mut || build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap().sah);
+        timed("obvhs medium", &mut || obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Duration::default())));
+        timed("obvhs slow", &mut || obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::slow_build(), &mut Duration::default())));
+        let medium = rows.iter().find(|r| r.0 == "obvhs medium").map_or(1.0, |r| r.2);
+        for (label, secs, sah) in &rows {
+            eprintln!("{name:12} {label:13} {:8.3} s {:7.3} Mtris/s  SAH {sah:8.2}  ({:.3}x obvhs medium)", secs, n as f64 / secs / 1e6, sah / medium);
+        }
         let mut g = c.benchmark_group(format!("build/{name}"));
         g.throughput(Throughput::Elements(n)).sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
         g.bench_function("mlbvh-cpu", |x| x.iter(|| build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap()));
+        if let (Some(d), true) = (&gpu, n < 500_000) {
+            g.bench_function("mlbvh-gpu", |x| x.iter(|| build_file(d, scene, &options, &out, &NoProgress).unwrap()));
+        }
         g.bench_function("obvhs-medium", |x| {
             x.iter(|| obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Duration::default()))
         });

@@ -48,14 +48,29 @@ fn round_trip_and_byte_identical_rebuild() {
 }
 
 #[test]
-fn truncation_anywhere_is_detected() {
+fn truncation_anywhere_is_detected_and_names_the_cut_block() {
     let (src, bytes) = small_build("t.mlbvh");
+    let whole = MlbvhFile::open(&src).unwrap();
+    let entries = whole.blocks().to_vec();
+    let table_end = whole.header().table_offset + 64 * entries.len() as u64;
     let cut = tmp("cut.mlbvh");
     let step = (bytes.len() / 97).max(1);
     for len in (0..bytes.len()).step_by(step).chain([bytes.len() - 1]) {
         std::fs::write(&cut, &bytes[..len]).unwrap();
         let r = MlbvhFile::open(&cut).and_then(|f| f.verify());
-        assert!(r.is_err(), "truncated to {len} bytes but accepted");
+        match entries.iter().position(|e| e.offset + e.length > len as u64) {
+            // Cut inside a block: that block is named, and refused.
+            Some(b) if len as u64 >= table_end => {
+                match &r {
+                    Err(Error::CorruptBlock { block, .. }) => assert_eq!(*block as usize, b, "cut at {len}"),
+                    other => panic!("cut at {len}: {other:?}"),
+                }
+                let f = MlbvhFile::open(&cut).unwrap();
+                assert!(matches!(f.read_block(b as u32), Err(Error::CorruptBlock { .. })));
+            }
+            // Cut in the header or table, or in the last block's padding.
+            _ => assert!(r.is_err(), "truncated to {len} bytes but accepted"),
+        }
     }
     std::fs::remove_file(src).ok();
 }

@@ -83,6 +83,7 @@ pub fn build_file(
     // Open the output first: an unwritable path fails before any work.
     let mut writer = Writer::create(out)?;
     let blocked = block_scene_with(device, source, &options.blocks, progress)?;
+    writer.reserve(blocked.blocks().len() as u32)?;
     let mut s = BuildSeconds {
         bounds: blocked.seconds.bounds,
         morton: blocked.seconds.morton,

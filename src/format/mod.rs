@@ -1,6 +1,6 @@
 //! The `.mlbvh` file, version 1 (specified in `docs/FORMAT.md`): a header,
-//! each block's tree as one 4 KiB-aligned self-contained section, the
-//! top-level tree and the block table, all checksummed (XXH3-64).
+//! the top-level tree, the block table, then each block's tree as one
+//! 4 KiB-aligned self-contained section, all checksummed (XXH3-64).
 //!
 //! [`Writer`] streams blocks out as they are built and commits the file
 //! atomically; [`MlbvhFile`] validates header, table and top tree on open
@@ -10,7 +10,7 @@ mod reader;
 mod writer;
 
 pub use reader::{BlockData, MlbvhFile};
-pub use writer::Writer;
+pub use writer::{Writer, blocks_start, top_nodes};
 
 use crate::bvh::Node;
 

@@ -32,6 +32,8 @@ pub struct MlbvhFile {
     header: Header,
     top: Vec<Node>,
     table: Vec<BlockEntry>,
+    /// Actual length; shorter than the header's when the file was cut.
+    len: u64,
 }
 
 impl MlbvhFile {
@@ -55,16 +57,20 @@ impl MlbvhFile {
         if header.compute_checksum() != header.checksum {
             return Err(bad("header checksum mismatch".into()));
         }
-        if header.file_len != len {
-            return Err(bad(format!("file is {len} bytes but its header says {} (truncated or extended)", header.file_len)));
+        if len > header.file_len {
+            return Err(bad(format!("file is {len} bytes but its header says {} (extended)", header.file_len)));
         }
         let top_len = header.top_nodes as u64 * 32;
         let table_len = header.blocks as u64 * 64;
-        if header.top_offset < ALIGN
-            || header.top_offset.checked_add(top_len) != Some(header.table_offset)
-            || header.table_offset.checked_add(table_len) != Some(len)
+        if header.top_offset != 256
+            || header.top_nodes as u64 != super::top_nodes(header.blocks)
+            || header.top_offset + top_len != header.table_offset
         {
             return Err(bad("section offsets are inconsistent".into()));
+        }
+        let first_block = super::blocks_start(header.blocks);
+        if len < header.table_offset + table_len {
+            return Err(bad(format!("truncated to {len} bytes, inside the top-level tree or block table")));
         }
         let mut read = |off: u64, n: u64| -> Result<Vec<u8>> {
             let mut v = vec![0u8; n as usize];
@@ -84,12 +90,12 @@ impl MlbvhFile {
         let table: Vec<BlockEntry> = bytemuck::pod_collect_to_vec(&table_bytes);
         for (i, e) in table.iter().enumerate() {
             let want = e.nodes as u64 * 32 + e.references as u64 * 48;
-            if e.offset % ALIGN != 0 || e.offset < ALIGN || e.length != want || e.offset.saturating_add(e.length) > header.top_offset {
+            if e.offset % ALIGN != 0 || e.offset < first_block || e.length != want || e.offset.saturating_add(e.length) > header.file_len {
                 return Err(bad(format!("block table entry {i} is inconsistent")));
             }
         }
         check_top(&top, header.blocks).map_err(bad)?;
-        Ok(MlbvhFile { path, file: Mutex::new(file), header, top, table })
+        Ok(MlbvhFile { path, file: Mutex::new(file), header, top, table, len })
     }
 
     pub fn path(&self) -> &Path {
@@ -113,6 +119,9 @@ impl MlbvhFile {
             what: format!("no such block (the file has {})", self.table.len()),
         })?;
         let corrupt = |what: String| Error::CorruptBlock { path: self.path.clone(), block: i, what };
+        if e.offset + e.length > self.len {
+            return Err(corrupt(format!("truncated: its section ends at byte {} but the file has {}", e.offset + e.length, self.len)));
+        }
         let mut bytes = vec![0u8; e.length as usize];
         {
             let mut f = self.file.lock().unwrap_or_else(|p| p.into_inner());
@@ -127,7 +136,8 @@ impl MlbvhFile {
     }
 
     /// Reads and checks every block: checksum, tree structure, and that its
-    /// root box matches the table. Returns the first problem found.
+    /// root box matches the table; then that nothing is missing from the
+    /// end. Returns the first problem found.
     pub fn verify(&self) -> Result<()> {
         for i in 0..self.table.len() as u32 {
             let b = self.read_block(i)?;
@@ -140,6 +150,9 @@ impl MlbvhFile {
             {
                 return Err(Error::CorruptBlock { path: self.path.clone(), block: i, what: "does not match its table entry".into() });
             }
+        }
+        if self.len != self.header.file_len {
+            return Err(Error::Format { path: self.path.clone(), what: format!("file is {} bytes but its header says {} (truncated)", self.len, self.header.file_len) });
         }
         Ok(())
     }

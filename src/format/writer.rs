@@ -7,17 +7,30 @@ use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
-/// Writes a `.mlbvh` file: blocks first, as they are built, then
-/// [`Writer::finish`] with the top-level tree. Until `finish` returns, the
-/// data lives in a temporary file beside the target, removed on error or
-/// drop.
+/// Writes a `.mlbvh` file: [`Writer::reserve`] room for the header, the
+/// top-level tree and the block table (their sizes follow from the block
+/// count), then the blocks as they are built, then [`Writer::finish`]
+/// fills in the reserved part. Until `finish` returns, the data lives in a
+/// temporary file beside the target, removed on error or drop.
 pub struct Writer {
     path: PathBuf,
     tmp: PathBuf,
     out: Option<BufWriter<File>>,
     pos: u64,
+    blocks: Option<u32>,
     entries: Vec<BlockEntry>,
     references: u64,
+}
+
+/// Nodes of the top-level tree over `blocks` blocks.
+pub fn top_nodes(blocks: u32) -> u64 {
+    (2 * blocks as u64).saturating_sub(1)
+}
+
+/// Where block sections start in a file of `blocks` blocks: after the
+/// header, the top-level tree and the table, on a 4 KiB boundary.
+pub fn blocks_start(blocks: u32) -> u64 {
+    (256 + 32 * top_nodes(blocks) + 64 * blocks as u64).next_multiple_of(ALIGN)
 }
 
 impl Writer {
@@ -27,9 +40,15 @@ impl Writer {
         let name = path.file_name().ok_or_else(|| Error::io(&path, std::io::Error::other("not a file path")))?;
         let tmp = path.with_file_name(format!("{}.tmp-{}", name.to_string_lossy(), std::process::id()));
         let file = File::create(&tmp).map_err(|e| Error::io(&path, e))?;
-        let mut w = Writer { path, tmp, out: Some(BufWriter::with_capacity(4 << 20, file)), pos: 0, entries: Vec::new(), references: 0 };
-        w.write(&[0u8; ALIGN as usize])?;
-        Ok(w)
+        Ok(Writer { path, tmp, out: Some(BufWriter::with_capacity(4 << 20, file)), pos: 0, blocks: None, entries: Vec::new(), references: 0 })
+    }
+
+    /// Reserves the header, top-level tree and table for `blocks` blocks;
+    /// call once, before the first [`Writer::add_block`].
+    pub fn reserve(&mut self, blocks: u32) -> Result<()> {
+        assert!(self.blocks.is_none() && self.pos == 0, "reserve is called once, first");
+        self.blocks = Some(blocks);
+        self.write(&vec![0u8; blocks_start(blocks) as usize])
     }
 
     fn write(&mut self, bytes: &[u8]) -> Result<()> {
@@ -41,6 +60,8 @@ impl Writer {
 
     /// Appends one block's tree; blocks are numbered in the order written.
     pub fn add_block(&mut self, nodes: &[Node], tris: &[BlockTriangle]) -> Result<u32> {
+        let reserved = self.blocks.expect("reserve comes before add_block");
+        assert!((self.entries.len() as u32) < reserved, "more blocks than reserved");
         let offset = self.pos;
         let nb = bytemuck::cast_slice::<Node, u8>(nodes);
         let tb = bytemuck::cast_slice::<BlockTriangle, u8>(tris);
@@ -80,12 +101,13 @@ impl Writer {
     /// renames the file into place. `header` supplies the counts and
     /// options; offsets, checksums and block counts are filled in here.
     pub fn finish(mut self, top: &[Node], mut header: Header) -> Result<u64> {
-        let top_offset = self.pos;
+        let blocks = self.blocks.expect("reserve comes before finish");
+        assert_eq!(self.entries.len() as u32, blocks, "every reserved block is written");
+        assert_eq!(top.len() as u64, top_nodes(blocks), "one top-level leaf a block");
+        let top_offset = 256u64;
         let top_bytes = bytemuck::cast_slice::<Node, u8>(top).to_vec();
-        self.write(&top_bytes)?;
-        let table_offset = self.pos;
+        let table_offset = top_offset + top_bytes.len() as u64;
         let table = bytemuck::cast_slice::<BlockEntry, u8>(&self.entries).to_vec();
-        self.write(&table)?;
         header.magic = MAGIC;
         header.version = VERSION;
         header.blocks = self.entries.len() as u32;
@@ -103,6 +125,8 @@ impl Writer {
         let mut file = out.into_inner().map_err(|e| io(e.into_error()))?;
         file.seek(SeekFrom::Start(0)).map_err(io)?;
         file.write_all(bytemuck::bytes_of(&header)).map_err(io)?;
+        file.write_all(&top_bytes).map_err(io)?;
+        file.write_all(&table).map_err(io)?;
         file.sync_all().map_err(io)?;
         drop(file);
         std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
