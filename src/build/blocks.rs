@@ -33,6 +33,7 @@
 //!   one task per reference: 176 B;
 //! - nodes (32 B, at most 2 per reference): 64 B;
 //! - side flags and per-task counts for the prefix sums: 24 B;
+//!
 //! that is 48 + 1.3 × 360 = 516 B a triangle (520 here, for scan scratch),
 //! plus the readback staging buffer (1/16 of the budget, 64 KiB to 4 MiB)
 //! and 64 KiB of parameters. A 16 MiB budget holds blocks of up to 30,121
