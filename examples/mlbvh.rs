@@ -264,7 +264,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let bytes: Vec<u64> = b.iter().map(|e| e.length).collect();
             let (tmin, tmax) = (tri.iter().min().copied().unwrap_or(0), tri.iter().max().copied().unwrap_or(0));
             let (bmin, bmax) = (bytes.iter().min().copied().unwrap_or(0), bytes.iter().max().copied().unwrap_or(0));
-            let top_depth = depth(f.top());
+            let top_depth = mlbvh::bvh::depth(f.top());
             let depths: Vec<u32> = b.iter().map(|e| e.depth).collect();
             let (dmin, dmax) = (depths.iter().min().copied().unwrap_or(0), depths.iter().max().copied().unwrap_or(0));
             let dmean = depths.iter().map(|&d| d as f64).sum::<f64>() / depths.len().max(1) as f64;
@@ -294,20 +294,6 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             Ok(())
         }
     }
-}
-
-fn depth(nodes: &[mlbvh::bvh::Node]) -> usize {
-    let mut best = 0;
-    let mut stack = vec![(0usize, 0usize)];
-    while let Some((i, d)) = stack.pop() {
-        let Some(n) = nodes.get(i) else { continue };
-        best = best.max(d);
-        if !n.is_leaf() {
-            stack.push((n.first as usize, d + 1));
-            stack.push((n.first as usize + 1, d + 1));
-        }
-    }
-    best
 }
 
 /// A one-line progress display on stderr, only when it is a terminal.

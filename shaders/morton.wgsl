@@ -3,6 +3,7 @@
 // pairs for the sort. The arithmetic matches `build::morton` exactly.
 #include "common.wgsl"
 #include "centroid.wgsl"
+#include "morton_code.wgsl"
 
 struct Params {
     count: u32,
@@ -19,31 +20,6 @@ struct Params {
 @group(0) @binding(2) var<storage, read> ids: array<u32>;
 @group(0) @binding(3) var<storage, read_write> keys: array<vec2<u32>>;
 @group(0) @binding(4) var<storage, read_write> vals: array<u32>;
-
-fn quantise(c: vec3<f32>) -> vec3<u32> {
-    let d = (c * params.pre - params.lo.xyz) * params.scale.xyz;
-    return vec3<u32>(clamp(d, vec3<f32>(0.0), vec3<f32>(2097151.0)));
-}
-
-// Bit b of axis x goes to code bit 3b+2, y to 3b+1, z to 3b.
-fn interleave(q: vec3<u32>) -> vec2<u32> {
-    var lo = 0u;
-    var hi = 0u;
-    for (var b = 0u; b < 21u; b = b + 1u) {
-        let bits = ((q.x >> b) & 1u) << 2u | ((q.y >> b) & 1u) << 1u | ((q.z >> b) & 1u);
-        let p = 3u * b;
-        if p + 2u < 32u {
-            lo = lo | (bits << p);
-        } else if p >= 32u {
-            hi = hi | (bits << (p - 32u));
-        } else {
-            // b = 10: bits 30, 31 in lo, bit 32 in hi.
-            lo = lo | ((bits & 3u) << p);
-            hi = hi | (bits >> 2u);
-        }
-    }
-    return vec2<u32>(lo, hi);
-}
 
 @compute @workgroup_size(256)
 fn main(

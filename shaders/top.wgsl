@@ -7,6 +7,7 @@
 // `refit`: each leaf folds its box into every ancestor with atomic min/max
 // on order-preserving integer encodings. `finish`: decodes those boxes.
 #include "common.wgsl"
+#include "morton_code.wgsl"
 
 struct Params {
     n: u32,
@@ -35,29 +36,6 @@ struct Node {
 @group(0) @binding(4) var<storage, read_write> nodes: array<Node>;
 @group(0) @binding(5) var<storage, read_write> slot_of: array<u32>;
 @group(0) @binding(6) var<storage, read_write> acc: array<atomic<u32>>;
-
-fn quantise(c: vec3<f32>) -> vec3<u32> {
-    let d = (c * params.pre - params.lo.xyz) * params.scale.xyz;
-    return vec3<u32>(clamp(d, vec3<f32>(0.0), vec3<f32>(2097151.0)));
-}
-
-fn interleave(q: vec3<u32>) -> vec2<u32> {
-    var lo = 0u;
-    var hi = 0u;
-    for (var b = 0u; b < 21u; b = b + 1u) {
-        let bits = ((q.x >> b) & 1u) << 2u | ((q.y >> b) & 1u) << 1u | ((q.z >> b) & 1u);
-        let p = 3u * b;
-        if p + 2u < 32u {
-            lo = lo | (bits << p);
-        } else if p >= 32u {
-            hi = hi | (bits << (p - 32u));
-        } else {
-            lo = lo | ((bits & 3u) << p);
-            hi = hi | (bits >> 2u);
-        }
-    }
-    return vec2<u32>(lo, hi);
-}
 
 @compute @workgroup_size(256)
 fn codes(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {

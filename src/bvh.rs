@@ -114,6 +114,21 @@ pub fn sah_sums(nodes: &[Node]) -> (f64, f64) {
     (inner, leaf)
 }
 
+/// Depth of the deepest leaf reachable from node 0 (root = 0); 0 for an
+/// empty tree. Links past the end are ignored.
+pub fn depth(nodes: &[Node]) -> usize {
+    let mut best = 0;
+    let mut stack = vec![(0usize, 0usize)];
+    while let Some((i, d)) = stack.pop() {
+        let Some(n) = nodes.get(i) else { continue };
+        best = best.max(d);
+        if !n.is_leaf() && d < nodes.len() {
+            stack.extend([(n.first as usize, d + 1), (n.first as usize + 1, d + 1)]);
+        }
+    }
+    best
+}
+
 /// Statistics of a valid tree.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct TreeStats {

@@ -83,7 +83,7 @@ impl Writer {
             triangles: ids.len() as u32,
             references: tris.len() as u32,
             nodes: nodes.len() as u32,
-            depth: depth(nodes),
+            depth: crate::bvh::depth(nodes) as u32,
             min: root.min.to_array(),
             max: root.max.to_array(),
             checksum: h.digest(),
@@ -145,18 +145,4 @@ impl Drop for Writer {
             let _ = std::fs::remove_file(&self.tmp);
         }
     }
-}
-
-/// Depth of the deepest leaf (root = 0); 0 for an empty tree.
-pub(crate) fn depth(nodes: &[Node]) -> u32 {
-    let mut best = 0;
-    let mut stack = vec![(0usize, 0u32)];
-    while let Some((i, d)) = stack.pop() {
-        let Some(n) = nodes.get(i) else { continue };
-        best = best.max(d);
-        if !n.is_leaf() {
-            stack.extend([(n.first as usize, d + 1), (n.first as usize + 1, d + 1)]);
-        }
-    }
-    best
 }

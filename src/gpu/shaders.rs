@@ -1,7 +1,7 @@
 //! The WGSL sources, their bindings and entry points, declared once.
 //!
 //! Each pass lives in `shaders/<name>.wgsl`; shared code in
-//! `common.wgsl` / `centroid.wgsl` is pulled in by `#include "file"`
+//! `common.wgsl` / `centroid.wgsl` / `morton_code.wgsl` is pulled in by `#include "file"`
 //! lines, resolved here (a tiny preprocessor, as vello does).
 
 use super::kernel::Binding::{self, ReadOnly as R, ReadWrite as W, Uniform as U};
@@ -29,6 +29,7 @@ fn raw(name: &str) -> Option<&'static str> {
     Some(match name {
         "common.wgsl" => include_str!("../../shaders/common.wgsl"),
         "centroid.wgsl" => include_str!("../../shaders/centroid.wgsl"),
+        "morton_code.wgsl" => include_str!("../../shaders/morton_code.wgsl"),
         "bounds.wgsl" => include_str!("../../shaders/bounds.wgsl"),
         "morton.wgsl" => include_str!("../../shaders/morton.wgsl"),
         "scan.wgsl" => include_str!("../../shaders/scan.wgsl"),
