@@ -5,7 +5,7 @@ fn main() {
     let mut tris = Vec::new();
     let mut ids = Vec::new();
     scene.for_each_chunk(&mut |c| { tris.extend_from_slice(c.triangles); ids.extend_from_slice(c.ids); Ok(()) }).unwrap();
-    let opt = mlbvh::build::sbvh::SbvhOptions::default();
+    let opt = mlbvh::build::sbvh::SbvhOptions { alpha: std::env::var("ALPHA").map(|a| a.parse().unwrap()).unwrap_or(1e-4), ..Default::default() };
     let t = std::time::Instant::now();
     let cpu = mlbvh::build::sbvh::build_cpu(&tris, &ids, &opt);
     let dc = t.elapsed().as_secs_f64();

@@ -100,15 +100,24 @@ impl Aabb {
 pub fn sah(nodes: &[Node]) -> f64 {
     let Some(root) = nodes.first() else { return 0.0 };
     let (inner, leaf) = sah_sums(nodes);
-    let a = root.aabb().half_area() as f64;
+    let a = half_area_f64(&root.aabb());
     if a > 0.0 { (inner + leaf) / a } else { 0.0 }
+}
+
+/// Half area in f64, so scenes near f32's range still get a finite SAH.
+pub fn half_area_f64(b: &Aabb) -> f64 {
+    if b.is_empty() {
+        return 0.0;
+    }
+    let d = b.max.as_dvec3() - b.min.as_dvec3();
+    d.x * d.y + d.y * d.z + d.z * d.x
 }
 
 /// `(ΣA_inner, ΣN·A_leaf)` in absolute half areas, for combining trees.
 pub fn sah_sums(nodes: &[Node]) -> (f64, f64) {
     let (mut inner, mut leaf) = (0.0f64, 0.0f64);
     for n in nodes {
-        let a = n.aabb().half_area() as f64;
+        let a = half_area_f64(&n.aabb());
         if n.is_leaf() { leaf += a * n.count as f64 } else { inner += a }
     }
     (inner, leaf)

@@ -122,6 +122,7 @@ fn gpu_sbvh_equals_cpu_twin() {
         vec![tri(Vec3::splat(2.0), 1.0); 300],
         (0..2000).map(|i| tri(Vec3::new(i as f32, 0.0, 0.0), 0.5)).collect(),
         (0..2000).map(|i| Triangle::new(Vec3::new(0.0, i as f32, 0.0), Vec3::new(1000.0, i as f32 + 0.5, 0.0), Vec3::new(500.0, i as f32, 1.0))).collect(),
+        (0..3000).map(|i| tri(Vec3::new((i % 3) as f32 * 3e37, 1e-30 * i as f32, -2e38), 1e36)).collect(),
     ];
     for (k, t) in synthetic.into_iter().enumerate() {
         let ids = (0..t.len() as u32).collect();

@@ -83,8 +83,8 @@ pub fn checksum(bytes: &[u8]) -> u64 {
 /// block's `(ΣA_inner, ΣN·A_leaf)` from [`crate::bvh::sah_sums`].
 pub fn mlbvh_sah(top: &[Node], blocks: &[(f64, f64)]) -> f64 {
     let Some(root) = top.first() else { return 0.0 };
-    let a = root.aabb().half_area() as f64;
-    let top_inner: f64 = top.iter().filter(|n| !n.is_leaf()).map(|n| n.aabb().half_area() as f64).sum();
+    let a = crate::bvh::half_area_f64(&root.aabb());
+    let top_inner: f64 = top.iter().filter(|n| !n.is_leaf()).map(|n| crate::bvh::half_area_f64(&n.aabb())).sum();
     let (inner, leaf) = blocks.iter().fold((0.0, 0.0), |(i, l), b| (i + b.0, l + b.1));
     if a > 0.0 { (top_inner + inner + leaf) / a } else { 0.0 }
 }
