@@ -275,9 +275,11 @@ fn init_refs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     refs[i] = Ref(min(min(a, b), c), i, max(max(a, b), c), 0u);
 }
 
-const WG: u32 = 64u;
+// Threads of a `decide` workgroup; the host compiles a narrow variant for
+// levels of small tasks. The result does not depend on it.
+override WG: u32 = 64u;
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(WG)
 fn decide(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -299,8 +301,8 @@ fn decide(
         atomicStore(&w_enter[k], 0u);
         atomicStore(&w_exit[k], 0u);
     }
-    if lid < 12u {
-        atomicStore(&w_box[lid], select(0u, EMPTY_MIN, lid % 6u < 3u));
+    for (var k = lid; k < 12u; k = k + WG) {
+        atomicStore(&w_box[k], select(0u, EMPTY_MIN, k % 6u < 3u));
     }
     workgroupBarrier();
     for (var i = first + lid; i < end; i = i + WG) {

@@ -460,6 +460,7 @@ pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], o
     let nodes = ctx.buffer(stage, 2 * r * 32)?;
     let k = ctx.kernel("sbvh")?;
     let min_overlap = opt.alpha * root_bounds.half_area();
+    let narrow = if ctx.subgroup_size().unwrap_or(32) <= 8 { "decide@8" } else { "decide@32" };
     let (mut n_tasks, mut n_refs) = (1u64, n as u64);
     let (mut leaf_total, mut node_total) = (0u64, 1u64);
     let mut level = 0u32;
@@ -496,7 +497,10 @@ pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], o
         }
         let per_task = GpuContext::groups(n_tasks, 256);
         let per_ref = GpuContext::groups(n_refs, 256);
-        ctx.dispatch(&mut enc, &k, "decide", &b, n_tasks as u32)?;
+        // Levels of small tasks (under 256 references on average) use
+        // workgroups one subgroup wide; the result is the same.
+        let decide = if n_refs < 256 * n_tasks { narrow } else { "decide" };
+        ctx.dispatch(&mut enc, &k, decide, &b, n_tasks as u32)?;
         scan::record_at(ctx, &mut enc, &tcount, 0, n_tasks + 1, &mut keep)?;
         ctx.dispatch(&mut enc, &k, "choose", &b, per_task)?;
         ctx.dispatch(&mut enc, &k, "mark", &b, per_ref)?;

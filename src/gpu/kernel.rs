@@ -59,15 +59,21 @@ impl Kernel {
             label: Some(name),
             source: wgpu::ShaderSource::Wgsl(source.into()),
         });
+        // "name@N" is entry `name` with the override constant WG = N.
         let pipelines = entries
             .iter()
             .map(|&e| {
+                let (entry, wg) = match e.split_once('@') {
+                    Some((n, w)) => (n, w.parse::<f64>().ok()),
+                    None => (e, None),
+                };
+                let constants: Vec<(&str, f64)> = wg.map(|w| ("WG", w)).into_iter().collect();
                 let p = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                     label: Some(e),
                     layout: Some(&pl),
                     module: &module,
-                    entry_point: Some(e),
-                    compilation_options: Default::default(),
+                    entry_point: Some(entry),
+                    compilation_options: wgpu::PipelineCompilationOptions { constants: &constants, ..Default::default() },
                     cache: None,
                 });
                 (e, p)

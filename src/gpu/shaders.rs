@@ -22,7 +22,7 @@ pub const ALL: &[Spec] = &[
     Spec { name: "sort", bindings: &[U, R, R, W, W, W], entries: &["histogram", "scatter"] },
     Spec { name: "blocks", bindings: &[U, R, W, W, W, W], entries: &["split_levels", "flag", "compact"] },
     Spec { name: "top", bindings: &[U, R, W, W, W, W, W], entries: &["codes", "radix", "refit", "finish"] },
-    Spec { name: "sbvh", bindings: &[U, R, W, W, W, W, W, W, W], entries: &["init_refs", "decide", "choose", "mark", "finalize", "emit", "scatter"] },
+    Spec { name: "sbvh", bindings: &[U, R, W, W, W, W, W, W, W], entries: &["init_refs", "decide", "decide@8", "decide@32", "choose", "mark", "finalize", "emit", "scatter"] },
 ];
 
 fn raw(name: &str) -> Option<&'static str> {
