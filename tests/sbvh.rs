@@ -141,3 +141,15 @@ fn gpu_sbvh_equals_cpu_twin() {
     }
     assert!(ctx.budget().peak() <= 512 << 20);
 }
+
+/// A block too large for the adapter's bindings is a typed error, not a
+/// wgpu validation failure.
+#[test]
+fn gpu_sbvh_refuses_a_block_beyond_one_binding() {
+    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { max_binding_bytes: Some(1 << 20), ..Default::default() }) else { return };
+    let (tris, ids) = load("good/dragon_vrip_res4.ply.gz");
+    match mlbvh::build::sbvh::build_gpu(&ctx, &tris, &ids, &SbvhOptions::default()) {
+        Err(mlbvh::Error::InvalidOption { name: "block size", what }) => assert!(what.contains("binding"), "{what}"),
+        other => panic!("expected a block-size error, got {:?}", other.map(|t| t.nodes.len())),
+    }
+}

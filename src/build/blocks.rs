@@ -37,7 +37,8 @@
 //! that is 48 + 1.3 × 360 = 516 B a triangle (520 here, for scan scratch),
 //! plus the readback staging buffer (1/16 of the budget, 64 KiB to 4 MiB)
 //! and 64 KiB of parameters. A 16 MiB budget holds blocks of up to 30,121
-//! triangles. The estimate is an upper bound: the build charges what it
+//! triangles. Whatever the budget, a block holds at most 716,975 triangles,
+//! so that the SBVH's largest buffer fits one 128 MiB binding. The estimate is an upper bound: the build charges what it
 //! really allocates to the same budget and fails, rather than overrun it.
 
 use crate::error::Result;
@@ -50,6 +51,12 @@ use crate::gpu::{GpuBuffer, GpuContext, scan};
 pub struct WorkingSet {
     pub fixed_bytes: u64,
     pub bytes_per_triangle: u64,
+    /// Most triangles a block may hold whatever the budget: the SBVH's
+    /// largest buffer (a 144 B decision per reference, 1.3 references a
+    /// triangle) must fit one 128 MiB storage binding, WebGPU's default
+    /// and lavapipe's limit. The same on every backend, so blockings stay
+    /// comparable.
+    pub max_triangles: u64,
 }
 
 impl Default for WorkingSet {
@@ -57,6 +64,7 @@ impl Default for WorkingSet {
         WorkingSet {
             fixed_bytes: 64 << 10,
             bytes_per_triangle: 520,
+            max_triangles: crate::build::sbvh::max_block_triangles(128 << 20, &Default::default()),
         }
     }
 }
@@ -69,7 +77,7 @@ impl WorkingSet {
     /// Most triangles a block may hold within `budget` bytes (at least 1).
     pub fn capacity(&self, budget: u64) -> u64 {
         let fixed = self.fixed_bytes + crate::gpu::staging_bytes_for(budget);
-        (budget.saturating_sub(fixed) / self.bytes_per_triangle.max(1)).max(1)
+        (budget.saturating_sub(fixed) / self.bytes_per_triangle.max(1)).clamp(1, self.max_triangles.max(1))
     }
 }
 
@@ -417,5 +425,10 @@ mod tests {
         // The estimate covers what the SBVH really allocates.
         let o = crate::build::sbvh::SbvhOptions::default();
         assert!(crate::build::sbvh::gpu_bytes(30_121, &o) + crate::gpu::staging_bytes_for(16 << 20) <= w.bytes(30_121, 16 << 20));
+        // Large budgets: blocks stop where the SBVH's buffers reach one binding.
+        let big = w.capacity(4 << 30);
+        assert_eq!(big, w.max_triangles);
+        assert!(big as f64 * 1.3 * 144.0 <= (128u64 << 20) as f64);
+        assert!((big + 1) as f64 * 1.3 * 144.0 > (128u64 << 20) as f64 - 144.0);
     }
 }

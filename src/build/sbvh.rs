@@ -393,6 +393,16 @@ pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
     48 * n + r * (2 * 32 + 2 * 16 + DECISION_BYTES + 32 + 2 * 32) + 8 * (r + 1) + 4 * (4 * (r + 1) + 4) + 4096
 }
 
+/// Most triangles a block may have for [`build_gpu`]'s largest buffer (the
+/// decisions, one per possible task) to fit a `binding`-byte binding.
+pub fn max_block_triangles(binding: u64, opt: &SbvhOptions) -> u64 {
+    let mut n = (binding as f64 / (DECISION_BYTES as f64 * opt.split_budget.max(1.0) as f64)) as u64;
+    while n > 1 && max_refs(n as usize, opt) as u64 * DECISION_BYTES > binding {
+        n -= 1;
+    }
+    n
+}
+
 /// Bytes of one task's decision record in `sbvh.wgsl`.
 const DECISION_BYTES: u64 = 144;
 
@@ -447,6 +457,17 @@ pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], o
     }
     let r = max_refs(n, opt) as u64;
     let stage = "sbvh";
+    if r * DECISION_BYTES > ctx.max_binding_bytes() {
+        return Err(crate::Error::InvalidOption {
+            name: "block size",
+            what: format!(
+                "a block of {n} triangles needs {} bytes in one binding, over this adapter's {} (at most {} triangles)",
+                r * DECISION_BYTES,
+                ctx.max_binding_bytes(),
+                max_block_triangles(ctx.max_binding_bytes(), opt)
+            ),
+        });
+    }
     let rows: Vec<BlockTriangle> = tris.iter().zip(ids).map(|(t, &id)| BlockTriangle::new(t, id)).collect();
     let tri_buf = ctx.upload(stage, bytemuck::cast_slice(&rows))?;
     let refs = ctx.buffer(stage, 2 * r * 32)?;
