@@ -40,6 +40,7 @@ pub mod error;
 pub mod format;
 pub mod gpu;
 pub mod scene;
+pub mod trace;
 
 pub use error::{Error, Result};
 /// The wgpu this crate is built on, for callers that hand it their own device.

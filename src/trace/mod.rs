@@ -1,0 +1,166 @@
+//! Tracing rays through a `.mlbvh` file (paper §3): the two-phase
+//! traversal. So far the CPU twin ([`cpu`]); the WGSL passes follow the same
+//! phases.
+//!
+//! 1. **Top-level pass:** every ray traverses the top-level tree and emits a
+//!    [`Record`] `(ray, block, t_entry)` for each block box it enters.
+//! 2. **Clustering:** records sorted by block (then ray), the paper's
+//!    "beams": each block is loaded once per batch.
+//! 3. **Block pass:** block by block (from a RAM cache with its own budget,
+//!    every read checksum-verified), each record's ray traverses the
+//!    block's tree. Closest hit keeps the nearest t, triangle id and
+//!    barycentrics; a record whose `t_entry` is beyond the ray's current
+//!    hit is skipped and counted. Any hit stops a ray at its first hit and
+//!    skips its remaining records.
+//!
+//! **Intersection:** the watertight test of Woop, Benthin and Wald (JCGT
+//! 2013) in f32, without its f64 fallback on exact edge hits (a GPU may
+//! lack f64): watertight up to those exact zeros, and identical on every
+//! backend that rounds f32 the same way.
+
+pub mod cpu;
+
+use glam::Vec3;
+
+/// A ray: 32 bytes, `ox oy oz tmin dx dy dz tmax` as f32 (the ray file
+/// layout). The direction need not be normalised; t is in its units.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Ray {
+    pub origin: [f32; 3],
+    pub tmin: f32,
+    pub dir: [f32; 3],
+    pub tmax: f32,
+}
+const _: () = assert!(std::mem::size_of::<Ray>() == 32);
+
+impl Ray {
+    pub fn new(origin: Vec3, dir: Vec3, tmin: f32, tmax: f32) -> Ray {
+        Ray { origin: origin.to_array(), tmin, dir: dir.to_array(), tmax }
+    }
+    pub fn origin(&self) -> Vec3 {
+        Vec3::from_array(self.origin)
+    }
+    pub fn dir(&self) -> Vec3 {
+        Vec3::from_array(self.dir)
+    }
+    /// A ray that can be traced: finite components, a non-zero direction
+    /// and `0 <= tmin <= tmax` (tmax may be +inf).
+    pub fn is_valid(&self) -> bool {
+        self.origin.iter().chain(&self.dir).all(|c| c.is_finite())
+            && self.dir() != Vec3::ZERO
+            && self.tmin >= 0.0
+            && self.tmin <= self.tmax
+            && !self.tmax.is_nan()
+    }
+}
+
+/// A hit: 16 bytes, `t` (+inf on a miss), `tri` (original triangle id,
+/// `u32::MAX` on a miss), `u`, `v` (barycentrics: the hit point is
+/// `(1-u-v)·v0 + u·v1 + v·v2`; 0 on a miss) — the hit file layout.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Hit {
+    pub t: f32,
+    pub tri: u32,
+    pub u: f32,
+    pub v: f32,
+}
+const _: () = assert!(std::mem::size_of::<Hit>() == 16);
+
+impl Hit {
+    pub const MISS: Hit = Hit { t: f32::INFINITY, tri: u32::MAX, u: 0.0, v: 0.0 };
+    pub fn is_hit(&self) -> bool {
+        self.tri != u32::MAX
+    }
+}
+
+impl Default for Hit {
+    fn default() -> Self {
+        Hit::MISS
+    }
+}
+
+/// Closest hit or any hit (occlusion).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Query {
+    Closest,
+    Any,
+}
+
+/// A top-level record: ray `ray` enters block `block` at `t_entry`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct Record {
+    pub ray: u32,
+    pub block: u32,
+    pub t_entry: f32,
+    pub _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<Record>() == 16);
+
+/// What a trace did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct TraceStats {
+    pub rays: u64,
+    pub hits: u64,
+    /// Rays refused as invalid (reported as misses).
+    pub invalid_rays: u64,
+    pub records: u64,
+    /// Records skipped: the ray's hit was already nearer than the block.
+    pub records_skipped: u64,
+    /// Blocks read from disk (a block evicted and needed again counts again).
+    pub block_reads: u64,
+    pub bytes_read: u64,
+    pub seconds_top: f64,
+    pub seconds_cluster: f64,
+    pub seconds_blocks: f64,
+}
+
+/// Ray / box slab test: the entry distance, if the ray's `[tmin, tmax]`
+/// meets the box.
+pub fn ray_box(origin: Vec3, inv_dir: Vec3, tmin: f32, tmax: f32, lo: Vec3, hi: Vec3) -> Option<f32> {
+    let t0 = (lo - origin) * inv_dir;
+    let t1 = (hi - origin) * inv_dir;
+    // NaN (0 × inf on a slab edge) must not open the interval: max/min
+    // ignore a NaN operand.
+    let near = t0.min(t1).max_element().max(tmin);
+    let far = t0.max(t1).min_element().min(tmax);
+    (near <= far).then_some(near)
+}
+
+/// Watertight ray/triangle test (Woop et al. 2013, f32). Returns
+/// `(t, u, v)` with `tmin <= t <= tmax`.
+pub fn ray_triangle(ray: &Ray, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
+    let d = ray.dir();
+    let kz = d.abs().max_position();
+    let mut kx = (kz + 1) % 3;
+    let mut ky = (kx + 1) % 3;
+    if d[kz] < 0.0 {
+        std::mem::swap(&mut kx, &mut ky);
+    }
+    let (sx, sy, sz) = (d[kx] / d[kz], d[ky] / d[kz], 1.0 / d[kz]);
+    let o = ray.origin();
+    let (a, b, c) = (v[0] - o, v[1] - o, v[2] - o);
+    let (ax, ay) = (a[kx] - sx * a[kz], a[ky] - sy * a[kz]);
+    let (bx, by) = (b[kx] - sx * b[kz], b[ky] - sy * b[kz]);
+    let (cx, cy) = (c[kx] - sx * c[kz], c[ky] - sy * c[kz]);
+    let u = cx * by - cy * bx;
+    let vv = ax * cy - ay * cx;
+    let w = bx * ay - by * ax;
+    if (u < 0.0 || vv < 0.0 || w < 0.0) && (u > 0.0 || vv > 0.0 || w > 0.0) {
+        return None;
+    }
+    let det = u + vv + w;
+    if det == 0.0 {
+        return None;
+    }
+    let (az, bz, cz) = (sz * a[kz], sz * b[kz], sz * c[kz]);
+    let t_scaled = u * az + vv * bz + w * cz;
+    let inv = 1.0 / det;
+    let t = t_scaled * inv;
+    if !(t >= ray.tmin && t <= ray.tmax) {
+        return None;
+    }
+    Some((t, vv * inv, w * inv))
+}

@@ -1,0 +1,166 @@
+//! The CPU tracer (two-phase traversal through a `.mlbvh`) against obvhs:
+//! random and camera rays, in core and paging through a small RAM budget,
+//! closest and any hit, and a corrupt block.
+
+mod common;
+
+use glam::{Vec3, Vec3A};
+use mlbvh::build::file::{BuildOptions, build_file};
+use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::format::MlbvhFile;
+use mlbvh::trace::cpu::{TraceOptions, trace};
+use mlbvh::trace::{Hit, Query, Ray};
+use mlbvh::{Scene, TriangleSource};
+use obvhs::ray::Ray as ORay;
+
+struct Rng(u64);
+impl Rng {
+    fn f(&mut self) -> f32 {
+        self.0 ^= self.0 << 13;
+        self.0 ^= self.0 >> 7;
+        self.0 ^= self.0 << 17;
+        (self.0 >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+/// The paper's random rays: origin uniform in the box, direction uniform
+/// on the sphere.
+fn random_rays(n: usize, lo: Vec3, hi: Vec3, seed: u64) -> Vec<Ray> {
+    let mut r = Rng(seed | 1);
+    (0..n)
+        .map(|_| {
+            let o = lo + Vec3::new(r.f(), r.f(), r.f()) * (hi - lo);
+            let z = 2.0 * r.f() - 1.0;
+            let phi = std::f32::consts::TAU * r.f();
+            let s = (1.0 - z * z).max(0.0).sqrt();
+            Ray::new(o, Vec3::new(s * phi.cos(), s * phi.sin(), z), 0.0, f32::INFINITY)
+        })
+        .collect()
+}
+
+/// A pinhole camera framing the box from the front.
+fn camera_rays(w: usize, h: usize, lo: Vec3, hi: Vec3) -> Vec<Ray> {
+    let c = (lo + hi) * 0.5;
+    let r = (hi - lo).length() * 0.5;
+    let eye = c + Vec3::new(0.3, 0.2, 1.0).normalize() * r * 2.5;
+    let f = (c - eye).normalize();
+    let right = f.cross(Vec3::Y).normalize();
+    let up = right.cross(f);
+    let tan = (0.5f32 * 40f32.to_radians()).tan();
+    let mut v = Vec::with_capacity(w * h);
+    for y in 0..h {
+        for x in 0..w {
+            let px = (2.0 * (x as f32 + 0.5) / w as f32 - 1.0) * tan;
+            let py = (1.0 - 2.0 * (y as f32 + 0.5) / h as f32) * tan;
+            v.push(Ray::new(eye, (f + right * px + up * py).normalize(), 0.0, f32::INFINITY));
+        }
+    }
+    v
+}
+
+fn obvhs_hits(scene: &Scene, rays: &[Ray]) -> Vec<(f32, u32)> {
+    let (mut tris, mut ids) = (Vec::new(), Vec::new());
+    scene
+        .for_each_chunk(&mut |c| {
+            tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
+                v0: Vec3A::from_array(t.v[0]),
+                v1: Vec3A::from_array(t.v[1]),
+                v2: Vec3A::from_array(t.v[2]),
+            }));
+            ids.extend_from_slice(c.ids);
+            Ok(())
+        })
+        .unwrap();
+    let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Default::default());
+    rays.iter()
+        .map(|r| {
+            let mut hit = obvhs::ray::RayHit::none();
+            let ray = ORay::new(Vec3A::from(r.origin()), Vec3A::from(r.dir()), r.tmin, r.tmax);
+            bvh.ray_traverse(ray, &mut hit, |ray, i| tris[bvh.primitive_indices[i] as usize].intersect(ray));
+            if hit.t < f32::INFINITY { (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize]) } else { (f32::INFINITY, u32::MAX) }
+        })
+        .collect()
+}
+
+/// Fraction of rays where mlbvh and obvhs agree: same hit/miss, t within
+/// 1e-4 relative, and the same triangle unless both hit at that t.
+fn agreement(mine: &[Hit], theirs: &[(f32, u32)]) -> f64 {
+    let ok = mine
+        .iter()
+        .zip(theirs)
+        .filter(|&(m, &(t, id))| match (m.is_hit(), id != u32::MAX) {
+            (false, false) => true,
+            (true, true) => (m.t - t).abs() <= 1e-4 * t.abs().max(1e-20),
+            _ => false,
+        })
+        .count();
+    ok as f64 / mine.len() as f64
+}
+
+fn build(scene: &Scene, name: &str) -> MlbvhFile {
+    let out = std::env::temp_dir().join(format!("mlbvh-trace-{}-{name}.mlbvh", std::process::id()));
+    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap();
+    MlbvhFile::open(&out).unwrap()
+}
+
+#[test]
+fn cpu_tracer_agrees_with_obvhs_in_core_and_paging() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let f = build(&scene, "dragon");
+    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+    let blocks = f.header().blocks as u64;
+    assert!(blocks >= 8);
+    for (kind, rays) in [("random", random_rays(200_000, lo, hi, 5)), ("camera", camera_rays(400, 400, lo, hi))] {
+        let theirs = obvhs_hits(&scene, &rays);
+        let (hits, stats) = trace(&f, &rays, &TraceOptions::default()).unwrap();
+        let a = agreement(&hits, &theirs);
+        assert!(a >= 0.9999, "{kind}: agreement {a}");
+        assert!(stats.hits > 1000, "{kind}: {} hits", stats.hits);
+        assert_eq!(stats.block_reads, blocks.min(stats.block_reads), "{kind}: in core every block is read once");
+        // A quarter of the file in RAM and small batches: blocks are read again.
+        let file_bytes = f.header().file_len;
+        let paged = TraceOptions { ram_budget: file_bytes / 4, batch: 20_000, ..Default::default() };
+        let (hits2, s2) = trace(&f, &rays, &paged).unwrap();
+        assert!(hits2 == hits, "{kind}: paging changed the hits");
+        assert!(s2.block_reads > blocks, "{kind}: {} reads of {blocks} blocks", s2.block_reads);
+        // Any hit: occluded exactly when the closest-hit query hits.
+        let (any, _) = trace(&f, &rays, &TraceOptions { query: Query::Any, ..Default::default() }).unwrap();
+        assert!(any.iter().zip(&hits).all(|(a, c)| a.is_hit() == c.is_hit()), "{kind}: any-hit occlusion differs");
+        eprintln!(
+            "{kind}: {} rays, {} hits, agreement {a:.6}, {} records ({} skipped), paging: {} block reads of {blocks}, {} bytes",
+            stats.rays, stats.hits, stats.records, stats.records_skipped, s2.block_reads, s2.bytes_read
+        );
+    }
+}
+
+#[test]
+fn invalid_rays_are_counted_misses_and_budgets_are_checked() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
+    let f = build(&scene, "small");
+    let good = Ray::new(Vec3::new(0.0, 0.1, 1.0), Vec3::NEG_Z, 0.0, f32::INFINITY);
+    let rays = [good, Ray::new(Vec3::NAN, Vec3::Z, 0.0, 1.0), Ray::new(Vec3::ZERO, Vec3::ZERO, 0.0, 1.0), Ray::new(Vec3::ZERO, Vec3::X, 2.0, 1.0)];
+    let (hits, stats) = trace(&f, &rays, &TraceOptions::default()).unwrap();
+    assert_eq!(stats.invalid_rays, 3);
+    assert!(hits[1..].iter().all(|h| *h == Hit::MISS));
+    let e = trace(&f, &rays, &TraceOptions { ram_budget: 10, ..Default::default() }).unwrap_err();
+    assert!(e.to_string().contains("RAM budget"), "{e}");
+}
+
+#[test]
+fn a_corrupt_block_is_an_error_naming_it_not_wrong_hits() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let f = build(&scene, "corrupt");
+    let path = f.path().to_path_buf();
+    let e = f.blocks()[2];
+    drop(f);
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes[(e.offset + 100) as usize] ^= 0x10;
+    std::fs::write(&path, &bytes).unwrap();
+    let f = MlbvhFile::open(&path).unwrap();
+    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+    match trace(&f, &random_rays(20_000, lo, hi, 9), &TraceOptions::default()) {
+        Err(mlbvh::Error::CorruptBlock { block, .. }) => assert_eq!(block, 2),
+        other => panic!("expected a corrupt-block error, got {:?}", other.map(|(_, s)| s)),
+    }
+}
