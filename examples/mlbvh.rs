@@ -67,6 +67,32 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Trace rays through a .mlbvh file (two-phase traversal) into a hit file.
+    Trace {
+        file: std::path::PathBuf,
+        /// Ray file: 32 bytes a ray, ox oy oz tmin dx dy dz tmax as f32.
+        #[arg(long, conflicts_with = "random")]
+        rays: Option<std::path::PathBuf>,
+        /// N random rays: origin uniform in the scene box, direction uniform on the sphere.
+        #[arg(long)]
+        random: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Hit file: 16 bytes a ray, t tri u v.
+        #[arg(short, long)]
+        output: std::path::PathBuf,
+        /// Any hit (occlusion) instead of closest hit.
+        #[arg(long)]
+        any: bool,
+        /// RAM for cached blocks.
+        #[arg(long, default_value = "1GiB", value_parser = parse_size)]
+        ram_budget: u64,
+        /// Where the tracer runs. It has no GPU pass yet: cpu only.
+        #[arg(long, default_value = "cpu")]
+        backend: Backend,
+        #[arg(long)]
+        json: bool,
+    },
     /// Check every checksum and every block's structure of a .mlbvh file.
     Verify {
         file: std::path::PathBuf,
@@ -280,6 +306,38 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     "block_depth": { "min": dmin, "max": dmax, "mean": dmean }, "max_depth": top_depth as u32 + dmax,
                     "scene": { "min": h.scene_min, "max": h.scene_max }, "sah": h.sah, "leaf_size": h.leaf_size,
                     "split_budget": h.split_budget, "gpu_budget": h.gpu_budget,
+                }));
+            }
+            Ok(())
+        }
+        Command::Trace { file, rays, random, seed, output, any, ram_budget, backend, json } => {
+            if backend != Backend::Cpu {
+                return Err(mlbvh::Error::InvalidOption { name: "backend", what: "the tracer has no GPU pass yet; use --backend cpu".into() });
+            }
+            let f = mlbvh::format::MlbvhFile::open(&file)?;
+            let h = *f.header();
+            let rays = match (rays, random) {
+                (Some(p), None) => mlbvh::trace::read_rays(&p)?,
+                (None, Some(n)) => mlbvh::trace::random_rays(n, glam::Vec3::from_array(h.scene_min), glam::Vec3::from_array(h.scene_max), seed),
+                _ => return Err(mlbvh::Error::InvalidOption { name: "rays", what: "give --rays FILE or --random N".into() }),
+            };
+            let query = if any { mlbvh::trace::Query::Any } else { mlbvh::trace::Query::Closest };
+            let t = Instant::now();
+            let (hits, st) = mlbvh::trace::cpu::trace(&f, &rays, &mlbvh::trace::cpu::TraceOptions { query, ram_budget, ..Default::default() })?;
+            let secs = t.elapsed().as_secs_f64();
+            mlbvh::trace::write_hits(&output, &hits)?;
+            let mrays = st.rays as f64 / secs / 1e6;
+            eprintln!(
+                "{}: {} rays, {} hits ({} invalid rays counted as misses), {mrays:.2} Mrays/s; {} records, {} skipped; {} block reads, {}",
+                file.display(), st.rays, st.hits, st.invalid_rays, st.records, st.records_skipped, st.block_reads, mib(st.bytes_read)
+            );
+            if json {
+                println!("{}", json!({
+                    "rays": st.rays, "hits": st.hits, "invalid_rays": st.invalid_rays, "mrays_per_s": mrays,
+                    "records": st.records, "records_skipped": st.records_skipped,
+                    "block_uploads": 0, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": 0,
+                    "peak_gpu_bytes": 0, "backend": "cpu",
+                    "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": 0.0, "total": secs },
                 }));
             }
             Ok(())

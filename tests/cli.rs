@@ -114,3 +114,40 @@ fn build_info_verify_and_a_corrupted_block() {
     assert!(!out2.exists());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn trace_writes_a_hit_file_and_refuses_bad_ray_files() {
+    let dir = std::env::temp_dir().join(format!("mlbvh-cli-trace-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("d.mlbvh");
+    let scene = common::data("good/dragon_vrip_res4.ply.gz");
+    assert!(cli().args(["build", scene.to_str().unwrap(), "-o", file.to_str().unwrap(), "--backend", "cpu"]).output().unwrap().status.success());
+    let hits = dir.join("h.bin");
+    let out = cli().args(["trace", file.to_str().unwrap(), "--random", "20000", "-o", hits.to_str().unwrap(), "--json"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let j = json_of(&out);
+    for key in ["rays", "hits", "mrays_per_s", "records", "records_skipped", "block_uploads", "bytes_read", "bytes_uploaded", "peak_gpu_bytes", "backend", "seconds"] {
+        assert!(j.get(key).is_some(), "trace JSON lacks {key}");
+    }
+    assert_eq!(j["rays"], 20_000);
+    assert_eq!(std::fs::metadata(&hits).unwrap().len(), 20_000 * 16);
+    let bytes = std::fs::read(&hits).unwrap();
+    let h: Vec<mlbvh::trace::Hit> = bytemuck::pod_collect_to_vec(&bytes);
+    assert_eq!(h.iter().filter(|x| x.is_hit()).count() as u64, j["hits"].as_u64().unwrap());
+    // The same rays from a ray file give the same hits.
+    let f = mlbvh::format::MlbvhFile::open(&file).unwrap();
+    let (lo, hi) = (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
+    let rays = mlbvh::trace::random_rays(20_000, lo, hi, 1);
+    let rays_file = dir.join("r.bin");
+    std::fs::write(&rays_file, bytemuck::cast_slice::<mlbvh::trace::Ray, u8>(&rays)).unwrap();
+    let hits2 = dir.join("h2.bin");
+    assert!(cli().args(["trace", file.to_str().unwrap(), "--rays", rays_file.to_str().unwrap(), "-o", hits2.to_str().unwrap()]).output().unwrap().status.success());
+    assert!(std::fs::read(&hits2).unwrap() == bytes);
+    // A ray file that is not a whole number of rays: one line, exit 1.
+    std::fs::write(&rays_file, [0u8; 33]).unwrap();
+    let bad = cli().args(["trace", file.to_str().unwrap(), "--rays", rays_file.to_str().unwrap(), "-o", hits2.to_str().unwrap()]).output().unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("multiple of 32") && err.lines().count() == 1, "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -9,34 +9,9 @@ use mlbvh::build::file::{BuildOptions, build_file};
 use mlbvh::build::{BlockOptions, Device, NoProgress};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::cpu::{TraceOptions, trace};
-use mlbvh::trace::{Hit, Query, Ray};
+use mlbvh::trace::{Hit, Query, Ray, random_rays};
 use mlbvh::{Scene, TriangleSource};
 use obvhs::ray::Ray as ORay;
-
-struct Rng(u64);
-impl Rng {
-    fn f(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 7;
-        self.0 ^= self.0 << 17;
-        (self.0 >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
-
-/// The paper's random rays: origin uniform in the box, direction uniform
-/// on the sphere.
-fn random_rays(n: usize, lo: Vec3, hi: Vec3, seed: u64) -> Vec<Ray> {
-    let mut r = Rng(seed | 1);
-    (0..n)
-        .map(|_| {
-            let o = lo + Vec3::new(r.f(), r.f(), r.f()) * (hi - lo);
-            let z = 2.0 * r.f() - 1.0;
-            let phi = std::f32::consts::TAU * r.f();
-            let s = (1.0 - z * z).max(0.0).sqrt();
-            Ray::new(o, Vec3::new(s * phi.cos(), s * phi.sin(), z), 0.0, f32::INFINITY)
-        })
-        .collect()
-}
 
 /// A pinhole camera framing the box from the front.
 fn camera_rays(w: usize, h: usize, lo: Vec3, hi: Vec3) -> Vec<Ray> {

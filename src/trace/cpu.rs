@@ -156,7 +156,7 @@ fn trace_batch(
                 stats.records_skipped += 1;
                 continue;
             }
-            intersect_block(&block, &rays[rec.ray as usize], query, h);
+            intersect_block(&block, &rays[rec.ray as usize], query, h, &mut stack);
         }
     }
     stats.seconds_blocks += t.elapsed().as_secs_f64();
@@ -165,12 +165,13 @@ fn trace_batch(
 
 /// Traverses one block's tree, improving `hit`. Equal distances keep the
 /// smaller triangle id, so the result does not depend on block order.
-fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit) {
+fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &mut Vec<usize>) {
     if b.nodes.is_empty() {
         return;
     }
     let (o, inv) = (r.origin(), r.dir().recip());
-    let mut stack = vec![0usize];
+    stack.clear();
+    stack.push(0);
     while let Some(n) = stack.pop() {
         let node = &b.nodes[n];
         let tmax = hit.t.min(r.tmax);

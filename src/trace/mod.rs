@@ -164,3 +164,41 @@ pub fn ray_triangle(ray: &Ray, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
     }
     Some((t, vv * inv, w * inv))
 }
+
+/// The paper's random rays: origin uniform in the box `[lo, hi]`,
+/// direction uniform on the sphere; deterministic for a seed.
+pub fn random_rays(n: usize, lo: Vec3, hi: Vec3, seed: u64) -> Vec<Ray> {
+    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    let mut f = move || {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        (x >> 40) as f32 / (1u64 << 24) as f32
+    };
+    (0..n)
+        .map(|_| {
+            let o = lo + Vec3::new(f(), f(), f()) * (hi - lo);
+            let z = 2.0 * f() - 1.0;
+            let phi = std::f32::consts::TAU * f();
+            let s = (1.0 - z * z).max(0.0).sqrt();
+            Ray::new(o, Vec3::new(s * phi.cos(), s * phi.sin(), z), 0.0, f32::INFINITY)
+        })
+        .collect()
+}
+
+/// Reads a ray file (32 bytes a ray, see [`Ray`]).
+pub fn read_rays(path: &std::path::Path) -> crate::Result<Vec<Ray>> {
+    let bytes = std::fs::read(path).map_err(|e| crate::Error::io(path, e))?;
+    if bytes.len() % 32 != 0 {
+        return Err(crate::Error::Mesh {
+            path: path.to_path_buf(),
+            what: format!("ray file is {} bytes, not a multiple of 32 (ox oy oz tmin dx dy dz tmax as f32)", bytes.len()),
+        });
+    }
+    Ok(bytemuck::pod_collect_to_vec(&bytes))
+}
+
+/// Writes a hit file (16 bytes a ray, see [`Hit`]).
+pub fn write_hits(path: &std::path::Path, hits: &[Hit]) -> crate::Result<()> {
+    std::fs::write(path, bytemuck::cast_slice::<Hit, u8>(hits)).map_err(|e| crate::Error::io(path, e))
+}
