@@ -139,3 +139,30 @@ fn a_corrupt_block_is_an_error_naming_it_not_wrong_hits() {
         other => panic!("expected a corrupt-block error, got {:?}", other.map(|(_, s)| s)),
     }
 }
+
+/// The WGSL tracer against the CPU twin and obvhs, closest and any hit,
+/// with blocks paged through a RAM budget of a quarter of the file.
+#[test]
+fn gpu_tracer_agrees_with_cpu_and_obvhs() {
+    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 256 << 20, ..Default::default() }) else { return };
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let f = build(&scene, "gpu");
+    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+    let blocks = f.header().blocks as u64;
+    for (kind, rays) in [("random", random_rays(100_000, lo, hi, 17)), ("camera", camera_rays(256, 256, lo, hi))] {
+        let theirs = obvhs_hits(&scene, &rays);
+        let opts = TraceOptions { ram_budget: f.header().file_len / 4, batch: 40_000, ..Default::default() };
+        let (cpu, _) = trace(&f, &rays, &opts).unwrap();
+        let (gpu, gs) = mlbvh::trace::gpu::trace(&ctx, &f, &rays, &opts).unwrap();
+        let a = agreement(&gpu, &theirs);
+        assert!(a >= 0.9999, "{kind}: GPU vs obvhs agreement {a}");
+        let same = gpu.iter().zip(&cpu).filter(|(g, c)| g.tri == c.tri && (!c.is_hit() || (g.t - c.t).abs() <= 1e-5 * c.t.abs())).count();
+        assert!(same as f64 >= 0.9999 * rays.len() as f64, "{kind}: GPU vs CPU {same} of {}", rays.len());
+        assert!(gs.block_uploads > blocks, "{kind}: {} uploads of {blocks} blocks", gs.block_uploads);
+        assert!(ctx.budget().peak() <= 256 << 20);
+        let any_opts = TraceOptions { query: Query::Any, ..opts };
+        let (any, _) = mlbvh::trace::gpu::trace(&ctx, &f, &rays, &any_opts).unwrap();
+        assert!(any.iter().zip(&cpu).all(|(a, c)| a.is_hit() == c.is_hit()), "{kind}: GPU any-hit occlusion differs");
+        eprintln!("{kind}: GPU agreement with obvhs {a:.6}, with CPU {same}/{}; {} records, {} skipped, {} uploads", rays.len(), gs.records, gs.records_skipped, gs.block_uploads);
+    }
+}

@@ -22,6 +22,8 @@ pub const ALL: &[Spec] = &[
     Spec { name: "sort", bindings: &[U, R, R, W, W, W], entries: &["histogram", "scatter"] },
     Spec { name: "blocks", bindings: &[U, R, W, W, W, W], entries: &["split_levels", "flag", "compact"] },
     Spec { name: "top", bindings: &[U, R, W, W, W, W, W], entries: &["codes", "radix", "refit", "finish"] },
+    Spec { name: "trace_top", bindings: &[U, R, R, W, W, W, W, W], entries: &["count", "write"] },
+    Spec { name: "trace_block", bindings: &[U, R, R, R, R, R, W, W], entries: &["intersect"] },
     Spec { name: "sbvh", bindings: &[U, R, W, W, W, W, W, W, W], entries: &["init_refs", "decide", "decide@8", "decide@32", "choose", "mark", "finalize", "emit", "scatter"] },
 ];
 
@@ -37,6 +39,9 @@ fn raw(name: &str) -> Option<&'static str> {
         "blocks.wgsl" => include_str!("../../shaders/blocks.wgsl"),
         "top.wgsl" => include_str!("../../shaders/top.wgsl"),
         "sbvh.wgsl" => include_str!("../../shaders/sbvh.wgsl"),
+        "trace_common.wgsl" => include_str!("../../shaders/trace_common.wgsl"),
+        "trace_top.wgsl" => include_str!("../../shaders/trace_top.wgsl"),
+        "trace_block.wgsl" => include_str!("../../shaders/trace_block.wgsl"),
         _ => return None,
     })
 }

@@ -26,7 +26,7 @@ impl Default for TraceOptions {
 }
 
 /// An LRU cache of blocks within a byte budget.
-struct BlockCache<'f> {
+pub(crate) struct BlockCache<'f> {
     file: &'f MlbvhFile,
     budget: u64,
     held: u64,
@@ -36,8 +36,14 @@ struct BlockCache<'f> {
     bytes_read: u64,
 }
 
-impl BlockCache<'_> {
-    fn get(&mut self, b: u32) -> Result<Arc<BlockData>> {
+impl<'f> BlockCache<'f> {
+    pub(crate) fn new(file: &'f MlbvhFile, budget: u64) -> Self {
+        BlockCache { file, budget, held: 0, blocks: HashMap::new(), order: VecDeque::new(), reads: 0, bytes_read: 0 }
+    }
+    pub(crate) fn stats(&self) -> (u64, u64) {
+        (self.reads, self.bytes_read)
+    }
+    pub(crate) fn get(&mut self, b: u32) -> Result<Arc<BlockData>> {
         if let Some(d) = self.blocks.get(&b) {
             let d = d.clone();
             self.order.retain(|&x| x != b);
@@ -85,7 +91,7 @@ pub fn trace(file: &MlbvhFile, rays: &[Ray], options: &TraceOptions) -> Result<(
             what: format!("{} bytes is smaller than the largest block ({largest} bytes)", options.ram_budget),
         });
     }
-    let mut cache = BlockCache { file, budget: options.ram_budget, held: 0, blocks: HashMap::new(), order: VecDeque::new(), reads: 0, bytes_read: 0 };
+    let mut cache = BlockCache::new(file, options.ram_budget);
     let mut hits = vec![Hit::MISS; rays.len()];
     let mut stats = TraceStats { rays: rays.len() as u64, ..Default::default() };
     let batch = options.batch.max(1);

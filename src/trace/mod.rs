@@ -19,6 +19,7 @@
 //! backend that rounds f32 the same way.
 
 pub mod cpu;
+pub mod gpu;
 
 use glam::Vec3;
 
@@ -112,6 +113,9 @@ pub struct TraceStats {
     /// Blocks read from disk (a block evicted and needed again counts again).
     pub block_reads: u64,
     pub bytes_read: u64,
+    /// Block uploads to the GPU (one a beam).
+    pub block_uploads: u64,
+    pub bytes_uploaded: u64,
     pub seconds_top: f64,
     pub seconds_cluster: f64,
     pub seconds_blocks: f64,

@@ -1,0 +1,77 @@
+// Tracer phase 3 (paper §3, local intersection): the records of one block
+// (a beam, in (block, ray) order after the sort), each ray through the
+// block's tree. Closest hit keeps the nearest t (the smaller triangle id on
+// equal t); a record whose t_entry is beyond the ray's hit is skipped and
+// counted; any hit stops at the first hit. A ray has at most one record a
+// block, so no two threads of a beam write the same hit.
+#include "common.wgsl"
+#include "trace_common.wgsl"
+
+struct Params {
+    start: u32,
+    len: u32,
+    any_hit: u32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> rays: array<Ray>;
+@group(0) @binding(2) var<storage, read> records: array<Record>;
+@group(0) @binding(3) var<storage, read> order: array<u32>;
+@group(0) @binding(4) var<storage, read> nodes: array<Node>;
+@group(0) @binding(5) var<storage, read> tris: array<vec4<f32>>;
+@group(0) @binding(6) var<storage, read_write> hits: array<Hit>;
+@group(0) @binding(7) var<storage, read_write> counters: array<atomic<u32>>;
+
+@compute @workgroup_size(64)
+fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 64u + lid;
+    if i >= params.len {
+        return;
+    }
+    let rec = records[order[params.start + i]];
+    let r = rays[rec.ray];
+    var h = hits[rec.ray];
+    let is_hit = h.tri != 0xffffffffu;
+    if (params.any_hit == 0u && rec.t_entry > h.t) || (params.any_hit != 0u && is_hit) {
+        atomicAdd(&counters[0], 1u);
+        return;
+    }
+    let inv = 1.0 / r.dir;
+    var stack: array<u32, 64>;
+    var sp = 1u;
+    stack[0] = 0u;
+    var done = false;
+    while sp > 0u && !done {
+        sp = sp - 1u;
+        let node = nodes[stack[sp]];
+        if ray_box(r.origin, inv, r.tmin, min(h.t, r.tmax), node.min, node.max) < 0.0 {
+            continue;
+        }
+        if node.count == 0u {
+            if sp + 2u > 64u {
+                atomicAdd(&counters[1], 1u); // stack overflow: refused on the host
+                continue;
+            }
+            stack[sp] = node.first;
+            stack[sp + 1u] = node.first + 1u;
+            sp = sp + 2u;
+            continue;
+        }
+        for (var k = node.first; k < node.first + node.count; k = k + 1u) {
+            let a = tris[3u * k];
+            let b = tris[3u * k + 1u];
+            let c = tris[3u * k + 2u];
+            let id = bitcast<u32>(a.w);
+            let x = ray_triangle(r, a.xyz, b.xyz, c.xyz);
+            if x.x >= 0.0 && (x.x < h.t || (x.x == h.t && id < h.tri)) {
+                h = Hit(x.x, id, x.y, x.z);
+                if params.any_hit != 0u {
+                    done = true;
+                    break;
+                }
+            }
+        }
+    }
+    hits[rec.ray] = h;
+}

@@ -1,0 +1,78 @@
+// Tracer phase 1 (paper §3, pre-intersection): every ray against the
+// top-level tree. `count`: records per ray. After an exclusive scan of the
+// counts, `write`: the records (ray, block, t_entry), and sort keys
+// (block, ray) with the record index as the value (clustering, sort.wgsl),
+// and records per block. The same traversal order as trace::cpu.
+#include "common.wgsl"
+#include "trace_common.wgsl"
+
+struct Params {
+    n_rays: u32,
+    n_top: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> top: array<Node>;
+@group(0) @binding(2) var<storage, read> rays: array<Ray>;
+@group(0) @binding(3) var<storage, read_write> counts: array<u32>;
+@group(0) @binding(4) var<storage, read_write> records: array<Record>;
+@group(0) @binding(5) var<storage, read_write> keys: array<vec2<u32>>;
+@group(0) @binding(6) var<storage, read_write> vals: array<u32>;
+@group(0) @binding(7) var<storage, read_write> per_block: array<atomic<u32>>;
+
+// Visits the top tree for ray i; with `emit`, writes its records from `at`.
+fn visit(i: u32, emit: bool, at: u32) -> u32 {
+    let r = rays[i];
+    if !ray_valid(r) || params.n_top == 0u {
+        return 0u;
+    }
+    let inv = 1.0 / r.dir;
+    var stack: array<u32, 64>;
+    var sp = 1u;
+    stack[0] = 0u;
+    var n = 0u;
+    while sp > 0u {
+        sp = sp - 1u;
+        let node = top[stack[sp]];
+        let te = ray_box(r.origin, inv, r.tmin, r.tmax, node.min, node.max);
+        if te < 0.0 {
+            continue;
+        }
+        if node.count > 0u {
+            if emit {
+                let j = at + n;
+                records[j] = Record(i, node.first, te, 0u);
+                keys[j] = vec2<u32>(i, node.first);
+                vals[j] = j;
+                atomicAdd(&per_block[node.first], 1u);
+            }
+            n = n + 1u;
+        } else if sp + 2u <= 64u {
+            stack[sp] = node.first;
+            stack[sp + 1u] = node.first + 1u;
+            sp = sp + 2u;
+        }
+    }
+    return n;
+}
+
+@compute @workgroup_size(256)
+fn count(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if i == 0u {
+        counts[params.n_rays] = 0u;
+    }
+    if i < params.n_rays {
+        counts[i] = visit(i, false, 0u);
+    }
+}
+
+@compute @workgroup_size(256)
+fn write(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 256u + lid;
+    if i < params.n_rays {
+        visit(i, true, counts[i]);
+    }
+}
