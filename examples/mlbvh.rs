@@ -87,8 +87,11 @@ enum Command {
         /// RAM for cached blocks.
         #[arg(long, default_value = "1GiB", value_parser = parse_size)]
         ram_budget: u64,
-        /// Where the tracer runs. It has no GPU pass yet: cpu only.
-        #[arg(long, default_value = "cpu")]
+        /// GPU memory for rays, records, hits and the current block.
+        #[arg(long, default_value = "256MiB", value_parser = parse_size)]
+        gpu_budget: u64,
+        /// Where the tracer runs.
+        #[arg(long, default_value = "auto")]
         backend: Backend,
         #[arg(long)]
         json: bool,
@@ -310,10 +313,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             }
             Ok(())
         }
-        Command::Trace { file, rays, random, seed, output, any, ram_budget, backend, json } => {
-            if backend != Backend::Cpu {
-                return Err(mlbvh::Error::InvalidOption { name: "backend", what: "the tracer has no GPU pass yet; use --backend cpu".into() });
-            }
+        Command::Trace { file, rays, random, seed, output, any, ram_budget, gpu_budget, backend, json } => {
             let f = mlbvh::format::MlbvhFile::open(&file)?;
             let h = *f.header();
             let rays = match (rays, random) {
@@ -322,21 +322,31 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 _ => return Err(mlbvh::Error::InvalidOption { name: "rays", what: "give --rays FILE or --random N".into() }),
             };
             let query = if any { mlbvh::trace::Query::Any } else { mlbvh::trace::Query::Closest };
+            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
+            if let Some(n) = notice {
+                eprintln!("notice: {n}");
+            }
+            let options = mlbvh::trace::cpu::TraceOptions { query, ram_budget, ..Default::default() };
             let t = Instant::now();
-            let (hits, st) = mlbvh::trace::cpu::trace(&f, &rays, &mlbvh::trace::cpu::TraceOptions { query, ram_budget, ..Default::default() })?;
+            let (hits, st) = match &device {
+                Device::Gpu(ctx) => mlbvh::trace::gpu::trace(ctx, &f, &rays, &options)?,
+                Device::Cpu => mlbvh::trace::cpu::trace(&f, &rays, &options)?,
+            };
             let secs = t.elapsed().as_secs_f64();
+            let peak = device.gpu().map_or(0, |g| g.budget().peak());
             mlbvh::trace::write_hits(&output, &hits)?;
             let mrays = st.rays as f64 / secs / 1e6;
             eprintln!(
-                "{}: {} rays, {} hits ({} invalid rays counted as misses), {mrays:.2} Mrays/s; {} records, {} skipped; {} block reads, {}",
-                file.display(), st.rays, st.hits, st.invalid_rays, st.records, st.records_skipped, st.block_reads, mib(st.bytes_read)
+                "{}: {} rays, {} hits ({} invalid rays counted as misses), {mrays:.2} Mrays/s on {}; {} records, {} skipped; {} block reads ({}), {} uploads ({})",
+                file.display(), st.rays, st.hits, st.invalid_rays, device.adapter(), st.records, st.records_skipped, st.block_reads, mib(st.bytes_read),
+                st.block_uploads, mib(st.bytes_uploaded)
             );
             if json {
                 println!("{}", json!({
                     "rays": st.rays, "hits": st.hits, "invalid_rays": st.invalid_rays, "mrays_per_s": mrays,
                     "records": st.records, "records_skipped": st.records_skipped,
-                    "block_uploads": 0, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": 0,
-                    "peak_gpu_bytes": 0, "backend": "cpu",
+                    "block_uploads": st.block_uploads, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": st.bytes_uploaded,
+                    "peak_gpu_bytes": peak, "budget_bytes": gpu_budget, "backend": device.name(), "adapter": device.adapter(),
                     "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": 0.0, "total": secs },
                 }));
             }

@@ -166,3 +166,29 @@ fn gpu_tracer_agrees_with_cpu_and_obvhs() {
         eprintln!("{kind}: GPU agreement with obvhs {a:.6}, with CPU {same}/{}; {} records, {} skipped, {} uploads", rays.len(), gs.records, gs.records_skipped, gs.block_uploads);
     }
 }
+
+/// A small GPU budget: batches shrink to fit, hits stay the same, the
+/// budget holds; a budget below the largest block is refused up front.
+#[test]
+fn gpu_tracer_shrinks_batches_to_the_budget() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let f = build(&scene, "budget");
+    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+    let rays = random_rays(60_000, lo, hi, 23);
+    let (cpu, _) = trace(&f, &rays, &TraceOptions::default()).unwrap();
+    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 6 << 20, ..Default::default() }) else { return };
+    let (gpu, s) = mlbvh::trace::gpu::trace(&ctx, &f, &rays, &TraceOptions::default()).unwrap();
+    assert!(s.batch_retries > 0, "the batch should have shrunk");
+    assert!(ctx.budget().peak() <= 6 << 20, "peak {}", ctx.budget().peak());
+    assert!(gpu.iter().zip(&cpu).all(|(g, c)| g.tri == c.tri), "hits changed with the batch size");
+    // The bunny as one 5.9 MB block cannot trace within 4 MiB.
+    let out = std::env::temp_dir().join(format!("mlbvh-trace-{}-oneblock.mlbvh", std::process::id()));
+    let one = BuildOptions { blocks: BlockOptions { gpu_budget: 64 << 20, ..Default::default() }, ..Default::default() };
+    build_file(&Device::Cpu, &Scene::load(common::data("good/bunny.obj")).unwrap(), &one, &out, &NoProgress).unwrap();
+    let big = MlbvhFile::open(&out).unwrap();
+    assert!(big.blocks()[0].length > 4 << 20);
+    let tiny = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 4 << 20, ..Default::default() }).unwrap();
+    let e = mlbvh::trace::gpu::trace(&tiny, &big, &rays[..10], &TraceOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("largest block"), "{e}");
+    assert_eq!(tiny.budget().peak(), 0, "refused before allocating");
+}

@@ -41,9 +41,36 @@ pub fn trace(ctx: &GpuContext, file: &MlbvhFile, rays: &[Ray], options: &TraceOp
     let mut cache = BlockCache::new(file, options.ram_budget);
     let mut stats = TraceStats { rays: rays.len() as u64, ..Default::default() };
     let mut hits = Vec::with_capacity(rays.len());
+    let largest = file.blocks().iter().map(|e| e.length).max().unwrap_or(0);
+    // The smallest batch: one ray, a record a block, and the largest block.
+    let minimal = 32 * file.top().len() as u64 + largest + 64 * 1024 + 200 + 48 * file.blocks().len() as u64 + ctx.staging_bytes();
+    if minimal > ctx.budget().limit() {
+        return Err(Error::InvalidOption {
+            name: "gpu budget",
+            what: format!(
+                "{} bytes cannot hold the largest block ({largest} bytes) plus a minimal ray batch ({} bytes)",
+                ctx.budget().limit(),
+                minimal - largest
+            ),
+        });
+    }
     let top = ctx.upload("trace", bytemuck::cast_slice(file.top()))?;
-    for chunk in rays.chunks(options.batch.max(1)) {
-        hits.extend(trace_batch(ctx, file, &top, chunk, options.query, &mut cache, &mut stats)?);
+    // Batches shrink until their rays, records and block fit the budget.
+    let mut batch = options.batch.max(1);
+    let mut at = 0;
+    while at < rays.len() {
+        let chunk = &rays[at..(at + batch).min(rays.len())];
+        match trace_batch(ctx, file, &top, chunk, options.query, &mut cache, &mut stats) {
+            Ok(h) => {
+                hits.extend(h);
+                at += chunk.len();
+            }
+            Err(Error::Budget { .. }) if batch > 1 => {
+                batch /= 2;
+                stats.batch_retries += 1;
+            }
+            Err(e) => return Err(e),
+        }
     }
     stats.invalid_rays = rays.iter().filter(|r| !r.is_valid()).count() as u64;
     stats.hits = hits.iter().filter(|h| h.is_hit()).count() as u64;
@@ -63,6 +90,10 @@ fn trace_batch(
     let n = rays.len() as u64;
     let nblocks = file.blocks().len() as u64;
     let t = Instant::now();
+    // Counted only for the batch that completes.
+    let mut s = TraceStats::default();
+    let stats_out = stats;
+    let stats = &mut s;
     let kt = ctx.kernel("trace_top")?;
     let params = ctx.uniform("trace", &TopParams { n_rays: n as u32, n_top: file.top().len() as u32, _pad: [0; 2] })?;
     let ray_buf = ctx.upload("trace", bytemuck::cast_slice(rays))?;
@@ -127,5 +158,12 @@ fn trace_batch(
     stats.records_skipped += c[0] as u64;
     let out = ctx.read_pod("trace", &hits, rays.len())?;
     stats.seconds_blocks += t.elapsed().as_secs_f64();
+    stats_out.records += s.records;
+    stats_out.records_skipped += s.records_skipped;
+    stats_out.block_uploads += s.block_uploads;
+    stats_out.bytes_uploaded += s.bytes_uploaded;
+    stats_out.seconds_top += s.seconds_top;
+    stats_out.seconds_cluster += s.seconds_cluster;
+    stats_out.seconds_blocks += s.seconds_blocks;
     Ok(out)
 }

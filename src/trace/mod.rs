@@ -116,6 +116,8 @@ pub struct TraceStats {
     /// Block uploads to the GPU (one a beam).
     pub block_uploads: u64,
     pub bytes_uploaded: u64,
+    /// GPU batches retried at half the size because they did not fit.
+    pub batch_retries: u64,
     pub seconds_top: f64,
     pub seconds_cluster: f64,
     pub seconds_blocks: f64,
