@@ -96,12 +96,86 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Render a picture through the tracer: primary rays, then normal,
+    /// depth or ambient-occlusion shading (AO by any-hit rays). A scene
+    /// file is first built into SCENE.mlbvh beside the image.
+    Render {
+        /// A .mlbvh file, or a scene file to build first.
+        input: std::path::PathBuf,
+        /// Output image: .png (8-bit sRGB) or .exr (linear depth or AO).
+        #[arg(short, long)]
+        output: std::path::PathBuf,
+        #[arg(long, default_value_t = 640)]
+        width: u32,
+        #[arg(long, default_value_t = 480)]
+        height: u32,
+        /// "auto" frames the scene box; or eye=x,y,z,at=x,y,z,fov=deg.
+        #[arg(long, default_value = "auto")]
+        camera: String,
+        #[arg(long, default_value = "ao")]
+        shade: Shade,
+        #[arg(long, default_value_t = 8)]
+        ao_samples: u32,
+        #[arg(long, default_value = "256MiB", value_parser = parse_size)]
+        gpu_budget: u64,
+        #[arg(long, default_value = "1GiB", value_parser = parse_size)]
+        ram_budget: u64,
+        #[arg(long, default_value = "auto")]
+        backend: Backend,
+        #[arg(long)]
+        json: bool,
+    },
     /// Check every checksum and every block's structure of a .mlbvh file.
     Verify {
         file: std::path::PathBuf,
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, clap::ValueEnum)]
+enum Shade {
+    Normal,
+    Depth,
+    Ao,
+}
+
+struct Camera {
+    eye: glam::Vec3,
+    at: glam::Vec3,
+    fov: f32,
+}
+
+fn parse_camera(s: &str, lo: glam::Vec3, hi: glam::Vec3) -> mlbvh::Result<Camera> {
+    let c = (lo + hi) * 0.5;
+    let r = ((hi - lo).length() * 0.5).max(1e-6);
+    if s == "auto" {
+        let eye = c + glam::Vec3::new(0.35, 0.25, 1.0).normalize() * r * 2.4;
+        return Ok(Camera { eye, at: c, fov: 45.0 });
+    }
+    let bad = || mlbvh::Error::InvalidOption { name: "camera", what: format!("{s:?} is not auto or eye=x,y,z,at=x,y,z,fov=deg") };
+    let mut cam = Camera { eye: c + glam::Vec3::Z * r * 2.4, at: c, fov: 45.0 };
+    let mut rest = s;
+    while !rest.is_empty() {
+        let (key, tail) = rest.split_once('=').ok_or_else(bad)?;
+        let n = if key == "fov" { 1 } else { 3 };
+        let parts: Vec<&str> = tail.splitn(n + 1, ',').collect();
+        if parts.len() < n {
+            return Err(bad());
+        }
+        let nums: Vec<f32> = parts[..n].iter().map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>().map_err(|_| bad())?;
+        match key.trim() {
+            "eye" => cam.eye = glam::Vec3::from_slice(&nums),
+            "at" => cam.at = glam::Vec3::from_slice(&nums),
+            "fov" => cam.fov = nums[0],
+            _ => return Err(bad()),
+        }
+        rest = parts.get(n).copied().unwrap_or("");
+    }
+    if !(cam.fov > 0.0 && cam.fov < 180.0) || cam.eye == cam.at {
+        return Err(bad());
+    }
+    Ok(cam)
 }
 
 fn parse_size(s: &str) -> Result<u64, String> {
@@ -349,6 +423,155 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     "peak_gpu_bytes": peak, "budget_bytes": gpu_budget, "backend": device.name(), "adapter": device.adapter(),
                     "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": 0.0, "total": secs },
                 }));
+            }
+            Ok(())
+        }
+        Command::Render { input, output, width, height, camera, shade, ao_samples, gpu_budget, ram_budget, backend, json } => {
+            let ext = output.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+            if ext != "png" && ext != "exr" {
+                return Err(mlbvh::Error::InvalidOption { name: "output", what: format!("{} is not a .png or .exr path", output.display()) });
+            }
+            if width == 0 || height == 0 || (width as u64 * height as u64) > 1 << 26 {
+                return Err(mlbvh::Error::InvalidOption { name: "size", what: format!("{width}x{height} is not a picture size") });
+            }
+            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
+            if let Some(n) = notice {
+                eprintln!("notice: {n}");
+            }
+            let t0 = Instant::now();
+            let file_path = if input.extension().is_some_and(|e| e == "mlbvh") {
+                input.clone()
+            } else {
+                let scene = Scene::load(&input)?;
+                let stem = input.file_name().map(|n| n.to_string_lossy().split('.').next().unwrap_or("scene").to_string()).unwrap_or_default();
+                let out = output.with_file_name(format!("{stem}.mlbvh"));
+                let options = mlbvh::build::file::BuildOptions { blocks: BlockOptions { gpu_budget, ..Default::default() }, ..Default::default() };
+                let r = mlbvh::build::file::build_file(&device, &scene, &options, &out, &Bar::new())?;
+                eprintln!("built {}: {} triangles in {} blocks, SAH {:.2}, {:.2} s", out.display(), r.triangles, r.blocks, r.sah, r.seconds.total);
+                out
+            };
+            let f = mlbvh::format::MlbvhFile::open(&file_path)?;
+            let (lo, hi) = (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
+            let cam = parse_camera(&camera, lo, hi)?;
+            let (w, h) = (width as usize, height as usize);
+            let fw = (cam.at - cam.eye).normalize();
+            let up0 = if fw.cross(glam::Vec3::Y).length() < 1e-3 { glam::Vec3::Z } else { glam::Vec3::Y };
+            let right = fw.cross(up0).normalize();
+            let up = right.cross(fw);
+            let tan = (cam.fov.to_radians() * 0.5).tan();
+            let aspect = w as f32 / h as f32;
+            let mut rays = Vec::with_capacity(w * h);
+            for y in 0..h {
+                for x in 0..w {
+                    let px = (2.0 * (x as f32 + 0.5) / w as f32 - 1.0) * tan * aspect;
+                    let py = (1.0 - 2.0 * (y as f32 + 0.5) / h as f32) * tan;
+                    rays.push(mlbvh::trace::Ray::new(cam.eye, (fw + right * px + up * py).normalize(), 0.0, f32::INFINITY));
+                }
+            }
+            let run = |rays: &[mlbvh::trace::Ray], query| {
+                let options = mlbvh::trace::cpu::TraceOptions { query, ram_budget, ..Default::default() };
+                match &device {
+                    Device::Gpu(ctx) => mlbvh::trace::gpu::trace(ctx, &f, rays, &options),
+                    Device::Cpu => mlbvh::trace::cpu::trace(&f, rays, &options),
+                }
+            };
+            let tt = Instant::now();
+            let (hits, _) = run(&rays, mlbvh::trace::Query::Closest)?;
+            // Hit points, and normals from their screen-space neighbours
+            // (the hit records carry no normal; this needs no triangle data).
+            let p = |i: usize| hits[i].is_hit().then(|| rays[i].origin() + rays[i].dir() * hits[i].t);
+            let normal = |x: usize, y: usize| -> Option<glam::Vec3> {
+                let c = p(y * w + x)?;
+                let dx = if x + 1 < w { p(y * w + x + 1).map(|q| q - c) } else { None }.or_else(|| if x > 0 { p(y * w + x - 1).map(|q| c - q) } else { None })?;
+                let dy = if y + 1 < h { p((y + 1) * w + x).map(|q| q - c) } else { None }.or_else(|| if y > 0 { p((y - 1) * w + x).map(|q| c - q) } else { None })?;
+                let n = dy.cross(dx).normalize_or_zero();
+                if n == glam::Vec3::ZERO { return None; }
+                Some(if n.dot(rays[y * w + x].dir()) > 0.0 { -n } else { n })
+            };
+            let normals: Vec<Option<glam::Vec3>> = (0..w * h).map(|i| normal(i % w, i / w)).collect();
+            let radius = (hi - lo).length() * 0.5;
+            let mut value = vec![0f32; w * h];
+            let mut ao_rays = 0u64;
+            match shade {
+                Shade::Depth => {
+                    for (v, hit) in value.iter_mut().zip(&hits) {
+                        *v = if hit.is_hit() { hit.t } else { f32::INFINITY };
+                    }
+                }
+                Shade::Normal => {}
+                Shade::Ao => {
+                    // Cosine-weighted hemisphere rays, any hit, within a tenth of the scene.
+                    let mut seed = 0x9E37_79B9u32;
+                    let mut rnd = move || { seed ^= seed << 13; seed ^= seed >> 17; seed ^= seed << 5; seed as f32 / u32::MAX as f32 };
+                    let mut ao = Vec::new();
+                    let mut owner = Vec::new();
+                    for (i, n) in normals.iter().enumerate() {
+                        let (Some(n), Some(pt)) = (*n, p(i)) else { continue };
+                        let t = if n.x.abs() < 0.9 { glam::Vec3::X } else { glam::Vec3::Y };
+                        let b1 = n.cross(t).normalize();
+                        let b2 = n.cross(b1);
+                        for _ in 0..ao_samples {
+                            let (r1, r2) = (rnd(), rnd());
+                            let phi = std::f32::consts::TAU * r1;
+                            let (sr, z) = (r2.sqrt(), (1.0 - r2).max(0.0).sqrt());
+                            let d = b1 * (sr * phi.cos()) + b2 * (sr * phi.sin()) + n * z;
+                            ao.push(mlbvh::trace::Ray::new(pt + n * radius * 1e-4, d, 0.0, radius * 0.3));
+                            owner.push(i);
+                        }
+                    }
+                    ao_rays = ao.len() as u64;
+                    let (occl, _) = run(&ao, mlbvh::trace::Query::Any)?;
+                    let mut open = vec![0u32; w * h];
+                    for (k, o) in occl.iter().enumerate() {
+                        if !o.is_hit() { open[owner[k]] += 1; }
+                    }
+                    for i in 0..w * h {
+                        value[i] = if normals[i].is_some() { open[i] as f32 / ao_samples.max(1) as f32 } else { 1.0 };
+                    }
+                }
+            }
+            let trace_secs = tt.elapsed().as_secs_f64();
+            if ext == "exr" {
+                let (v, c) = (&value, w);
+                let n = &normals;
+                exr::prelude::write_rgb_file(&output, w, h, |x, y| match shade {
+                    Shade::Normal => n[y * c + x].map_or((0.0, 0.0, 0.0), |q| (q.x, q.y, q.z)),
+                    _ => (v[y * c + x], v[y * c + x], v[y * c + x]),
+                })
+                .map_err(|e| mlbvh::Error::Io { path: output.clone(), source: std::io::Error::other(e.to_string()) })?;
+            } else {
+                let finite: Vec<f32> = value.iter().copied().filter(|x| x.is_finite()).collect();
+                let (dmin, dmax) = finite.iter().fold((f32::MAX, 0f32), |(a, b), &x| (a.min(x), b.max(x)));
+                let mut img = image::RgbImage::new(width, height);
+                let light = (up * 0.8 - fw * 0.6 + right * 0.3).normalize();
+                for i in 0..w * h {
+                    let rgb = match (shade, normals[i]) {
+                        (_, None) if !hits[i].is_hit() => [30, 34, 40],
+                        (Shade::Normal, Some(q)) => [q.x, q.y, q.z].map(|c| ((c * 0.5 + 0.5) * 255.0) as u8),
+                        (Shade::Depth, _) => {
+                            let g = 1.0 - (value[i] - dmin) / (dmax - dmin).max(1e-20);
+                            [(g * 255.0) as u8; 3]
+                        }
+                        (Shade::Ao, n) => {
+                            // AO times a soft key light, gamma-encoded.
+                            let key = n.map_or(1.0, |q| 0.35 + 0.65 * q.dot(light).max(0.0));
+                            let g = (value[i].clamp(0.0, 1.0) * key).powf(1.0 / 2.2);
+                            [(g * 240.0 + 10.0) as u8, (g * 235.0 + 12.0) as u8, (g * 225.0 + 18.0) as u8]
+                        }
+                        _ => [128, 128, 128],
+                    };
+                    img.put_pixel((i % w) as u32, (i / w) as u32, image::Rgb(rgb));
+                }
+                img.save(&output).map_err(|e| mlbvh::Error::Io { path: output.clone(), source: std::io::Error::other(e.to_string()) })?;
+            }
+            let hitc = hits.iter().filter(|x| x.is_hit()).count();
+            eprintln!(
+                "{}: {w}x{h}, {hitc} primary hits, {ao_rays} AO rays, traced in {trace_secs:.2} s on {}; total {:.2} s",
+                output.display(), device.adapter(), t0.elapsed().as_secs_f64()
+            );
+            if json {
+                println!("{}", json!({ "output": output, "width": w, "height": h, "primary_hits": hitc, "ao_rays": ao_rays,
+                    "backend": device.name(), "seconds": { "trace": trace_secs, "total": t0.elapsed().as_secs_f64() } }));
             }
             Ok(())
         }

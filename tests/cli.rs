@@ -151,3 +151,24 @@ fn trace_writes_a_hit_file_and_refuses_bad_ray_files() {
     assert!(err.contains("multiple of 32") && err.lines().count() == 1, "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn render_writes_png_and_exr_and_refuses_other_extensions() {
+    let dir = std::env::temp_dir().join(format!("mlbvh-cli-render-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let scene = common::data("good/dragon_vrip_res4.ply.gz");
+    let png = dir.join("d.png");
+    let r = cli().args(["render", scene.to_str().unwrap(), "-o", png.to_str().unwrap(), "--width", "64", "--height", "48", "--ao-samples", "2", "--backend", "cpu"]).output().unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(bytes.starts_with(b"\x89PNG"), "not a PNG");
+    assert!(dir.join("dragon_vrip_res4.mlbvh").exists(), "the scene is built beside the picture");
+    let exr = dir.join("d.exr");
+    let r = cli().args(["render", dir.join("dragon_vrip_res4.mlbvh").to_str().unwrap(), "-o", exr.to_str().unwrap(), "--width", "32", "--height", "24", "--shade", "depth", "--backend", "cpu"]).output().unwrap();
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(std::fs::read(&exr).unwrap().starts_with(&[0x76, 0x2f, 0x31, 0x01]), "not an EXR");
+    let bad = cli().args(["render", scene.to_str().unwrap(), "-o", dir.join("d.jpg").to_str().unwrap()]).output().unwrap();
+    assert!(!bad.status.success());
+    assert_eq!(String::from_utf8_lossy(&bad.stderr).lines().filter(|l| l.starts_with("mlbvh:")).count(), 1);
+    std::fs::remove_dir_all(&dir).ok();
+}
