@@ -1,0 +1,165 @@
+//! Tracing throughput (Mrays/s) through a `.mlbvh`: mlbvh GPU (whatever
+//! adapter wgpu picks; lavapipe here) with everything resident, mlbvh GPU
+//! with a budget of 1/8 of the file (at least mlbvh's 4 MiB minimum), mlbvh
+//! CPU, and obvhs CWBVH closest-hit traversal on all cores, in one run: the
+//! bundled dragon and a generated 1M-triangle scene, 1M random rays (the
+//! paper's: origin in the scene box, direction on the sphere) and 1M camera
+//! rays (1000 x 1000). First a table from one timed run of each (with the
+//! agreement against obvhs), then criterion rows on 100k rays.
+//!
+//! `cargo bench --bench trace`
+
+use criterion::{Criterion, Throughput, criterion_group, criterion_main};
+use glam::{Vec3, Vec3A};
+use mlbvh::build::file::{BuildOptions, build_file};
+use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::format::MlbvhFile;
+use mlbvh::trace::cpu::TraceOptions;
+use mlbvh::trace::{Hit, Query, Ray, random_rays};
+use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
+use std::time::{Duration, Instant};
+
+fn camera_rays(w: usize, h: usize, lo: Vec3, hi: Vec3) -> Vec<Ray> {
+    let c = (lo + hi) * 0.5;
+    let r = (hi - lo).length() * 0.5;
+    let eye = c + Vec3::new(0.35, 0.25, 1.0).normalize() * r * 2.4;
+    let f = (c - eye).normalize();
+    let right = f.cross(Vec3::Y).normalize();
+    let up = right.cross(f);
+    let tan = (22.5f32).to_radians().tan();
+    (0..w * h)
+        .map(|i| {
+            let (x, y) = (i % w, i / w);
+            let px = (2.0 * (x as f32 + 0.5) / w as f32 - 1.0) * tan;
+            let py = (1.0 - 2.0 * (y as f32 + 0.5) / h as f32) * tan;
+            Ray::new(eye, (f + right * px + up * py).normalize(), 0.0, f32::INFINITY)
+        })
+        .collect()
+}
+
+struct Obvhs {
+    bvh: obvhs::cwbvh::CwBvh,
+    tris: Vec<obvhs::triangle::Triangle>,
+    ids: Vec<u32>,
+}
+
+impl Obvhs {
+    fn new(scene: &Scene) -> Obvhs {
+        let (mut tris, mut ids) = (Vec::new(), Vec::new());
+        scene
+            .for_each_chunk(&mut |c| {
+                tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle { v0: Vec3A::from_array(t.v[0]), v1: Vec3A::from_array(t.v[1]), v2: Vec3A::from_array(t.v[2]) }));
+                ids.extend_from_slice(c.ids);
+                Ok(())
+            })
+            .unwrap();
+        let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Duration::default());
+        Obvhs { bvh, tris, ids }
+    }
+    /// Closest hits on all cores: (t, triangle id).
+    fn trace(&self, rays: &[Ray]) -> Vec<(f32, u32)> {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let per = rays.len().div_ceil(threads).max(1);
+        std::thread::scope(|s| {
+            let hs: Vec<_> = rays
+                .chunks(per)
+                .map(|chunk| {
+                    s.spawn(move || {
+                        chunk
+                            .iter()
+                            .map(|r| {
+                                let mut hit = obvhs::ray::RayHit::none();
+                                let ray = obvhs::ray::Ray::new(Vec3A::from(r.origin()), Vec3A::from(r.dir()), r.tmin, r.tmax);
+                                self.bvh.ray_traverse(ray, &mut hit, |ray, i| self.tris[self.bvh.primitive_indices[i] as usize].intersect(ray));
+                                if hit.t < f32::INFINITY { (hit.t, self.ids[self.bvh.primitive_indices[hit.primitive_id as usize] as usize]) } else { (f32::INFINITY, u32::MAX) }
+                            })
+                            .collect::<Vec<_>>()
+                    })
+                })
+                .collect();
+            hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
+        })
+    }
+}
+
+fn agreement(mine: &[Hit], theirs: &[(f32, u32)]) -> f64 {
+    let ok = mine
+        .iter()
+        .zip(theirs)
+        .filter(|&(m, &(t, id))| match (m.is_hit(), id != u32::MAX) {
+            (false, false) => true,
+            (true, true) => (m.t - t).abs() <= 1e-4 * t.abs(),
+            _ => false,
+        })
+        .count();
+    ok as f64 / mine.len() as f64
+}
+
+fn bench(c: &mut Criterion) {
+    let dragon = Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz")).unwrap();
+    let soup_src = mlbvh::scene::synthetic::Soup::new(1_000_000, 11);
+    let mut b = SceneBuilder::new();
+    for i in 0..soup_src.len() {
+        b.push_triangle(soup_src.triangle(i)).unwrap();
+    }
+    let soup = b.finish().unwrap();
+    for (name, scene) in [("dragon-202k", &dragon), ("soup-1M", &soup)] {
+        let path = std::env::temp_dir().join(format!("mlbvh-bench-trace-{}-{name}.mlbvh", std::process::id()));
+        let options = BuildOptions { blocks: BlockOptions { gpu_budget: 16 << 20, ..Default::default() }, ..Default::default() };
+        build_file(&Device::Cpu, scene, &options, &path, &NoProgress).unwrap();
+        let f = MlbvhFile::open(&path).unwrap();
+        let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+        let theirs = Obvhs::new(scene);
+        let small = (f.header().file_len / 8).max(4 << 20);
+        let resident = GpuContext::new(GpuOptions { budget_bytes: 512 << 20, ..Default::default() }).ok();
+        let paged = GpuContext::new(GpuOptions { budget_bytes: small, ..Default::default() }).ok();
+        for (kind, rays) in [("random", random_rays(1_000_000, lo, hi, 3)), ("camera", camera_rays(1000, 1000, lo, hi))] {
+            let t = Instant::now();
+            let reference = theirs.trace(&rays);
+            let obvhs_secs = t.elapsed().as_secs_f64();
+            eprintln!("{name:12} {kind:7} obvhs cwbvh closest         {:7.3} Mrays/s", rays.len() as f64 / obvhs_secs / 1e6);
+            let (f, rays) = (&f, &rays);
+            for query in [Query::Closest, Query::Any] {
+                let opts = TraceOptions { query, ..Default::default() };
+                let mut runs: Vec<(&str, Box<dyn Fn() -> (Vec<Hit>, mlbvh::trace::TraceStats)>)> =
+                    vec![("mlbvh cpu", Box::new(move || mlbvh::trace::cpu::trace(f, rays, &opts).unwrap()))];
+                if let Some(g) = &resident {
+                    runs.push(("mlbvh gpu resident", Box::new(move || mlbvh::trace::gpu::trace(g, f, rays, &opts).unwrap())));
+                }
+                if let Some(g) = &paged {
+                    runs.push(("mlbvh gpu 1/8 budget", Box::new(move || mlbvh::trace::gpu::trace(g, f, rays, &opts).unwrap())));
+                }
+                for (label, run) in runs {
+                    let t = Instant::now();
+                    let (hits, s) = run();
+                    let secs = t.elapsed().as_secs_f64();
+                    let agree = if query == Query::Closest { format!("agreement {:.6}", agreement(&hits, &reference)) } else { String::new() };
+                    eprintln!(
+                        "{name:12} {kind:7} {label:20} {query:?} {:7.3} Mrays/s  records {} skipped {} ({:.1}%)  uploads {}  read {:.1} MiB of {:.1} MiB  {agree}",
+                        rays.len() as f64 / secs / 1e6,
+                        s.records,
+                        s.records_skipped,
+                        100.0 * s.records_skipped as f64 / s.records.max(1) as f64,
+                        s.block_uploads,
+                        s.bytes_read as f64 / (1 << 20) as f64,
+                        f.header().file_len as f64 / (1 << 20) as f64
+                    );
+                }
+            }
+            let sub = &rays[..100_000];
+            let f: &MlbvhFile = f;
+            let mut g = c.benchmark_group(format!("trace/{name}/{kind}"));
+            g.throughput(Throughput::Elements(sub.len() as u64)).sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(3));
+            g.bench_function("mlbvh-cpu", |x| x.iter(|| mlbvh::trace::cpu::trace(&f, sub, &TraceOptions::default()).unwrap()));
+            if let Some(ctx) = &resident {
+                g.bench_function("mlbvh-gpu", |x| x.iter(|| mlbvh::trace::gpu::trace(ctx, &f, sub, &TraceOptions::default()).unwrap()));
+            }
+            g.bench_function("obvhs-cwbvh", |x| x.iter(|| theirs.trace(sub)));
+            g.finish();
+        }
+        std::fs::remove_file(path).ok();
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
