@@ -5,7 +5,7 @@
 //! bundled dragon and a generated 1M-triangle scene, 1M random rays (the
 //! paper's: origin in the scene box, direction on the sphere) and 1M camera
 //! rays (1000 x 1000). First a table from one timed run of each (with the
-//! agreement against obvhs), then criterion rows on 100k rays.
+//! agreement against obvhs), then criterion rows on every tenth ray (100k).
 //!
 //! `cargo bench --bench trace`
 
@@ -146,7 +146,9 @@ fn bench(c: &mut Criterion) {
                     );
                 }
             }
-            let sub = &rays[..100_000];
+            // Every tenth ray: a camera's first rows alone would be mostly misses.
+            let sub: Vec<Ray> = rays.iter().step_by(10).copied().collect();
+            let sub = &sub[..];
             let f: &MlbvhFile = f;
             let mut g = c.benchmark_group(format!("trace/{name}/{kind}"));
             g.throughput(Throughput::Elements(sub.len() as u64)).sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(3));
