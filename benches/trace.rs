@@ -20,21 +20,7 @@ use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
 use std::time::{Duration, Instant};
 
 fn camera_rays(w: usize, h: usize, lo: Vec3, hi: Vec3) -> Vec<Ray> {
-    let c = (lo + hi) * 0.5;
-    let r = (hi - lo).length() * 0.5;
-    let eye = c + Vec3::new(0.35, 0.25, 1.0).normalize() * r * 2.4;
-    let f = (c - eye).normalize();
-    let right = f.cross(Vec3::Y).normalize();
-    let up = right.cross(f);
-    let tan = (22.5f32).to_radians().tan();
-    (0..w * h)
-        .map(|i| {
-            let (x, y) = (i % w, i / w);
-            let px = (2.0 * (x as f32 + 0.5) / w as f32 - 1.0) * tan;
-            let py = (1.0 - 2.0 * (y as f32 + 0.5) / h as f32) * tan;
-            Ray::new(eye, (f + right * px + up * py).normalize(), 0.0, f32::INFINITY)
-        })
-        .collect()
+    mlbvh::trace::pinhole_rays(w, h, mlbvh::trace::framing_eye(lo, hi), (lo + hi) * 0.5, 45.0)
 }
 
 struct Obvhs {
@@ -82,6 +68,8 @@ impl Obvhs {
     }
 }
 
+type Run<'a> = dyn Fn() -> (Vec<Hit>, mlbvh::trace::TraceStats) + 'a;
+
 fn agreement(mine: &[Hit], theirs: &[(f32, u32)]) -> f64 {
     let ok = mine
         .iter()
@@ -121,7 +109,7 @@ fn bench(c: &mut Criterion) {
             let (f, rays) = (&f, &rays);
             for query in [Query::Closest, Query::Any] {
                 let opts = TraceOptions { query, ..Default::default() };
-                let mut runs: Vec<(&str, Box<dyn Fn() -> (Vec<Hit>, mlbvh::trace::TraceStats)>)> =
+                let mut runs: Vec<(&str, Box<Run>)> =
                     vec![("mlbvh cpu", Box::new(move || mlbvh::trace::cpu::trace(f, rays, &opts).unwrap()))];
                 if let Some(g) = &resident {
                     runs.push(("mlbvh gpu resident", Box::new(move || mlbvh::trace::gpu::trace(g, f, rays, &opts).unwrap())));
@@ -149,12 +137,11 @@ fn bench(c: &mut Criterion) {
             // Every tenth ray: a camera's first rows alone would be mostly misses.
             let sub: Vec<Ray> = rays.iter().step_by(10).copied().collect();
             let sub = &sub[..];
-            let f: &MlbvhFile = f;
             let mut g = c.benchmark_group(format!("trace/{name}/{kind}"));
             g.throughput(Throughput::Elements(sub.len() as u64)).sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(3));
-            g.bench_function("mlbvh-cpu", |x| x.iter(|| mlbvh::trace::cpu::trace(&f, sub, &TraceOptions::default()).unwrap()));
+            g.bench_function("mlbvh-cpu", |x| x.iter(|| mlbvh::trace::cpu::trace(f, sub, &TraceOptions::default()).unwrap()));
             if let Some(ctx) = &resident {
-                g.bench_function("mlbvh-gpu", |x| x.iter(|| mlbvh::trace::gpu::trace(ctx, &f, sub, &TraceOptions::default()).unwrap()));
+                g.bench_function("mlbvh-gpu", |x| x.iter(|| mlbvh::trace::gpu::trace(ctx, f, sub, &TraceOptions::default()).unwrap()));
             }
             g.bench_function("obvhs-cwbvh", |x| x.iter(|| theirs.trace(sub)));
             g.finish();

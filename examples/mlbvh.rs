@@ -150,8 +150,7 @@ fn parse_camera(s: &str, lo: glam::Vec3, hi: glam::Vec3) -> mlbvh::Result<Camera
     let c = (lo + hi) * 0.5;
     let r = ((hi - lo).length() * 0.5).max(1e-6);
     if s == "auto" {
-        let eye = c + glam::Vec3::new(0.35, 0.25, 1.0).normalize() * r * 2.4;
-        return Ok(Camera { eye, at: c, fov: 45.0 });
+        return Ok(Camera { eye: mlbvh::trace::framing_eye(lo, hi), at: c, fov: 45.0 });
     }
     let bad = || mlbvh::Error::InvalidOption { name: "camera", what: format!("{s:?} is not auto or eye=x,y,z,at=x,y,z,fov=deg") };
     let mut cam = Camera { eye: c + glam::Vec3::Z * r * 2.4, at: c, fov: 45.0 };
@@ -454,20 +453,11 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let (lo, hi) = (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
             let cam = parse_camera(&camera, lo, hi)?;
             let (w, h) = (width as usize, height as usize);
+            let rays = mlbvh::trace::pinhole_rays(w, h, cam.eye, cam.at, cam.fov);
             let fw = (cam.at - cam.eye).normalize();
             let up0 = if fw.cross(glam::Vec3::Y).length() < 1e-3 { glam::Vec3::Z } else { glam::Vec3::Y };
             let right = fw.cross(up0).normalize();
             let up = right.cross(fw);
-            let tan = (cam.fov.to_radians() * 0.5).tan();
-            let aspect = w as f32 / h as f32;
-            let mut rays = Vec::with_capacity(w * h);
-            for y in 0..h {
-                for x in 0..w {
-                    let px = (2.0 * (x as f32 + 0.5) / w as f32 - 1.0) * tan * aspect;
-                    let py = (1.0 - 2.0 * (y as f32 + 0.5) / h as f32) * tan;
-                    rays.push(mlbvh::trace::Ray::new(cam.eye, (fw + right * px + up * py).normalize(), 0.0, f32::INFINITY));
-                }
-            }
             let run = |rays: &[mlbvh::trace::Ray], query| {
                 let options = mlbvh::trace::cpu::TraceOptions { query, ram_budget, ..Default::default() };
                 match &device {

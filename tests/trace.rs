@@ -13,24 +13,8 @@ use mlbvh::trace::{Hit, Query, Ray, random_rays};
 use mlbvh::{Scene, TriangleSource};
 use obvhs::ray::Ray as ORay;
 
-/// A pinhole camera framing the box from the front.
 fn camera_rays(w: usize, h: usize, lo: Vec3, hi: Vec3) -> Vec<Ray> {
-    let c = (lo + hi) * 0.5;
-    let r = (hi - lo).length() * 0.5;
-    let eye = c + Vec3::new(0.3, 0.2, 1.0).normalize() * r * 2.5;
-    let f = (c - eye).normalize();
-    let right = f.cross(Vec3::Y).normalize();
-    let up = right.cross(f);
-    let tan = (0.5f32 * 40f32.to_radians()).tan();
-    let mut v = Vec::with_capacity(w * h);
-    for y in 0..h {
-        for x in 0..w {
-            let px = (2.0 * (x as f32 + 0.5) / w as f32 - 1.0) * tan;
-            let py = (1.0 - 2.0 * (y as f32 + 0.5) / h as f32) * tan;
-            v.push(Ray::new(eye, (f + right * px + up * py).normalize(), 0.0, f32::INFINITY));
-        }
-    }
-    v
+    mlbvh::trace::pinhole_rays(w, h, mlbvh::trace::framing_eye(lo, hi), (lo + hi) * 0.5, 45.0)
 }
 
 fn obvhs_hits(scene: &Scene, rays: &[Ray]) -> Vec<(f32, u32)> {

@@ -192,6 +192,35 @@ pub fn random_rays(n: usize, lo: Vec3, hi: Vec3, seed: u64) -> Vec<Ray> {
         .collect()
 }
 
+/// Primary rays of a pinhole camera at `eye` looking at `at` with a
+/// vertical field of view of `fov_deg`, `width × height` pixels in row
+/// order from the top left, one ray through each pixel centre.
+pub fn pinhole_rays(width: usize, height: usize, eye: Vec3, at: Vec3, fov_deg: f32) -> Vec<Ray> {
+    let fw = (at - eye).normalize_or(Vec3::NEG_Z);
+    let up0 = if fw.cross(Vec3::Y).length() < 1e-3 { Vec3::Z } else { Vec3::Y };
+    let right = fw.cross(up0).normalize();
+    let up = right.cross(fw);
+    let tan = (fov_deg.to_radians() * 0.5).tan();
+    let aspect = width as f32 / height.max(1) as f32;
+    let mut rays = Vec::with_capacity(width * height);
+    for y in 0..height {
+        for x in 0..width {
+            let px = (2.0 * (x as f32 + 0.5) / width as f32 - 1.0) * tan * aspect;
+            let py = (1.0 - 2.0 * (y as f32 + 0.5) / height as f32) * tan;
+            rays.push(Ray::new(eye, (fw + right * px + up * py).normalize(), 0.0, f32::INFINITY));
+        }
+    }
+    rays
+}
+
+/// A camera position framing the box `[lo, hi]`: looking at its centre
+/// from a little above and to the side, far enough for a 45° view.
+pub fn framing_eye(lo: Vec3, hi: Vec3) -> Vec3 {
+    let c = (lo + hi) * 0.5;
+    let r = ((hi - lo).length() * 0.5).max(1e-6);
+    c + Vec3::new(0.35, 0.25, 1.0).normalize() * r * 2.4
+}
+
 /// Reads a ray file (32 bytes a ray, see [`Ray`]).
 pub fn read_rays(path: &std::path::Path) -> crate::Result<Vec<Ray>> {
     let bytes = std::fs::read(path).map_err(|e| crate::Error::io(path, e))?;
