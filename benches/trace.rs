@@ -15,7 +15,7 @@ use mlbvh::build::file::{BuildOptions, build_file};
 use mlbvh::build::{BlockOptions, Device, NoProgress};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::cpu::TraceOptions;
-use mlbvh::trace::{Hit, Query, Ray, random_rays};
+use mlbvh::trace::{Hit, Query, Ray, agreement, random_rays};
 use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
 use std::time::{Duration, Instant};
 
@@ -69,19 +69,6 @@ impl Obvhs {
 }
 
 type Run<'a> = dyn Fn() -> (Vec<Hit>, mlbvh::trace::TraceStats) + 'a;
-
-fn agreement(mine: &[Hit], theirs: &[(f32, u32)]) -> f64 {
-    let ok = mine
-        .iter()
-        .zip(theirs)
-        .filter(|&(m, &(t, id))| match (m.is_hit(), id != u32::MAX) {
-            (false, false) => true,
-            (true, true) => (m.t - t).abs() <= 1e-4 * t.abs(),
-            _ => false,
-        })
-        .count();
-    ok as f64 / mine.len() as f64
-}
 
 fn bench(c: &mut Criterion) {
     let dragon = Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz")).unwrap();

@@ -9,7 +9,7 @@ use mlbvh::build::file::{BuildOptions, build_file};
 use mlbvh::build::{BlockOptions, Device, NoProgress};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::cpu::{TraceOptions, trace};
-use mlbvh::trace::{Hit, Query, Ray, random_rays};
+use mlbvh::trace::{Hit, Query, Ray, agreement, random_rays};
 use mlbvh::{Scene, TriangleSource};
 use obvhs::ray::Ray as ORay;
 
@@ -39,21 +39,6 @@ fn obvhs_hits(scene: &Scene, rays: &[Ray]) -> Vec<(f32, u32)> {
             if hit.t < f32::INFINITY { (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize]) } else { (f32::INFINITY, u32::MAX) }
         })
         .collect()
-}
-
-/// Fraction of rays where mlbvh and obvhs agree: same hit/miss, t within
-/// 1e-4 relative, and the same triangle unless both hit at that t.
-fn agreement(mine: &[Hit], theirs: &[(f32, u32)]) -> f64 {
-    let ok = mine
-        .iter()
-        .zip(theirs)
-        .filter(|&(m, &(t, id))| match (m.is_hit(), id != u32::MAX) {
-            (false, false) => true,
-            (true, true) => (m.t - t).abs() <= 1e-4 * t.abs().max(1e-20),
-            _ => false,
-        })
-        .count();
-    ok as f64 / mine.len() as f64
 }
 
 fn build(scene: &Scene, name: &str) -> MlbvhFile {
