@@ -87,9 +87,17 @@ enum Command {
         /// RAM for cached blocks.
         #[arg(long, default_value = "1GiB", value_parser = parse_size)]
         ram_budget: u64,
-        /// GPU memory for rays, records, hits and the current block.
+        /// GPU memory for everything the tracer holds: rays, records, hits
+        /// and the blocks it keeps.
         #[arg(long, default_value = "256MiB", value_parser = parse_size)]
         gpu_budget: u64,
+        /// Most GPU memory for blocks kept between beams (default: as much
+        /// as the GPU budget leaves).
+        #[arg(long, value_parser = parse_size)]
+        gpu_cache: Option<u64>,
+        /// Rays traced together (smaller where the GPU budget needs it).
+        #[arg(long, default_value_t = 1 << 20)]
+        batch: usize,
         /// Where the tracer runs.
         #[arg(long, default_value = "auto")]
         backend: Backend,
@@ -386,7 +394,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             }
             Ok(())
         }
-        Command::Trace { file, rays, random, seed, output, any, ram_budget, gpu_budget, backend, json } => {
+        Command::Trace { file, rays, random, seed, output, any, ram_budget, gpu_budget, gpu_cache, batch, backend, json } => {
             let f = mlbvh::format::MlbvhFile::open(&file)?;
             let h = *f.header();
             let rays = match (rays, random) {
@@ -399,28 +407,27 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             if let Some(n) = notice {
                 eprintln!("notice: {n}");
             }
-            let options = mlbvh::trace::cpu::TraceOptions { query, ram_budget, ..Default::default() };
+            let options = mlbvh::trace::TraceOptions { ram_budget, batch, gpu_cache: gpu_cache.unwrap_or(u64::MAX) };
             let t = Instant::now();
-            let (hits, st) = match &device {
-                Device::Gpu(ctx) => mlbvh::trace::gpu::trace(ctx, &f, &rays, &options)?,
-                Device::Cpu => mlbvh::trace::cpu::trace(&f, &rays, &options)?,
-            };
+            let mut tracer = mlbvh::trace::Tracer::new(&f, &device, options)?;
+            let (hits, st) = tracer.trace(&rays, query)?;
             let secs = t.elapsed().as_secs_f64();
-            let peak = device.gpu().map_or(0, |g| g.budget().peak());
             mlbvh::trace::write_hits(&output, &hits)?;
             let mrays = st.rays as f64 / secs / 1e6;
             eprintln!(
-                "{}: {} rays, {} hits ({} invalid rays counted as misses), {mrays:.2} Mrays/s on {}; {} records, {} skipped; {} block reads ({}), {} uploads ({})",
-                file.display(), st.rays, st.hits, st.invalid_rays, device.adapter(), st.records, st.records_skipped, st.block_reads, mib(st.bytes_read),
-                st.block_uploads, mib(st.bytes_uploaded)
+                "{}: {} rays, {} hits ({} invalid rays counted as misses), {mrays:.2} Mrays/s on {}; {} records, {} skipped; {} beams, {} block reads ({}), {} uploads ({}); top {:.2} s, cluster {:.2} s, blocks {:.2} s, I/O wait {:.2} s",
+                file.display(), st.rays, st.hits, st.invalid_rays, device.adapter(), st.records, st.records_skipped, st.beams, st.block_reads, mib(st.bytes_read),
+                st.block_uploads, mib(st.bytes_uploaded), st.seconds_top, st.seconds_cluster, st.seconds_blocks, st.seconds_io_wait
             );
             if json {
                 println!("{}", json!({
                     "rays": st.rays, "hits": st.hits, "invalid_rays": st.invalid_rays, "mrays_per_s": mrays,
                     "records": st.records, "records_skipped": st.records_skipped,
+                    "beams": st.beams, "resident_beams": st.resident_beams, "blocks": h.blocks, "file_bytes": h.file_len,
                     "block_uploads": st.block_uploads, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": st.bytes_uploaded,
-                    "peak_gpu_bytes": peak, "budget_bytes": gpu_budget, "backend": device.name(), "adapter": device.adapter(),
-                    "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": 0.0, "total": secs },
+                    "batch_retries": st.batch_retries, "peak_gpu_bytes": st.peak_gpu_bytes, "peak_ram_bytes": st.peak_ram_bytes,
+                    "budget_bytes": gpu_budget, "ram_budget_bytes": ram_budget, "backend": device.name(), "adapter": device.adapter(),
+                    "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": st.seconds_io_wait, "total": secs },
                 }));
             }
             Ok(())
@@ -458,13 +465,9 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let up0 = if fw.cross(glam::Vec3::Y).length() < 1e-3 { glam::Vec3::Z } else { glam::Vec3::Y };
             let right = fw.cross(up0).normalize();
             let up = right.cross(fw);
-            let run = |rays: &[mlbvh::trace::Ray], query| {
-                let options = mlbvh::trace::cpu::TraceOptions { query, ram_budget, ..Default::default() };
-                match &device {
-                    Device::Gpu(ctx) => mlbvh::trace::gpu::trace(ctx, &f, rays, &options),
-                    Device::Cpu => mlbvh::trace::cpu::trace(&f, rays, &options),
-                }
-            };
+            // One tracer for primary and AO rays: blocks stay cached between them.
+            let mut tracer = mlbvh::trace::Tracer::new(&f, &device, mlbvh::trace::TraceOptions { ram_budget, ..Default::default() })?;
+            let mut run = |rays: &[mlbvh::trace::Ray], query| tracer.trace(rays, query);
             let tt = Instant::now();
             let (hits, _) = run(&rays, mlbvh::trace::Query::Closest)?;
             // Hit points, and normals from their screen-space neighbours

@@ -1,9 +1,11 @@
 // Tracer phase 3 (paper §3, local intersection): the records of one block
-// (a beam, in (block, ray) order after the sort), each ray through the
+// (a beam: sorted (ray, block) keys with t_entry bits as values), each ray through the
 // block's tree. Closest hit keeps the nearest t (the smaller triangle id on
 // equal t); a record whose t_entry is beyond the ray's hit is skipped and
 // counted; any hit stops at the first hit. A ray has at most one record a
-// block, so no two threads of a beam write the same hit.
+// block, so no two threads of a beam write the same hit. `clear`: every
+// hit of the batch to a miss and the counters to 0, before the beams;
+// `tally`: hits of the batch into counters[2], after them.
 #include "common.wgsl"
 #include "trace_common.wgsl"
 
@@ -16,12 +18,31 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> rays: array<Ray>;
-@group(0) @binding(2) var<storage, read> records: array<Record>;
-@group(0) @binding(3) var<storage, read> order: array<u32>;
+@group(0) @binding(2) var<storage, read> keys: array<vec2<u32>>;
+@group(0) @binding(3) var<storage, read> t_entry: array<u32>;
 @group(0) @binding(4) var<storage, read> nodes: array<Node>;
 @group(0) @binding(5) var<storage, read> tris: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read_write> hits: array<Hit>;
 @group(0) @binding(7) var<storage, read_write> counters: array<atomic<u32>>;
+
+@compute @workgroup_size(64)
+fn clear(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 64u + lid;
+    if i < 4u {
+        atomicStore(&counters[i], 0u);
+    }
+    if i < params.len {
+        hits[i] = Hit(bitcast<f32>(0x7f800000u), 0xffffffffu, 0.0, 0.0);
+    }
+}
+
+@compute @workgroup_size(64)
+fn tally(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let i = flat_group(wid, nwg) * 64u + lid;
+    if i < params.len && hits[i].tri != 0xffffffffu {
+        atomicAdd(&counters[2], 1u);
+    }
+}
 
 @compute @workgroup_size(64)
 fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
@@ -29,11 +50,12 @@ fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     if i >= params.len {
         return;
     }
-    let rec = records[order[params.start + i]];
-    let r = rays[rec.ray];
-    var h = hits[rec.ray];
+    let ray = keys[params.start + i].x;
+    let te = bitcast<f32>(t_entry[params.start + i]);
+    let r = rays[ray];
+    var h = hits[ray];
     let is_hit = h.tri != 0xffffffffu;
-    if (params.any_hit == 0u && rec.t_entry > h.t) || (params.any_hit != 0u && is_hit) {
+    if (params.any_hit == 0u && te > h.t) || (params.any_hit != 0u && is_hit) {
         atomicAdd(&counters[0], 1u);
         return;
     }
@@ -73,5 +95,5 @@ fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
             }
         }
     }
-    hits[rec.ray] = h;
+    hits[ray] = h;
 }

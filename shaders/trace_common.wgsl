@@ -15,13 +15,6 @@ struct Ray {
     tmax: f32,
 }
 
-struct Record {
-    ray: u32,
-    block: u32,
-    t_entry: f32,
-    _pad: u32,
-}
-
 struct Hit {
     t: f32,
     tri: u32,

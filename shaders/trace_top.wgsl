@@ -1,15 +1,16 @@
 // Tracer phase 1 (paper §3, pre-intersection): every ray against the
 // top-level tree. `count`: records per ray. After an exclusive scan of the
-// counts, `write`: the records (ray, block, t_entry), and sort keys
-// (block, ray) with the record index as the value (clustering, sort.wgsl),
-// and records per block. The same traversal order as trace::cpu.
+// counts, `write`: the records (ray, block, t_entry) as sort keys
+// (block, ray) with the bits of t_entry as the value (clustering,
+// sort.wgsl), and records per block (`per_block[n_blocks]` counts invalid rays). The
+// same traversal order as trace::cpu.
 #include "common.wgsl"
 #include "trace_common.wgsl"
 
 struct Params {
     n_rays: u32,
     n_top: u32,
-    _pad0: u32,
+    n_blocks: u32,
     _pad1: u32,
 }
 
@@ -17,15 +18,20 @@ struct Params {
 @group(0) @binding(1) var<storage, read> top: array<Node>;
 @group(0) @binding(2) var<storage, read> rays: array<Ray>;
 @group(0) @binding(3) var<storage, read_write> counts: array<u32>;
-@group(0) @binding(4) var<storage, read_write> records: array<Record>;
-@group(0) @binding(5) var<storage, read_write> keys: array<vec2<u32>>;
-@group(0) @binding(6) var<storage, read_write> vals: array<u32>;
-@group(0) @binding(7) var<storage, read_write> per_block: array<atomic<u32>>;
+@group(0) @binding(4) var<storage, read_write> keys: array<vec2<u32>>;
+@group(0) @binding(5) var<storage, read_write> vals: array<u32>;
+@group(0) @binding(6) var<storage, read_write> per_block: array<atomic<u32>>;
 
 // Visits the top tree for ray i; with `emit`, writes its records from `at`.
 fn visit(i: u32, emit: bool, at: u32) -> u32 {
     let r = rays[i];
-    if !ray_valid(r) || params.n_top == 0u {
+    if !ray_valid(r) {
+        if !emit {
+            atomicAdd(&per_block[params.n_blocks], 1u);
+        }
+        return 0u;
+    }
+    if params.n_top == 0u {
         return 0u;
     }
     let inv = 1.0 / r.dir;
@@ -43,9 +49,8 @@ fn visit(i: u32, emit: bool, at: u32) -> u32 {
         if node.count > 0u {
             if emit {
                 let j = at + n;
-                records[j] = Record(i, node.first, te, 0u);
                 keys[j] = vec2<u32>(i, node.first);
-                vals[j] = j;
+                vals[j] = bitcast<u32>(te);
                 atomicAdd(&per_block[node.first], 1u);
             }
             n = n + 1u;

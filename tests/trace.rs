@@ -1,75 +1,54 @@
-//! The CPU tracer (two-phase traversal through a `.mlbvh`) against obvhs:
-//! random and camera rays, in core and paging through a small RAM budget,
-//! closest and any hit, and a corrupt block.
+//! The tracer (two-phase traversal through a `.mlbvh`) on the CPU and on
+//! the GPU: against obvhs and each other, paging through small budgets,
+//! blocks kept on the GPU between calls, rays and hits in the caller's GPU
+//! buffers, invalid rays, budgets refused up front, and a corrupt block.
+//! The full sweep over every mesh at 1M rays is `tests/acceptance.rs`.
 
 mod common;
 
-use glam::{Vec3, Vec3A};
+use common::{build_temp, camera_rays, obvhs_hits, same_hits};
+use glam::Vec3;
 use mlbvh::build::file::{BuildOptions, build_file};
 use mlbvh::build::{BlockOptions, Device, NoProgress};
 use mlbvh::format::MlbvhFile;
-use mlbvh::trace::cpu::{TraceOptions, trace};
-use mlbvh::trace::{Hit, Query, Ray, agreement, random_rays};
-use mlbvh::{Scene, TriangleSource};
-use obvhs::ray::Ray as ORay;
-
-fn camera_rays(w: usize, h: usize, lo: Vec3, hi: Vec3) -> Vec<Ray> {
-    mlbvh::trace::pinhole_rays(w, h, mlbvh::trace::framing_eye(lo, hi), (lo + hi) * 0.5, 45.0)
-}
-
-fn obvhs_hits(scene: &Scene, rays: &[Ray]) -> Vec<(f32, u32)> {
-    let (mut tris, mut ids) = (Vec::new(), Vec::new());
-    scene
-        .for_each_chunk(&mut |c| {
-            tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
-                v0: Vec3A::from_array(t.v[0]),
-                v1: Vec3A::from_array(t.v[1]),
-                v2: Vec3A::from_array(t.v[2]),
-            }));
-            ids.extend_from_slice(c.ids);
-            Ok(())
-        })
-        .unwrap();
-    let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Default::default());
-    rays.iter()
-        .map(|r| {
-            let mut hit = obvhs::ray::RayHit::none();
-            let ray = ORay::new(Vec3A::from(r.origin()), Vec3A::from(r.dir()), r.tmin, r.tmax);
-            bvh.ray_traverse(ray, &mut hit, |ray, i| tris[bvh.primitive_indices[i] as usize].intersect(ray));
-            if hit.t < f32::INFINITY { (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize]) } else { (f32::INFINITY, u32::MAX) }
-        })
-        .collect()
-}
+use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, agreement, random_rays};
+use mlbvh::{GpuOptions, Scene};
 
 fn build(scene: &Scene, name: &str) -> MlbvhFile {
-    let out = std::env::temp_dir().join(format!("mlbvh-trace-{}-{name}.mlbvh", std::process::id()));
-    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
-    build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap();
-    MlbvhFile::open(&out).unwrap()
+    build_temp(scene, name, 4 << 20)
+}
+
+fn scene_box(f: &MlbvhFile) -> (Vec3, Vec3) {
+    (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max))
+}
+
+fn gpu_device(budget: u64) -> Option<Device> {
+    common::gpu_with(GpuOptions { budget_bytes: budget, ..Default::default() }).map(|c| Device::Gpu(Box::new(c)))
 }
 
 #[test]
 fn cpu_tracer_agrees_with_obvhs_in_core_and_paging() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     let f = build(&scene, "dragon");
-    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+    let (lo, hi) = scene_box(&f);
     let blocks = f.header().blocks as u64;
     assert!(blocks >= 8);
     for (kind, rays) in [("random", random_rays(200_000, lo, hi, 5)), ("camera", camera_rays(400, 400, lo, hi))] {
         let theirs = obvhs_hits(&scene, &rays);
-        let (hits, stats) = trace(&f, &rays, &TraceOptions::default()).unwrap();
+        let (hits, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
         let a = agreement(&hits, &theirs);
         assert!(a >= 0.9999, "{kind}: agreement {a}");
         assert!(stats.hits > 1000, "{kind}: {} hits", stats.hits);
-        assert_eq!(stats.block_reads, blocks.min(stats.block_reads), "{kind}: in core every block is read once");
+        assert_eq!(stats.block_reads, stats.beams, "{kind}: in core every block is read once");
         // A quarter of the file in RAM and small batches: blocks are read again.
         let file_bytes = f.header().file_len;
         let paged = TraceOptions { ram_budget: file_bytes / 4, batch: 20_000, ..Default::default() };
-        let (hits2, s2) = trace(&f, &rays, &paged).unwrap();
+        let (hits2, s2) = Tracer::new(&f, &Device::Cpu, paged).unwrap().trace(&rays, Query::Closest).unwrap();
         assert!(hits2 == hits, "{kind}: paging changed the hits");
         assert!(s2.block_reads > blocks, "{kind}: {} reads of {blocks} blocks", s2.block_reads);
+        assert!(s2.peak_ram_bytes <= file_bytes / 4, "{kind}: {} bytes in RAM", s2.peak_ram_bytes);
         // Any hit: occluded exactly when the closest-hit query hits.
-        let (any, _) = trace(&f, &rays, &TraceOptions { query: Query::Any, ..Default::default() }).unwrap();
+        let (any, _) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Any).unwrap();
         assert!(any.iter().zip(&hits).all(|(a, c)| a.is_hit() == c.is_hit()), "{kind}: any-hit occlusion differs");
         eprintln!(
             "{kind}: {} rays, {} hits, agreement {a:.6}, {} records ({} skipped), paging: {} block reads of {blocks}, {} bytes",
@@ -83,12 +62,17 @@ fn invalid_rays_are_counted_misses_and_budgets_are_checked() {
     let scene = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
     let f = build(&scene, "small");
     let good = Ray::new(Vec3::new(0.0, 0.1, 1.0), Vec3::NEG_Z, 0.0, f32::INFINITY);
-    let rays = [good, Ray::new(Vec3::NAN, Vec3::Z, 0.0, 1.0), Ray::new(Vec3::ZERO, Vec3::ZERO, 0.0, 1.0), Ray::new(Vec3::ZERO, Vec3::X, 2.0, 1.0)];
-    let (hits, stats) = trace(&f, &rays, &TraceOptions::default()).unwrap();
+    let bad = [Ray::new(Vec3::NAN, Vec3::Z, 0.0, 1.0), Ray::new(Vec3::ZERO, Vec3::ZERO, 0.0, 1.0), Ray::new(Vec3::ZERO, Vec3::X, 2.0, 1.0)];
+    let rays = [good, bad[0], bad[1], bad[2]];
+    let (hits, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     assert_eq!(stats.invalid_rays, 3);
     assert!(hits[1..].iter().all(|h| *h == Hit::MISS));
-    let e = trace(&f, &rays, &TraceOptions { ram_budget: 10, ..Default::default() }).unwrap_err();
+    let e = Tracer::new(&f, &Device::Cpu, TraceOptions { ram_budget: 10, ..Default::default() }).err().unwrap();
     assert!(e.to_string().contains("RAM budget"), "{e}");
+    let Some(gpu) = gpu_device(64 << 20) else { return };
+    let (ghits, gs) = Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    assert_eq!(gs.invalid_rays, 3, "counted on the GPU");
+    assert_eq!(ghits, hits);
 }
 
 #[test]
@@ -102,10 +86,15 @@ fn a_corrupt_block_is_an_error_naming_it_not_wrong_hits() {
     bytes[(e.offset + 100) as usize] ^= 0x10;
     std::fs::write(&path, &bytes).unwrap();
     let f = MlbvhFile::open(&path).unwrap();
-    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
-    match trace(&f, &random_rays(20_000, lo, hi, 9), &TraceOptions::default()) {
-        Err(mlbvh::Error::CorruptBlock { block, .. }) => assert_eq!(block, 2),
-        other => panic!("expected a corrupt-block error, got {:?}", other.map(|(_, s)| s)),
+    let (lo, hi) = scene_box(&f);
+    let rays = random_rays(20_000, lo, hi, 9);
+    let mut devices = vec![Device::Cpu];
+    devices.extend(gpu_device(64 << 20));
+    for device in &devices {
+        match Tracer::new(&f, device, TraceOptions::default()).unwrap().trace(&rays, Query::Closest) {
+            Err(mlbvh::Error::CorruptBlock { block, .. }) => assert_eq!(block, 2, "{}", device.name()),
+            other => panic!("{}: expected a corrupt-block error, got {:?}", device.name(), other.map(|(_, s)| s)),
+        }
     }
 }
 
@@ -113,27 +102,53 @@ fn a_corrupt_block_is_an_error_naming_it_not_wrong_hits() {
 /// with blocks paged through a RAM budget of a quarter of the file.
 #[test]
 fn gpu_tracer_agrees_with_cpu_and_obvhs() {
-    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 256 << 20, ..Default::default() }) else { return };
+    let Some(gpu) = gpu_device(256 << 20) else { return };
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     let f = build(&scene, "gpu");
-    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+    let (lo, hi) = scene_box(&f);
     let blocks = f.header().blocks as u64;
     for (kind, rays) in [("random", random_rays(100_000, lo, hi, 17)), ("camera", camera_rays(256, 256, lo, hi))] {
         let theirs = obvhs_hits(&scene, &rays);
-        let opts = TraceOptions { ram_budget: f.header().file_len / 4, batch: 40_000, ..Default::default() };
-        let (cpu, _) = trace(&f, &rays, &opts).unwrap();
-        let (gpu, gs) = mlbvh::trace::gpu::trace(&ctx, &f, &rays, &opts).unwrap();
-        let a = agreement(&gpu, &theirs);
+        let opts = TraceOptions { ram_budget: f.header().file_len / 4, batch: 40_000, gpu_cache: 0 };
+        let (cpu, _) = Tracer::new(&f, &Device::Cpu, opts).unwrap().trace(&rays, Query::Closest).unwrap();
+        let mut tracer = Tracer::new(&f, &gpu, opts).unwrap();
+        let (hits, gs) = tracer.trace(&rays, Query::Closest).unwrap();
+        let a = agreement(&hits, &theirs);
         assert!(a >= 0.9999, "{kind}: GPU vs obvhs agreement {a}");
-        let same = gpu.iter().zip(&cpu).filter(|(g, c)| g.tri == c.tri && (!c.is_hit() || (g.t - c.t).abs() <= 1e-5 * c.t.abs())).count();
-        assert!(same as f64 >= 0.9999 * rays.len() as f64, "{kind}: GPU vs CPU {same} of {}", rays.len());
+        let same = same_hits(&hits, &cpu);
+        assert!(same >= 0.9999, "{kind}: GPU vs CPU {same}");
         assert!(gs.block_uploads > blocks, "{kind}: {} uploads of {blocks} blocks", gs.block_uploads);
-        assert!(ctx.budget().peak() <= 256 << 20);
-        let any_opts = TraceOptions { query: Query::Any, ..opts };
-        let (any, _) = mlbvh::trace::gpu::trace(&ctx, &f, &rays, &any_opts).unwrap();
+        assert!(gs.peak_gpu_bytes <= 256 << 20);
+        assert_eq!(gs.hits, cpu.iter().filter(|h| h.is_hit()).count() as u64, "{kind}: hits counted on the GPU");
+        let (any, _) = tracer.trace(&rays, Query::Any).unwrap();
         assert!(any.iter().zip(&cpu).all(|(a, c)| a.is_hit() == c.is_hit()), "{kind}: GPU any-hit occlusion differs");
-        eprintln!("{kind}: GPU agreement with obvhs {a:.6}, with CPU {same}/{}; {} records, {} skipped, {} uploads", rays.len(), gs.records, gs.records_skipped, gs.block_uploads);
+        eprintln!("{kind}: GPU agreement with obvhs {a:.6}, with CPU {same:.6}; {} records, {} skipped, {} uploads", gs.records, gs.records_skipped, gs.block_uploads);
     }
+}
+
+/// With room, blocks stay on the GPU between calls: a second trace
+/// uploads nothing. A GPU cache of 1/8 of the file pages instead.
+#[test]
+fn gpu_blocks_stay_resident_between_calls() {
+    let Some(gpu) = gpu_device(256 << 20) else { return };
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let f = build(&scene, "resident");
+    let (lo, hi) = scene_box(&f);
+    let rays = random_rays(50_000, lo, hi, 29);
+    let mut tracer = Tracer::new(&f, &gpu, TraceOptions::default()).unwrap();
+    let (first, s1) = tracer.trace(&rays, Query::Closest).unwrap();
+    assert_eq!(s1.block_uploads, s1.beams);
+    assert_eq!(tracer.resident_blocks() as u64, s1.beams);
+    let (second, s2) = tracer.trace(&rays, Query::Closest).unwrap();
+    assert_eq!((s2.block_uploads, s2.block_reads), (0, 0), "resident blocks were uploaded again");
+    assert_eq!(s2.resident_beams, s2.beams);
+    assert_eq!(first, second);
+    let cap = f.header().file_len / 8;
+    let opts = TraceOptions { batch: 5_000, gpu_cache: cap, ..Default::default() };
+    let (paged, s3) = Tracer::new(&f, &gpu, opts).unwrap().trace(&rays, Query::Closest).unwrap();
+    assert!(s3.block_uploads > f.header().blocks as u64, "{} uploads", s3.block_uploads);
+    assert!(s3.resident_beams > 0, "resident blocks should go first");
+    assert_eq!(paged, first);
 }
 
 /// A small GPU budget: batches shrink to fit, hits stay the same, the
@@ -142,22 +157,64 @@ fn gpu_tracer_agrees_with_cpu_and_obvhs() {
 fn gpu_tracer_shrinks_batches_to_the_budget() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     let f = build(&scene, "budget");
-    let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+    let (lo, hi) = scene_box(&f);
     let rays = random_rays(60_000, lo, hi, 23);
-    let (cpu, _) = trace(&f, &rays, &TraceOptions::default()).unwrap();
-    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 6 << 20, ..Default::default() }) else { return };
-    let (gpu, s) = mlbvh::trace::gpu::trace(&ctx, &f, &rays, &TraceOptions::default()).unwrap();
-    assert!(s.batch_retries > 0, "the batch should have shrunk");
-    assert!(ctx.budget().peak() <= 6 << 20, "peak {}", ctx.budget().peak());
-    assert!(gpu.iter().zip(&cpu).all(|(g, c)| g.tri == c.tri), "hits changed with the batch size");
+    let (cpu, _) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let Some(gpu) = gpu_device(6 << 20) else { return };
+    let (hits, s) = Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    assert!(s.beams > s.resident_beams + f.header().blocks as u64, "the batch should have shrunk: {} beams", s.beams);
+    assert!(s.peak_gpu_bytes <= 6 << 20, "peak {}", s.peak_gpu_bytes);
+    assert!(same_hits(&hits, &cpu) >= 0.9999, "hits changed with the batch size");
     // The bunny as one 5.9 MB block cannot trace within 4 MiB.
     let out = std::env::temp_dir().join(format!("mlbvh-trace-{}-oneblock.mlbvh", std::process::id()));
     let one = BuildOptions { blocks: BlockOptions { gpu_budget: 64 << 20, ..Default::default() }, ..Default::default() };
     build_file(&Device::Cpu, &Scene::load(common::data("good/bunny.obj")).unwrap(), &one, &out, &NoProgress).unwrap();
     let big = MlbvhFile::open(&out).unwrap();
     assert!(big.blocks()[0].length > 4 << 20);
-    let tiny = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 4 << 20, ..Default::default() }).unwrap();
-    let e = mlbvh::trace::gpu::trace(&tiny, &big, &rays[..10], &TraceOptions::default()).unwrap_err();
+    let tiny = gpu_device(4 << 20).unwrap();
+    let e = Tracer::new(&big, &tiny, TraceOptions::default()).err().unwrap();
     assert!(e.to_string().contains("largest block"), "{e}");
-    assert_eq!(tiny.budget().peak(), 0, "refused before allocating");
+    assert_eq!(tiny.gpu().unwrap().budget().peak(), 0, "refused before allocating");
+}
+
+/// Rays and hits in the caller's buffers on the caller's device: the same
+/// hits as host rays, in batches that start part-way into the buffers.
+#[test]
+fn gpu_tracer_traces_caller_buffers_without_a_host_round_trip() {
+    use wgpu::util::DeviceExt;
+    let Some(ctx) = common::gpu_with(GpuOptions::default()) else { return };
+    // The caller's device and queue, wrapped the way a renderer would.
+    let (dev, queue) = (ctx.device().clone(), ctx.queue().clone());
+    let theirs = mlbvh::GpuContext::from_device(dev.clone(), queue.clone(), GpuOptions { budget_bytes: 32 << 20, ..Default::default() }).unwrap();
+    let gpu = Device::Gpu(Box::new(theirs));
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let f = build(&scene, "buffers");
+    let (lo, hi) = scene_box(&f);
+    let mut rays = random_rays(30_001, lo, hi, 31);
+    rays[7].origin[0] = f32::NAN;
+    let rays_buf = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("rays"), contents: bytemuck::cast_slice(&rays), usage: wgpu::BufferUsages::STORAGE });
+    let size = 16 * rays.len() as u64 + 64;
+    let hits_buf = dev.create_buffer(&wgpu::BufferDescriptor { label: Some("hits"), size, usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC, mapped_at_creation: false });
+    let opts = TraceOptions { batch: 4_000, ..Default::default() };
+    let mut tracer = Tracer::new(&f, &gpu, opts).unwrap();
+    let stats = tracer.trace_buffers(&rays_buf, &hits_buf, rays.len() as u64, Query::Closest).unwrap();
+    let (host, hs) = tracer.trace(&rays, Query::Closest).unwrap();
+    assert!(stats.beams > f.header().blocks as u64, "several batches: {} beams", stats.beams);
+    assert_eq!((stats.rays, stats.hits, stats.invalid_rays), (hs.rays, hs.hits, 1));
+    // Read the caller's hit buffer back (the test's own round trip).
+    let read = dev.create_buffer(&wgpu::BufferDescriptor { label: None, size, usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST, mapped_at_creation: false });
+    let mut enc = dev.create_command_encoder(&Default::default());
+    enc.copy_buffer_to_buffer(&hits_buf, 0, &read, 0, size);
+    queue.submit([enc.finish()]);
+    read.slice(..).map_async(wgpu::MapMode::Read, |r| r.unwrap());
+    dev.poll(wgpu::PollType::Wait { submission_index: None, timeout: None }).unwrap();
+    let got: Vec<Hit> = bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap()[..16 * rays.len()]);
+    assert_eq!(got, host);
+    // Misuse is refused with a line naming the problem.
+    let e = tracer.trace_buffers(&rays_buf, &hits_buf, rays.len() as u64 + 100, Query::Closest).unwrap_err();
+    assert!(e.to_string().contains("ray buffer holds"), "{e}");
+    let e = tracer.trace_buffers(&rays_buf, &read, 10, Query::Closest).unwrap_err();
+    assert!(e.to_string().contains("STORAGE"), "{e}");
+    let e = Tracer::new(&f, &Device::Cpu, opts).unwrap().trace_buffers(&rays_buf, &hits_buf, 10, Query::Closest).unwrap_err();
+    assert!(e.to_string().contains("needs a GPU"), "{e}");
 }

@@ -82,12 +82,14 @@ impl Drop for Charge {
     }
 }
 
-/// A wgpu buffer charged to the budget.
+/// A wgpu buffer charged to the budget, or a range of a caller's buffer
+/// (not charged: the caller owns that memory).
 #[derive(Debug)]
 pub struct GpuBuffer {
     pub(crate) buffer: wgpu::Buffer,
+    offset: u64,
     size: u64,
-    _charge: Charge,
+    charge: Option<Charge>,
 }
 
 impl GpuBuffer {
@@ -95,21 +97,45 @@ impl GpuBuffer {
         GpuBuffer {
             size: buffer.size(),
             buffer,
-            _charge: charge,
+            offset: 0,
+            charge: Some(charge),
+        }
+    }
+    /// `size` bytes of the caller's `buffer` from `offset`.
+    pub(crate) fn view(buffer: &wgpu::Buffer, offset: u64, size: u64) -> Self {
+        GpuBuffer {
+            buffer: buffer.clone(),
+            offset,
+            size,
+            charge: None,
         }
     }
     pub fn size(&self) -> u64 {
         self.size
     }
+    /// Where this buffer's bytes start in [`Self::raw`].
+    pub fn offset(&self) -> u64 {
+        self.offset
+    }
     pub fn raw(&self) -> &wgpu::Buffer {
         &self.buffer
+    }
+    pub(crate) fn binding(&self) -> wgpu::BindingResource<'_> {
+        wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+            buffer: &self.buffer,
+            offset: self.offset,
+            size: std::num::NonZeroU64::new(self.size),
+        })
     }
 }
 
 impl Drop for GpuBuffer {
     fn drop(&mut self) {
         // Free the memory now rather than when wgpu gets round to it, so the
-        // budget's accounting matches what the device holds.
-        self.buffer.destroy();
+        // budget's accounting matches what the device holds. A caller's
+        // buffer is left alone.
+        if self.charge.is_some() {
+            self.buffer.destroy();
+        }
     }
 }

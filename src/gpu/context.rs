@@ -47,6 +47,7 @@ pub struct GpuContext {
     max_binding: u64,
     max_buffer: u64,
     max_workgroups: u32,
+    offset_align: u64,
     subgroup_size: Option<u32>,
     kernels: Mutex<HashMap<&'static str, Arc<Kernel>>>,
     errors: Arc<Mutex<Vec<String>>>,
@@ -149,6 +150,7 @@ impl GpuContext {
             max_binding: max_binding & !3,
             max_buffer: limits.max_buffer_size,
             max_workgroups: limits.max_compute_workgroups_per_dimension,
+            offset_align: limits.min_storage_buffer_offset_alignment.max(4) as u64,
             subgroup_size,
             kernels: Mutex::default(),
             errors,
@@ -164,6 +166,10 @@ impl GpuContext {
     /// Largest storage binding mlbvh will use, in bytes.
     pub fn max_binding_bytes(&self) -> u64 {
         self.max_binding.min(self.max_buffer)
+    }
+    /// Alignment of a storage binding's offset, in bytes.
+    pub fn offset_alignment(&self) -> u64 {
+        self.offset_align
     }
     /// The subgroup size when the device has the SUBGROUP feature.
     pub fn subgroup_size(&self) -> Option<u32> {
@@ -282,7 +288,7 @@ impl GpuContext {
             .enumerate()
             .map(|(i, b)| wgpu::BindGroupEntry {
                 binding: i as u32,
-                resource: b.buffer.as_entire_binding(),
+                resource: b.binding(),
             })
             .collect();
         let bg = self.scoped(kernel.name, || {
@@ -315,7 +321,14 @@ impl GpuContext {
         self.wait(stage)
     }
 
-    fn wait(&self, stage: &'static str) -> Result<()> {
+    /// Submits `encoder` without waiting; [`Self::wait`] waits for it.
+    pub(crate) fn submit(&self, stage: &'static str, encoder: wgpu::CommandEncoder) -> Result<()> {
+        self.scoped(stage, || self.queue.submit([encoder.finish()]))?;
+        Ok(())
+    }
+
+    /// Waits until the GPU has finished everything submitted.
+    pub(crate) fn wait(&self, stage: &'static str) -> Result<()> {
         self.device
             .poll(wgpu::PollType::Wait {
                 submission_index: None,
@@ -368,7 +381,7 @@ impl GpuContext {
             let n = piece.min(len - done);
             let n4 = n.next_multiple_of(4);
             let mut enc = self.encoder();
-            enc.copy_buffer_to_buffer(&src.buffer, offset + done, &staging.buffer, 0, n4);
+            enc.copy_buffer_to_buffer(&src.buffer, src.offset() + offset + done, &staging.buffer, 0, n4);
             self.run(stage, enc)?;
             let slice = staging.buffer.slice(..n4);
             let status: Arc<Mutex<Option<std::result::Result<(), wgpu::BufferAsyncError>>>> = Arc::default();

@@ -22,8 +22,8 @@ pub const ALL: &[Spec] = &[
     Spec { name: "sort", bindings: &[U, R, R, W, W, W], entries: &["histogram", "scatter"] },
     Spec { name: "blocks", bindings: &[U, R, W, W, W, W], entries: &["split_levels", "flag", "compact"] },
     Spec { name: "top", bindings: &[U, R, W, W, W, W, W], entries: &["codes", "radix", "refit", "finish"] },
-    Spec { name: "trace_top", bindings: &[U, R, R, W, W, W, W, W], entries: &["count", "write"] },
-    Spec { name: "trace_block", bindings: &[U, R, R, R, R, R, W, W], entries: &["intersect"] },
+    Spec { name: "trace_top", bindings: &[U, R, R, W, W, W, W], entries: &["count", "write"] },
+    Spec { name: "trace_block", bindings: &[U, R, R, R, R, R, W, W], entries: &["clear", "tally", "intersect"] },
     Spec { name: "sbvh", bindings: &[U, R, W, W, W, W, W, W, W], entries: &["init_refs", "decide", "decide@8", "decide@32", "choose", "mark", "finalize", "emit", "scatter"] },
 ];
 

@@ -1,144 +1,84 @@
 //! The CPU twin of the two-phase tracer (see [`super`]): the CPU backend
-//! and the oracle for the GPU passes.
+//! and the oracle for the GPU passes. Each phase is split over the CPU's
+//! threads; the results do not depend on how.
 
+use super::paging::{self, BlockCache};
 use super::{Hit, Query, Ray, Record, TraceStats, ray_box, ray_triangle};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::format::{BlockData, MlbvhFile};
 use glam::Vec3;
-use std::collections::{HashMap, VecDeque};
-use std::sync::Arc;
 use std::time::Instant;
 
-/// Options of [`trace`].
-#[derive(Clone, Copy, Debug)]
-pub struct TraceOptions {
-    pub query: Query,
-    /// Bytes of blocks held in RAM at once (an LRU cache).
-    pub ram_budget: u64,
-    /// Rays traced together; their records are held at once (16 B each).
-    pub batch: usize,
+/// Rays a thread takes at once; smaller beams stay on one thread.
+const CHUNK: usize = 4096;
+
+fn threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-impl Default for TraceOptions {
-    fn default() -> Self {
-        TraceOptions { query: Query::Closest, ram_budget: 1 << 30, batch: 1 << 20 }
-    }
-}
-
-/// An LRU cache of blocks within a byte budget.
-pub(crate) struct BlockCache<'f> {
-    file: &'f MlbvhFile,
-    budget: u64,
-    held: u64,
-    blocks: HashMap<u32, Arc<BlockData>>,
-    order: VecDeque<u32>,
-    reads: u64,
-    bytes_read: u64,
-}
-
-impl<'f> BlockCache<'f> {
-    pub(crate) fn new(file: &'f MlbvhFile, budget: u64) -> Self {
-        BlockCache { file, budget, held: 0, blocks: HashMap::new(), order: VecDeque::new(), reads: 0, bytes_read: 0 }
-    }
-    pub(crate) fn stats(&self) -> (u64, u64) {
-        (self.reads, self.bytes_read)
-    }
-    pub(crate) fn get(&mut self, b: u32) -> Result<Arc<BlockData>> {
-        if let Some(d) = self.blocks.get(&b) {
-            let d = d.clone();
-            self.order.retain(|&x| x != b);
-            self.order.push_back(b);
-            return Ok(d);
-        }
-        let len = self.file.blocks()[b as usize].length;
-        while self.held + len > self.budget {
-            let Some(old) = self.order.pop_front() else { break };
-            self.blocks.remove(&old);
-            self.held -= self.file.blocks()[old as usize].length;
-        }
-        let d = Arc::new(self.file.read_block(b)?);
-        self.reads += 1;
-        self.bytes_read += len;
-        self.held += len;
-        self.blocks.insert(b, d.clone());
-        self.order.push_back(b);
-        Ok(d)
-    }
-}
-
-/// Traces `rays` through `file` on the CPU. Invalid rays (non-finite,
-/// zero direction, bad interval) are misses, counted in the stats.
-///
-/// ```
-/// use mlbvh::build::{Device, NoProgress, file::{build_file, BuildOptions}};
-/// use mlbvh::trace::{Ray, cpu::{trace, TraceOptions}};
-/// let scene = mlbvh::scene::synthetic::Soup::new(5_000, 2);
-/// let path = std::env::temp_dir().join("trace-doc.mlbvh");
-/// build_file(&Device::Cpu, &scene, &BuildOptions::default(), &path, &NoProgress)?;
-/// let file = mlbvh::format::MlbvhFile::open(&path)?;
-/// let ray = Ray::new(glam::Vec3::new(0.5, 0.5, -5.0), glam::Vec3::Z, 0.0, f32::INFINITY);
-/// let (hits, stats) = trace(&file, &[ray], &TraceOptions::default())?;
-/// assert_eq!(stats.rays, 1);
-/// println!("t = {}, triangle {}", hits[0].t, hits[0].tri);
-/// # std::fs::remove_file(path).ok();
-/// # Ok::<(), mlbvh::Error>(())
-/// ```
-pub fn trace(file: &MlbvhFile, rays: &[Ray], options: &TraceOptions) -> Result<(Vec<Hit>, TraceStats)> {
-    let largest = file.blocks().iter().map(|e| e.length).max().unwrap_or(0);
-    if options.ram_budget < largest {
-        return Err(Error::InvalidOption {
-            name: "RAM budget",
-            what: format!("{} bytes is smaller than the largest block ({largest} bytes)", options.ram_budget),
-        });
-    }
-    let mut cache = BlockCache::new(file, options.ram_budget);
+/// Traces `rays` in batches of `batch` rays (their records are held at once).
+pub(crate) fn trace(file: &MlbvhFile, cache: &mut BlockCache, rays: &[Ray], query: Query, batch: usize, stats: &mut TraceStats) -> Result<Vec<Hit>> {
     let mut hits = vec![Hit::MISS; rays.len()];
-    let mut stats = TraceStats { rays: rays.len() as u64, ..Default::default() };
-    let batch = options.batch.max(1);
+    let batch = batch.max(1);
     for (k, chunk) in rays.chunks(batch).enumerate() {
         let base = k * batch;
         let out = &mut hits[base..base + chunk.len()];
-        trace_batch(file, chunk, options.query, &mut cache, out, &mut stats)?;
+        trace_batch(file, chunk, query, cache, out, stats)?;
     }
-    stats.hits = hits.iter().filter(|h| h.is_hit()).count() as u64;
-    stats.block_reads = cache.reads;
-    stats.bytes_read = cache.bytes_read;
-    Ok((hits, stats))
+    stats.rays += rays.len() as u64;
+    Ok(hits)
 }
 
-fn trace_batch(
-    file: &MlbvhFile,
-    rays: &[Ray],
-    query: Query,
-    cache: &mut BlockCache<'_>,
-    hits: &mut [Hit],
-    stats: &mut TraceStats,
-) -> Result<()> {
+/// Splits `items` over the CPU's threads in chunks of at least [`CHUNK`];
+/// returns each chunk's result in order.
+fn split<T: Sync, R: Send>(items: &[T], f: impl Fn(&[T]) -> R + Sync) -> Vec<R> {
+    let per = items.len().div_ceil(threads()).max(CHUNK);
+    if items.len() <= per {
+        return vec![f(items)];
+    }
+    std::thread::scope(|s| {
+        let hs: Vec<_> = items.chunks(per).map(|c| s.spawn(|| f(c))).collect();
+        hs.into_iter().map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p))).collect()
+    })
+}
+
+fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCache, hits: &mut [Hit], stats: &mut TraceStats) -> Result<()> {
     // 1. Top-level pass.
     let t = Instant::now();
     let top = file.top();
-    let mut records = Vec::new();
-    let mut stack = Vec::with_capacity(64);
-    for (i, r) in rays.iter().enumerate() {
-        if !r.is_valid() {
-            stats.invalid_rays += 1;
-            continue;
-        }
-        if top.is_empty() {
-            continue;
-        }
-        let (o, inv) = (r.origin(), r.dir().recip());
-        stack.clear();
-        stack.push(0usize);
-        while let Some(n) = stack.pop() {
-            let node = &top[n];
-            let Some(te) = ray_box(o, inv, r.tmin, r.tmax, Vec3::from_array(node.min), Vec3::from_array(node.max)) else { continue };
-            if node.is_leaf() {
-                records.push(Record { ray: i as u32, block: node.first, t_entry: te, _pad: 0 });
-            } else {
-                stack.extend([node.first as usize, node.first as usize + 1]);
+    let idx: Vec<u32> = (0..rays.len() as u32).collect();
+    let parts = split(&idx, |ids| {
+        let mut records = Vec::new();
+        let mut stack = Vec::with_capacity(64);
+        let mut invalid = 0u64;
+        for &i in ids {
+            let r = &rays[i as usize];
+            if !r.is_valid() {
+                invalid += 1;
+                continue;
+            }
+            if top.is_empty() {
+                continue;
+            }
+            let (o, inv) = (r.origin(), r.dir().recip());
+            stack.clear();
+            stack.push(0usize);
+            while let Some(n) = stack.pop() {
+                let node = &top[n];
+                let Some(te) = ray_box(o, inv, r.tmin, r.tmax, Vec3::from_array(node.min), Vec3::from_array(node.max)) else { continue };
+                if node.is_leaf() {
+                    records.push(Record { ray: i, block: node.first, t_entry: te, _pad: 0 });
+                } else {
+                    stack.extend([node.first as usize, node.first as usize + 1]);
+                }
             }
         }
+        (records, invalid)
+    });
+    let mut records = Vec::with_capacity(parts.iter().map(|p| p.0.len()).sum());
+    for (r, invalid) in parts {
+        records.extend(r);
+        stats.invalid_rays += invalid;
     }
     stats.records += records.len() as u64;
     stats.seconds_top += t.elapsed().as_secs_f64();
@@ -148,34 +88,63 @@ fn trace_batch(
     records.sort_unstable_by_key(|r| (r.block, r.ray));
     stats.seconds_cluster += t.elapsed().as_secs_f64();
 
-    // 3. Block pass, block by block.
+    // 3. Block pass: beams in the RAM cache first, then the rest in file
+    // order, the next block read ahead while this one is traced.
     let t = Instant::now();
-    for beam in records.chunk_by(|a, b| a.block == b.block) {
-        let block = cache.get(beam[0].block)?;
-        for rec in beam {
-            let h = &mut hits[rec.ray as usize];
-            let done = match query {
-                Query::Closest => rec.t_entry > h.t,
-                Query::Any => h.is_hit(),
-            };
-            if done {
-                stats.records_skipped += 1;
-                continue;
+    let mut io_wait = 0.0;
+    let beams: Vec<&[Record]> = records.chunk_by(|a, b| a.block == b.block).collect();
+    let mut order: Vec<(u32, bool)> = beams.iter().map(|b| (b[0].block, true)).collect();
+    order.sort_by_key(|&(b, _)| (!cache.contains(b), b));
+    let at: std::collections::HashMap<u32, usize> = beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
+    stats.beams += beams.len() as u64;
+    let mut skipped = 0u64;
+    paging::walk(file, cache, &order, &mut io_wait, &mut |b, data| {
+        let Some(block) = data else { return Ok(()) };
+        let beam = beams[at[&b]];
+        let hits_now: &[Hit] = hits;
+        let parts = split(beam, |recs| {
+            let mut stack = Vec::with_capacity(64);
+            let mut out = Vec::with_capacity(recs.len());
+            let mut skip = 0u64;
+            for rec in recs {
+                let mut h = hits_now[rec.ray as usize];
+                let done = match query {
+                    Query::Closest => rec.t_entry > h.t,
+                    Query::Any => h.is_hit(),
+                };
+                if done {
+                    skip += 1;
+                    continue;
+                }
+                if intersect_block(block, &rays[rec.ray as usize], query, &mut h, &mut stack) {
+                    out.push((rec.ray, h));
+                }
             }
-            intersect_block(&block, &rays[rec.ray as usize], query, h, &mut stack);
+            (out, skip)
+        });
+        for (out, skip) in parts {
+            skipped += skip;
+            for (ray, h) in out {
+                hits[ray as usize] = h;
+            }
         }
-    }
-    stats.seconds_blocks += t.elapsed().as_secs_f64();
+        Ok(())
+    })?;
+    stats.records_skipped += skipped;
+    stats.seconds_blocks += t.elapsed().as_secs_f64() - io_wait;
+        stats.seconds_io_wait += io_wait;
     Ok(())
 }
 
-/// Traverses one block's tree, improving `hit`. Equal distances keep the
-/// smaller triangle id, so the result does not depend on block order.
-fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &mut Vec<usize>) {
+/// Traverses one block's tree, improving `hit`; true if it did. Equal
+/// distances keep the smaller triangle id, so the result does not depend
+/// on block order.
+fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &mut Vec<usize>) -> bool {
     if b.nodes.is_empty() {
-        return;
+        return false;
     }
     let (o, inv) = (r.origin(), r.dir().recip());
+    let mut better = false;
     stack.clear();
     stack.push(0);
     while let Some(n) = stack.pop() {
@@ -190,12 +159,15 @@ fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &
         }
         for t in &b.tris[node.first as usize..(node.first + node.count) as usize] {
             if let Some((d, u, v)) = ray_triangle(r, t.vertices())
-                && (d < hit.t || (d == hit.t && t.id < hit.tri)) {
-                    *hit = Hit { t: d, tri: t.id, u, v };
-                    if query == Query::Any {
-                        return;
-                    }
+                && (d < hit.t || (d == hit.t && t.id < hit.tri))
+            {
+                *hit = Hit { t: d, tri: t.id, u, v };
+                better = true;
+                if query == Query::Any {
+                    return true;
                 }
+            }
         }
     }
+    better
 }

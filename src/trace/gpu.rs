@@ -1,12 +1,15 @@
 //! The tracer's GPU passes (`shaders/trace_top.wgsl`, `trace_block.wgsl`):
-//! the same phases as [`super::cpu`]. Blocks page from the file through
-//! the RAM cache and are uploaded one beam at a time.
+//! the same phases as [`super::cpu`]. Blocks stay on the GPU in slots
+//! (least recently used freed first, only when the budget needs the room),
+//! so resident blocks are traced first and a block is uploaded again only
+//! after it had to go.
 
-use super::cpu::{BlockCache, TraceOptions};
+use super::paging::{self, BlockCache};
 use super::{Hit, Query, Ray, TraceStats};
 use crate::error::{Error, Result};
-use crate::format::MlbvhFile;
-use crate::gpu::{GpuContext, sort};
+use crate::format::{BlockData, MlbvhFile};
+use crate::gpu::{GpuBuffer, GpuContext, sort};
+use std::collections::HashMap;
 use std::time::Instant;
 
 /// Deepest block tree the GPU traversal's 64-entry stack can walk.
@@ -17,8 +20,10 @@ pub const MAX_DEPTH: u32 = 62;
 struct TopParams {
     n_rays: u32,
     n_top: u32,
-    _pad: [u32; 2],
+    n_blocks: u32,
+    _pad: u32,
 }
+const _: () = assert!(std::mem::size_of::<TopParams>() == 16);
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -28,142 +33,346 @@ struct BlockParams {
     any_hit: u32,
     _pad: u32,
 }
+const _: () = assert!(std::mem::size_of::<BlockParams>() == 16);
 
-/// Traces `rays` through `file` on the GPU. Same results as
-/// [`super::cpu::trace`] up to f32 rounding of the intersection.
-pub fn trace(ctx: &GpuContext, file: &MlbvhFile, rays: &[Ray], options: &TraceOptions) -> Result<(Vec<Hit>, TraceStats)> {
-    if let Some((i, e)) = file.blocks().iter().enumerate().find(|(_, e)| e.depth > MAX_DEPTH) {
-        return Err(Error::InvalidOption {
-            name: "block depth",
-            what: format!("block {i} is {} levels deep; the GPU traversal walks at most {MAX_DEPTH}", e.depth),
-        });
-    }
-    let mut cache = BlockCache::new(file, options.ram_budget);
-    let mut stats = TraceStats { rays: rays.len() as u64, ..Default::default() };
-    let mut hits = Vec::with_capacity(rays.len());
-    let largest = file.blocks().iter().map(|e| e.length).max().unwrap_or(0);
-    // The smallest batch: one ray, a record a block, and the largest block.
-    let minimal = 32 * file.top().len() as u64 + largest + 64 * 1024 + 200 + 48 * file.blocks().len() as u64 + ctx.staging_bytes();
-    if minimal > ctx.budget().limit() {
-        return Err(Error::InvalidOption {
-            name: "gpu budget",
-            what: format!(
-                "{} bytes cannot hold the largest block ({largest} bytes) plus a minimal ray batch ({} bytes)",
-                ctx.budget().limit(),
-                minimal - largest
-            ),
-        });
-    }
-    let top = ctx.upload("trace", bytemuck::cast_slice(file.top()))?;
-    // Batches shrink until their rays, records and block fit the budget.
-    let mut batch = options.batch.max(1);
-    let mut at = 0;
-    while at < rays.len() {
-        let chunk = &rays[at..(at + batch).min(rays.len())];
-        match trace_batch(ctx, file, &top, chunk, options.query, &mut cache, &mut stats) {
-            Ok(h) => {
-                hits.extend(h);
-                at += chunk.len();
-            }
-            Err(Error::Budget { .. }) if batch > 1 => {
-                batch /= 2;
-                stats.batch_retries += 1;
-            }
-            Err(e) => return Err(e),
-        }
-    }
-    stats.invalid_rays = rays.iter().filter(|r| !r.is_valid()).count() as u64;
-    stats.hits = hits.iter().filter(|h| h.is_hit()).count() as u64;
-    (stats.block_reads, stats.bytes_read) = cache.stats();
-    Ok((hits, stats))
+/// Where a trace's rays come from and its hits go.
+#[derive(Clone, Copy)]
+pub(crate) enum Rays<'r> {
+    /// Host rays; hits are read back.
+    Host(&'r [Ray]),
+    /// The caller's GPU buffers (`count` rays from byte 0, hits likewise).
+    Device { rays: &'r wgpu::Buffer, hits: &'r wgpu::Buffer, count: u64 },
 }
 
-fn trace_batch(
-    ctx: &GpuContext,
-    file: &MlbvhFile,
-    top: &crate::gpu::GpuBuffer,
-    rays: &[Ray],
-    query: Query,
-    cache: &mut BlockCache<'_>,
-    stats: &mut TraceStats,
-) -> Result<Vec<Hit>> {
-    let n = rays.len() as u64;
-    let nblocks = file.blocks().len() as u64;
-    let t = Instant::now();
-    // Counted only for the batch that completes.
-    let mut s = TraceStats::default();
-    let stats_out = stats;
-    let stats = &mut s;
-    let kt = ctx.kernel("trace_top")?;
-    let params = ctx.uniform("trace", &TopParams { n_rays: n as u32, n_top: file.top().len() as u32, _pad: [0; 2] })?;
-    let ray_buf = ctx.upload("trace", bytemuck::cast_slice(rays))?;
-    let counts = ctx.buffer("trace", 4 * (n + 1))?;
-    let per_block = ctx.buffer("trace", 4 * nblocks.max(1))?;
-    // Pass 1: count; scan; then the records can be sized exactly.
-    let placeholder = [ctx.buffer("trace", 16)?, ctx.buffer("trace", 16)?, ctx.buffer("trace", 16)?];
-    let mut keep = Vec::new();
-    let mut enc = ctx.encoder();
-    let groups = GpuContext::groups(n, 256);
-    let b = [&params, top, &ray_buf, &counts, &placeholder[0], &placeholder[1], &placeholder[2], &per_block];
-    ctx.dispatch(&mut enc, &kt, "count", &b, groups)?;
-    crate::gpu::scan::record(ctx, &mut enc, &counts, n + 1, &mut keep)?;
-    ctx.run("trace", enc)?;
-    let total: u32 = ctx.read_pod::<u32>("trace", &counts, (n + 1) as usize)?.last().copied().unwrap_or(0);
-    drop(placeholder);
-    let r = total as u64;
-    let records = ctx.buffer("trace", 16 * r.max(1))?;
-    let keys = ctx.buffer("trace", 8 * r.max(1))?;
-    let vals = ctx.buffer("trace", 4 * r.max(1))?;
-    let mut enc = ctx.encoder();
-    let b = [&params, top, &ray_buf, &counts, &records, &keys, &vals, &per_block];
-    ctx.dispatch(&mut enc, &kt, "write", &b, groups)?;
-    ctx.run("trace", enc)?;
-    stats.records += r;
-    stats.seconds_top += t.elapsed().as_secs_f64();
-
-    // Clustering: sort (block, ray) keys; the values are record indices.
-    let t = Instant::now();
-    let (keys, order) = sort::record_sort(ctx, keys, vals, r)?;
-    drop(keys);
-    let per: Vec<u32> = ctx.read_pod("trace", &per_block, nblocks as usize)?;
-    stats.seconds_cluster += t.elapsed().as_secs_f64();
-
-    // Block pass, one beam (block) at a time.
-    let t = Instant::now();
-    let kb = ctx.kernel("trace_block")?;
-    let hits = ctx.upload("trace", bytemuck::cast_slice(&vec![Hit::MISS; rays.len()]))?;
-    let counters = ctx.buffer("trace", 16)?;
-    ctx.write("trace", &counters, 0, &[0u8; 16])?;
-    let mut start = 0u32;
-    for (block, &len) in per.iter().enumerate() {
-        if len == 0 {
-            continue;
+impl Rays<'_> {
+    fn len(&self) -> u64 {
+        match self {
+            Rays::Host(r) => r.len() as u64,
+            Rays::Device { count, .. } => *count,
         }
-        let data = cache.get(block as u32)?;
-        let nodes = ctx.upload("trace", bytemuck::cast_slice(&data.nodes))?;
-        let tris = ctx.upload("trace", bytemuck::cast_slice(&data.tris))?;
-        stats.block_uploads += 1;
-        stats.bytes_uploaded += nodes.size() + tris.size();
-        let bp = ctx.uniform("trace", &BlockParams { start, len, any_hit: (query == Query::Any) as u32, _pad: 0 })?;
+    }
+}
+
+/// A block on the GPU.
+struct Slot {
+    nodes: GpuBuffer,
+    tris: GpuBuffer,
+    bytes: u64,
+    used: u64,
+}
+
+/// GPU state kept between traces: the top tree and the resident blocks.
+pub(crate) struct GpuTracer<'a> {
+    ctx: &'a GpuContext,
+    file: &'a MlbvhFile,
+    top: GpuBuffer,
+    slots: HashMap<u32, Slot>,
+    resident_bytes: u64,
+    /// Most bytes of blocks kept on the GPU.
+    cache_cap: u64,
+    clock: u64,
+    /// Work submitted and not yet waited for: a slot may be in use.
+    pending: bool,
+    /// Bytes kept free for readback and per-beam parameters.
+    headroom: u64,
+    /// The largest block's slot.
+    largest: u64,
+    /// Records per ray seen so far (sizes the next batch).
+    records_per_ray: Option<f64>,
+}
+
+/// GPU bytes of one block's slot.
+fn slot_bytes(e: &crate::format::BlockEntry) -> u64 {
+    let nodes = (e.nodes as u64 * 32).max(16).next_multiple_of(16);
+    let tris = (e.length - e.nodes as u64 * 32).max(16).next_multiple_of(16);
+    nodes + tris
+}
+
+/// GPU bytes a batch of `n` rays with `r` records holds at its peak,
+/// besides the top tree, the block slots and the headroom; `host`: the
+/// rays and hits are ours (not the caller's buffers).
+fn batch_bytes(n: u64, r: u64, nblocks: u64, host: bool) -> u64 {
+    let io = if host { 48 * n } else { 0 };
+    io + 4 * (n + 1) + 4 * (nblocks + 1) + sort::footprint(r.max(1)) + 4 * 16 + 64
+}
+
+/// A batch whose records would not fit: how many there were.
+struct TooBig {
+    records: u64,
+}
+
+enum BatchError {
+    TooBig(TooBig),
+    Other(Error),
+}
+
+impl From<Error> for BatchError {
+    fn from(e: Error) -> Self {
+        BatchError::Other(e)
+    }
+}
+
+impl<'a> GpuTracer<'a> {
+    pub(crate) fn new(ctx: &'a GpuContext, file: &'a MlbvhFile, cache_cap: u64) -> Result<Self> {
+        if let Some((i, e)) = file.blocks().iter().enumerate().find(|(_, e)| e.depth > MAX_DEPTH) {
+            return Err(Error::InvalidOption {
+                name: "block depth",
+                what: format!("block {i} is {} levels deep; the GPU traversal walks at most {MAX_DEPTH}", e.depth),
+            });
+        }
+        let nblocks = file.blocks().len() as u64;
+        let headroom = ctx.staging_bytes() + 16 * nblocks + 256;
+        let largest = file.blocks().iter().map(slot_bytes).max().unwrap_or(0);
+        // The smallest batch: a granule of rays, each entering every block.
+        let g = granule(ctx);
+        let minimal = 32 * file.top().len().max(1) as u64 + headroom + batch_bytes(g, g * nblocks, nblocks, true);
+        if largest + minimal > ctx.budget().limit() {
+            return Err(Error::InvalidOption {
+                name: "gpu budget",
+                what: format!(
+                    "{} bytes cannot hold the largest block ({largest} bytes) plus a minimal ray batch ({minimal} bytes)",
+                    ctx.budget().limit()
+                ),
+            });
+        }
+        let top = ctx.upload("trace", bytemuck::cast_slice(file.top()))?;
+        Ok(GpuTracer {
+            ctx,
+            file,
+            top,
+            slots: HashMap::new(),
+            resident_bytes: 0,
+            cache_cap,
+            clock: 0,
+            pending: false,
+            headroom,
+            largest,
+            records_per_ray: None,
+        })
+    }
+
+    pub(crate) fn budget(&self) -> &crate::gpu::Budget {
+        self.ctx.budget()
+    }
+
+    /// Blocks on the GPU now.
+    pub(crate) fn resident(&self) -> usize {
+        self.slots.len()
+    }
+
+    fn evict_lru(&mut self) -> Result<bool> {
+        let Some(lru) = self.slots.iter().min_by_key(|(_, s)| s.used).map(|(&b, _)| b) else { return Ok(false) };
+        if self.pending {
+            // The freed memory must be free on the device too.
+            self.ctx.wait("trace")?;
+            self.pending = false;
+        }
+        if let Some(s) = self.slots.remove(&lru) {
+            self.resident_bytes -= s.bytes;
+        }
+        Ok(true)
+    }
+
+    /// Frees slots, least recently used first, until `bytes` fit beside the
+    /// headroom (or no slot is left: the allocation then reports it).
+    fn room(&mut self, bytes: u64) -> Result<()> {
+        while self.ctx.budget().available() < bytes + self.headroom && self.evict_lru()? {}
+        Ok(())
+    }
+
+    fn buffer(&mut self, bytes: u64) -> Result<GpuBuffer> {
+        self.room(bytes.max(4).next_multiple_of(4))?;
+        self.ctx.buffer("trace", bytes)
+    }
+
+    /// Rays in the next batch: as many as fit beside the largest block at
+    /// the most records per ray seen so far (with a margin), at most `cap`.
+    fn batch_size(&self, cap: u64, host: bool) -> u64 {
+        let g = granule(self.ctx);
+        let cap = cap.next_multiple_of(g);
+        // Before the first batch, a guess; a batch it does not fit is
+        // retried from the count it measured.
+        let rpr = self.records_per_ray.unwrap_or(4.0);
+        let nblocks = self.file.blocks().len() as u64;
+        let room = self.ctx.budget().limit().saturating_sub(self.top.size() + self.headroom + self.largest);
+        let fits = |n: u64| {
+            let r = (n as f64 * rpr * 1.1).ceil() as u64;
+            batch_bytes(n, r, nblocks, host) <= room && 8 * r <= self.ctx.max_binding_bytes()
+        };
+        let mut n = cap;
+        while n > g && !fits(n) {
+            n = (n * 7 / 8 / g * g).max(g);
+        }
+        n
+    }
+
+    /// Traces `rays` in batches of at most `batch` rays, each sized to fit
+    /// the budget (and one binding); one that still does not fit is retried
+    /// smaller. Returns the hits of host rays (none for device rays).
+    pub(crate) fn trace(&mut self, cache: &mut BlockCache, rays: Rays<'_>, query: Query, batch: usize, stats: &mut TraceStats) -> Result<Vec<Hit>> {
+        let n = rays.len();
+        let g = granule(self.ctx);
+        let host = matches!(rays, Rays::Host(_));
+        let mut cap = batch.max(1) as u64;
+        let mut hits = Vec::new();
+        let mut at = 0u64;
+        while at < n {
+            let len = self.batch_size(cap, host).min(n - at);
+            let mut s = TraceStats::default();
+            match self.batch(cache, rays, at, len, query, &mut s) {
+                Ok(h) => {
+                    hits.extend(h);
+                    let rpr = s.records as f64 / len as f64;
+                    self.records_per_ray = Some(self.records_per_ray.map_or(rpr, |x| x.max(rpr)));
+                    stats.add(&s);
+                    at += len;
+                }
+                Err(BatchError::TooBig(t)) if len > g => {
+                    // Now the records per ray are known: size from them.
+                    let rpr = t.records as f64 / len as f64;
+                    self.records_per_ray = Some(self.records_per_ray.map_or(rpr, |x| x.max(rpr)));
+                    cap = cap.min(len / 2).max(g);
+                    stats.batch_retries += 1;
+                }
+                Err(BatchError::Other(Error::Budget { .. })) if len > g => {
+                    cap = (len / 2).max(g);
+                    stats.batch_retries += 1;
+                }
+                Err(BatchError::TooBig(t)) => {
+                    return Err(Error::Budget { stage: "trace records", requested: 12 * t.records, in_use: self.ctx.budget().in_use(), budget: self.ctx.budget().limit() });
+                }
+                Err(BatchError::Other(e)) => return Err(e),
+            }
+        }
+        stats.rays += n;
+        Ok(hits)
+    }
+
+    fn batch(&mut self, cache: &mut BlockCache, rays: Rays<'_>, at: u64, n: u64, query: Query, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
+        let ctx = self.ctx;
+        let file = self.file;
+        let nblocks = file.blocks().len() as u64;
+        let t = Instant::now();
+        let (ray_buf, hit_buf) = match rays {
+            Rays::Host(r) => {
+                let r = &r[at as usize..(at + n) as usize];
+                self.room(32 * n + 16 * n)?;
+                (ctx.upload("trace", bytemuck::cast_slice(r))?, ctx.buffer("trace", 16 * n)?)
+            }
+            Rays::Device { rays, hits, .. } => (GpuBuffer::view(rays, 32 * at, 32 * n), GpuBuffer::view(hits, 16 * at, 16 * n)),
+        };
+        let kt = ctx.kernel("trace_top")?;
+        let kb = ctx.kernel("trace_block")?;
+        let params = ctx.uniform("trace", &TopParams { n_rays: n as u32, n_top: file.top().len() as u32, n_blocks: nblocks as u32, _pad: 0 })?;
+        let counts = self.buffer(4 * (n + 1))?;
+        let per_block = self.buffer(4 * (nblocks + 1))?;
+        let counters = self.buffer(16)?;
+        ctx.write("trace", &per_block, 0, &vec![0u8; 4 * (nblocks as usize + 1)])?;
+        // Pass 1: clear the hits; count; scan; then the records can be sized exactly.
+        let ph = [self.buffer(16)?, self.buffer(16)?];
+        let mut keep = Vec::new();
         let mut enc = ctx.encoder();
-        let b = [&bp, &ray_buf, &records, &order, &nodes, &tris, &hits, &counters];
-        ctx.dispatch(&mut enc, &kb, "intersect", &b, GpuContext::groups(len as u64, 64))?;
+        let all = ctx.uniform("trace", &BlockParams { start: 0, len: n as u32, any_hit: 0, _pad: 0 })?;
+        let clear = [&all, &ray_buf, &ph[0], &ph[0], &ph[0], &ph[0], &hit_buf, &counters];
+        ctx.dispatch(&mut enc, &kb, "clear", &clear, GpuContext::groups(n.max(4), 64))?;
+        let groups = GpuContext::groups(n, 256);
+        ctx.dispatch(&mut enc, &kt, "count", &[&params, &self.top, &ray_buf, &counts, &ph[0], &ph[1], &per_block], groups)?;
+        crate::gpu::scan::record(ctx, &mut enc, &counts, n + 1, &mut keep)?;
         ctx.run("trace", enc)?;
-        start += len;
+        self.pending = false;
+        drop(keep);
+        let r = ctx.read("trace", &counts, 4 * n, 4)?;
+        let r = u32::from_le_bytes([r[0], r[1], r[2], r[3]]) as u64;
+        // The sort's peak beside what is held now and the largest block
+        // must fit, and the keys must fit one binding.
+        let held = ctx.budget().in_use() - self.resident_bytes;
+        if 8 * r > ctx.max_binding_bytes() || held + sort::footprint(r) + self.largest + self.headroom > ctx.budget().limit() {
+            return Err(BatchError::TooBig(TooBig { records: r }));
+        }
+        let keys = self.buffer(8 * r.max(1))?;
+        let vals = self.buffer(4 * r.max(1))?;
+        let mut enc = ctx.encoder();
+        ctx.dispatch(&mut enc, &kt, "write", &[&params, &self.top, &ray_buf, &counts, &keys, &vals, &per_block], groups)?;
+        ctx.run("trace", enc)?;
+        drop(counts);
+        stats.records += r;
+        stats.seconds_top += t.elapsed().as_secs_f64();
+
+        // Clustering: sort the (block, ray) keys, t_entry riding along.
+        let t = Instant::now();
+        self.room(sort::footprint(r).saturating_sub(12 * r))?;
+        let (keys, t_entry) = sort::record_sort(ctx, keys, vals, r)?;
+        let per: Vec<u32> = ctx.read_pod("trace", &per_block, nblocks as usize + 1)?;
+        drop(per_block);
+        stats.invalid_rays += per[nblocks as usize] as u64;
+        stats.seconds_cluster += t.elapsed().as_secs_f64();
+
+        // Block pass: blocks on the GPU first, then those in RAM, then the
+        // rest in file order (sequential reads); one beam a block.
+        let t = Instant::now();
+        let mut io_wait = 0.0;
+        let mut start = vec![0u32; nblocks as usize];
+        let mut acc = 0u32;
+        for (s, &len) in start.iter_mut().zip(&per) {
+            *s = acc;
+            acc += len;
+        }
+        let mut beams: Vec<(u32, bool)> = (0..nblocks as u32).filter(|&b| per[b as usize] > 0).map(|b| (b, !self.slots.contains_key(&b))).collect();
+        beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), b));
+        stats.beams += beams.len() as u64;
+        stats.resident_beams += beams.iter().filter(|x| !x.1).count() as u64;
+        let any_hit = (query == Query::Any) as u32;
+        let mut uniforms = Vec::with_capacity(beams.len());
+        paging::walk(file, cache, &beams, &mut io_wait, &mut |b, data: Option<&BlockData>| {
+            self.clock += 1;
+            if let Some(d) = data {
+                let bytes = slot_bytes(&file.blocks()[b as usize]);
+                while self.resident_bytes + bytes > self.cache_cap && self.evict_lru()? {}
+                self.room(bytes)?;
+                let nodes = ctx.upload("trace", bytemuck::cast_slice(&d.nodes))?;
+                let tris = ctx.upload("trace", bytemuck::cast_slice(&d.tris))?;
+                stats.block_uploads += 1;
+                stats.bytes_uploaded += (d.nodes.len() * 32 + d.tris.len() * 48) as u64;
+                self.resident_bytes += bytes;
+                self.slots.insert(b, Slot { nodes, tris, bytes, used: 0 });
+            }
+            let clock = self.clock;
+            let slot = self.slots.get_mut(&b).ok_or_else(|| Error::Gpu { stage: "trace", what: format!("block {b} left the GPU before its beam") })?;
+            slot.used = clock;
+            let len = per[b as usize];
+            let bp = ctx.uniform("trace", &BlockParams { start: start[b as usize], len, any_hit, _pad: 0 })?;
+            let mut enc = ctx.encoder();
+            let bind = [&bp, &ray_buf, &keys, &t_entry, &slot.nodes, &slot.tris, &hit_buf, &counters];
+            ctx.dispatch(&mut enc, &kb, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
+            ctx.submit("trace", enc)?;
+            self.pending = true;
+            uniforms.push(bp);
+            Ok(())
+        })?;
+        let mut enc = ctx.encoder();
+        ctx.dispatch(&mut enc, &kb, "tally", &clear, GpuContext::groups(n, 64))?;
+        ctx.run("trace", enc)?;
+        self.pending = false;
+        drop(uniforms);
+        drop((keys, t_entry));
+        let c: Vec<u32> = ctx.read_pod("trace", &counters, 3)?;
+        if c[1] != 0 {
+            return Err(Error::Gpu { stage: "trace", what: format!("{} traversals overflowed the stack", c[1]) }.into());
+        }
+        stats.records_skipped += c[0] as u64;
+        stats.hits += c[2] as u64;
+        let out = match rays {
+            Rays::Host(_) => ctx.read_pod("trace", &hit_buf, n as usize)?,
+            Rays::Device { .. } => Vec::new(),
+        };
+        stats.seconds_blocks += t.elapsed().as_secs_f64() - io_wait;
+        stats.seconds_io_wait += io_wait;
+        Ok(out)
     }
-    let c: Vec<u32> = ctx.read_pod("trace", &counters, 2)?;
-    if c[1] != 0 {
-        return Err(Error::Gpu { stage: "trace", what: format!("{} traversals overflowed the stack", c[1]) });
-    }
-    stats.records_skipped += c[0] as u64;
-    let out = ctx.read_pod("trace", &hits, rays.len())?;
-    stats.seconds_blocks += t.elapsed().as_secs_f64();
-    stats_out.records += s.records;
-    stats_out.records_skipped += s.records_skipped;
-    stats_out.block_uploads += s.block_uploads;
-    stats_out.bytes_uploaded += s.bytes_uploaded;
-    stats_out.seconds_top += s.seconds_top;
-    stats_out.seconds_cluster += s.seconds_cluster;
-    stats_out.seconds_blocks += s.seconds_blocks;
-    Ok(out)
+}
+
+/// Batches start at multiples of this many rays, so a caller's ray and hit
+/// buffers can be bound from there.
+fn granule(ctx: &GpuContext) -> u64 {
+    (ctx.offset_alignment() / 16).max(1)
 }

@@ -1,6 +1,6 @@
 //! Tracing rays through a `.mlbvh` file (paper §3): the two-phase
-//! traversal. So far the CPU twin ([`cpu`]); the WGSL passes follow the same
-//! phases.
+//! traversal, with a [`Tracer`] on the GPU ([`gpu`], WGSL) or the CPU
+//! ([`cpu`], the same phases and the oracle).
 //!
 //! 1. **Top-level pass:** every ray traverses the top-level tree and emits a
 //!    [`Record`] `(ray, block, t_entry)` for each block box it enters.
@@ -8,7 +8,9 @@
 //!    "beams": each block is loaded once per batch.
 //! 3. **Block pass:** block by block (from a RAM cache with its own budget,
 //!    every read checksum-verified), each record's ray traverses the
-//!    block's tree. Closest hit keeps the nearest t, triangle id and
+//!    block's tree. Blocks already on the GPU go first; the next block to
+//!    read comes off the disk on an I/O thread while the current one is
+//!    traced. Closest hit keeps the nearest t, triangle id and
 //!    barycentrics; a record whose `t_entry` is beyond the ray's current
 //!    hit is skipped and counted. Any hit stops a ray at its first hit and
 //!    skips its remaining records.
@@ -20,6 +22,10 @@
 
 pub mod cpu;
 pub mod gpu;
+mod paging;
+mod tracer;
+
+pub use tracer::{TraceOptions, Tracer};
 
 use glam::Vec3;
 
@@ -118,9 +124,44 @@ pub struct TraceStats {
     pub bytes_uploaded: u64,
     /// GPU batches retried at half the size because they did not fit.
     pub batch_retries: u64,
+    /// Beams traced (a block with records in a batch is one beam).
+    pub beams: u64,
+    /// Beams whose block was already on the GPU (no upload).
+    pub resident_beams: u64,
+    /// Most bytes of blocks held in RAM at once (cache and read-ahead).
+    pub peak_ram_bytes: u64,
+    /// Most GPU bytes held at once (0 on the CPU).
+    pub peak_gpu_bytes: u64,
     pub seconds_top: f64,
     pub seconds_cluster: f64,
+    /// Block pass, without the time spent waiting for block reads.
     pub seconds_blocks: f64,
+    /// Time the block pass waited for a block to come off the disk.
+    pub seconds_io_wait: f64,
+}
+
+impl TraceStats {
+    /// Adds the counts and times of `o` (peaks take the larger).
+    pub fn add(&mut self, o: &TraceStats) {
+        self.rays += o.rays;
+        self.hits += o.hits;
+        self.invalid_rays += o.invalid_rays;
+        self.records += o.records;
+        self.records_skipped += o.records_skipped;
+        self.block_reads += o.block_reads;
+        self.bytes_read += o.bytes_read;
+        self.block_uploads += o.block_uploads;
+        self.bytes_uploaded += o.bytes_uploaded;
+        self.batch_retries += o.batch_retries;
+        self.beams += o.beams;
+        self.resident_beams += o.resident_beams;
+        self.peak_ram_bytes = self.peak_ram_bytes.max(o.peak_ram_bytes);
+        self.peak_gpu_bytes = self.peak_gpu_bytes.max(o.peak_gpu_bytes);
+        self.seconds_top += o.seconds_top;
+        self.seconds_cluster += o.seconds_cluster;
+        self.seconds_blocks += o.seconds_blocks;
+        self.seconds_io_wait += o.seconds_io_wait;
+    }
 }
 
 /// Ray / box slab test: the entry distance, if the ray's `[tmin, tmax]`

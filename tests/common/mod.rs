@@ -30,3 +30,70 @@ pub fn gpu() -> Option<GpuContext> {
 pub fn data(rel: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(rel)
 }
+
+/// Camera rays framing the box `[lo, hi]`, `w × h` pixels.
+pub fn camera_rays(w: usize, h: usize, lo: glam::Vec3, hi: glam::Vec3) -> Vec<mlbvh::trace::Ray> {
+    mlbvh::trace::pinhole_rays(w, h, mlbvh::trace::framing_eye(lo, hi), (lo + hi) * 0.5, 45.0)
+}
+
+/// obvhs's closest hits `(t, original triangle id)` (`u32::MAX` on a
+/// miss), from its BVH2 built with `medium_build()`, on all cores.
+pub fn obvhs_hits(scene: &mlbvh::Scene, rays: &[mlbvh::trace::Ray]) -> Vec<(f32, u32)> {
+    use glam::Vec3A;
+    use mlbvh::TriangleSource;
+    let (mut tris, mut ids) = (Vec::new(), Vec::new());
+    scene
+        .for_each_chunk(&mut |c| {
+            tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
+                v0: Vec3A::from_array(t.v[0]),
+                v1: Vec3A::from_array(t.v[1]),
+                v2: Vec3A::from_array(t.v[2]),
+            }));
+            ids.extend_from_slice(c.ids);
+            Ok(())
+        })
+        .unwrap();
+    let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Default::default());
+    let per = rays.len().div_ceil(std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+    let (bvh, tris, ids) = (&bvh, &tris, &ids);
+    std::thread::scope(|s| {
+        let parts: Vec<_> = rays
+            .chunks(per)
+            .map(|chunk| {
+                s.spawn(move || {
+                    chunk
+                        .iter()
+                        .map(|r| {
+                            let mut hit = obvhs::ray::RayHit::none();
+                            let ray = obvhs::ray::Ray::new(Vec3A::from(r.origin()), Vec3A::from(r.dir()), r.tmin, r.tmax);
+                            bvh.ray_traverse(ray, &mut hit, |ray, i| tris[bvh.primitive_indices[i] as usize].intersect(ray));
+                            if hit.t < f32::INFINITY {
+                                (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize])
+                            } else {
+                                (f32::INFINITY, u32::MAX)
+                            }
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        parts.into_iter().flat_map(|p| p.join().unwrap()).collect()
+    })
+}
+
+/// Fraction of rays where two mlbvh tracers give the same triangle and t
+/// within 1e-5 relative (the GPU against the CPU twin).
+pub fn same_hits(a: &[mlbvh::trace::Hit], b: &[mlbvh::trace::Hit]) -> f64 {
+    let same = a.iter().zip(b).filter(|(x, y)| x.tri == y.tri && (!y.is_hit() || (x.t - y.t).abs() <= 1e-5 * y.t.abs())).count();
+    same as f64 / a.len().max(1) as f64
+}
+
+/// Builds `scene` on the CPU into a temporary `.mlbvh` with blocks for a
+/// `gpu_budget` GPU, and opens it.
+pub fn build_temp(scene: &mlbvh::Scene, name: &str, gpu_budget: u64) -> mlbvh::format::MlbvhFile {
+    use mlbvh::build::file::{BuildOptions, build_file};
+    let out = std::env::temp_dir().join(format!("mlbvh-test-{}-{name}.mlbvh", std::process::id()));
+    let options = BuildOptions { blocks: mlbvh::build::BlockOptions { gpu_budget, ..Default::default() }, ..Default::default() };
+    build_file(&mlbvh::build::Device::Cpu, scene, &options, &out, &mlbvh::build::NoProgress).unwrap();
+    mlbvh::format::MlbvhFile::open(&out).unwrap()
+}

@@ -1,0 +1,172 @@
+//! Paging blocks from disk into RAM for both tracers: an LRU cache within
+//! the RAM budget, and a walk over a batch's beams that reads the next
+//! uncached block on an I/O thread while the current one is intersected.
+
+use crate::error::{Error, Result};
+use crate::format::{BlockData, MlbvhFile};
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, mpsc};
+use std::time::Instant;
+
+/// An LRU cache of blocks within a byte budget. A read-ahead reserves its
+/// bytes before it starts, so cached plus in-flight bytes stay within the
+/// budget.
+pub(crate) struct BlockCache {
+    budget: u64,
+    held: u64,
+    reserved: u64,
+    peak: u64,
+    blocks: HashMap<u32, Arc<BlockData>>,
+    order: VecDeque<u32>,
+    reads: u64,
+    bytes_read: u64,
+}
+
+impl BlockCache {
+    pub(crate) fn new(budget: u64) -> Self {
+        BlockCache {
+            budget,
+            held: 0,
+            reserved: 0,
+            peak: 0,
+            blocks: HashMap::new(),
+            order: VecDeque::new(),
+            reads: 0,
+            bytes_read: 0,
+        }
+    }
+
+    /// (blocks read from disk, bytes read, peak bytes held).
+    pub(crate) fn stats(&self) -> (u64, u64, u64) {
+        (self.reads, self.bytes_read, self.peak)
+    }
+
+    pub(crate) fn contains(&self, b: u32) -> bool {
+        self.blocks.contains_key(&b)
+    }
+
+    fn touch(&mut self, b: u32) {
+        self.order.retain(|&x| x != b);
+        self.order.push_back(b);
+    }
+
+    /// Evicts least recently used blocks other than `keep` until `len` more
+    /// bytes fit. False if they cannot.
+    fn make_room(&mut self, file: &MlbvhFile, len: u64, keep: Option<u32>) -> bool {
+        let mut kept = Vec::new();
+        while self.held + self.reserved + len > self.budget {
+            let Some(old) = self.order.pop_front() else { break };
+            if Some(old) == keep {
+                kept.push(old);
+                continue;
+            }
+            self.blocks.remove(&old);
+            self.held -= file.blocks()[old as usize].length;
+        }
+        for k in kept {
+            self.order.push_front(k);
+        }
+        self.held + self.reserved + len <= self.budget
+    }
+
+    /// Block `b`, from the cache or read (and checksum-verified) now.
+    pub(crate) fn get(&mut self, file: &MlbvhFile, b: u32) -> Result<Arc<BlockData>> {
+        if let Some(d) = self.blocks.get(&b).cloned() {
+            self.touch(b);
+            return Ok(d);
+        }
+        let len = file.blocks()[b as usize].length;
+        self.make_room(file, len, None);
+        let d = file.read_block(b)?;
+        Ok(self.insert(file, b, d))
+    }
+
+    /// Reserves room for a read-ahead of `b`, keeping `keep` (in use).
+    fn reserve(&mut self, file: &MlbvhFile, b: u32, keep: u32) -> bool {
+        let len = file.blocks()[b as usize].length;
+        if !self.make_room(file, len, Some(keep)) {
+            return false;
+        }
+        self.reserved += len;
+        true
+    }
+
+    fn unreserve(&mut self, file: &MlbvhFile, b: u32) {
+        self.reserved -= file.blocks()[b as usize].length;
+    }
+
+    fn insert(&mut self, file: &MlbvhFile, b: u32, d: BlockData) -> Arc<BlockData> {
+        let len = file.blocks()[b as usize].length;
+        let d = Arc::new(d);
+        self.reads += 1;
+        self.bytes_read += len;
+        self.held += len;
+        self.peak = self.peak.max(self.held + self.reserved);
+        self.blocks.insert(b, d.clone());
+        self.touch(b);
+        d
+    }
+}
+
+/// Visits the blocks of `order` in turn. A block marked `true` needs its
+/// data: it comes from `cache`, or from the file; while `visit` runs on one
+/// block, the next block that needs reading is read on an I/O thread (when
+/// the RAM budget has room for both). Blocks marked `false` (already on the
+/// GPU) are visited without data. Seconds spent waiting for reads are
+/// added to `io_wait`.
+pub(crate) fn walk(
+    file: &MlbvhFile,
+    cache: &mut BlockCache,
+    order: &[(u32, bool)],
+    io_wait: &mut f64,
+    visit: &mut dyn FnMut(u32, Option<&BlockData>) -> Result<()>,
+) -> Result<()> {
+    std::thread::scope(|s| {
+        let (want_tx, want_rx) = mpsc::channel::<u32>();
+        let (got_tx, got_rx) = mpsc::sync_channel::<Result<BlockData>>(1);
+        s.spawn(move || {
+            for b in want_rx {
+                if got_tx.send(file.read_block(b)).is_err() {
+                    break;
+                }
+            }
+        });
+        let lost = || Error::Gpu { stage: "trace", what: "the block reader thread stopped".into() };
+        let mut ahead: Option<u32> = None;
+        let result = (|| {
+            for (k, &(b, needs)) in order.iter().enumerate() {
+                let t = Instant::now();
+                let data = match (needs, ahead) {
+                    (false, _) => None,
+                    (true, Some(a)) if a == b => {
+                        ahead = None;
+                        let d = got_rx.recv().map_err(|_| lost())?;
+                        cache.unreserve(file, b);
+                        Some(cache.insert(file, b, d?))
+                    }
+                    (true, _) => Some(cache.get(file, b)?),
+                };
+                *io_wait += t.elapsed().as_secs_f64();
+                // Read ahead: the next block that needs data, if not cached.
+                if ahead.is_none()
+                    && let Some(&(next, _)) = order[k + 1..].iter().find(|x| x.1)
+                    && !cache.contains(next)
+                    && cache.reserve(file, next, b)
+                {
+                    want_tx.send(next).map_err(|_| lost())?;
+                    ahead = Some(next);
+                }
+                visit(b, data.as_deref())?;
+            }
+            Ok(())
+        })();
+        if let Some(a) = ahead.take() {
+            // A read-ahead left over after an error: wait for it, then let
+            // its bytes go.
+            let _ = got_rx.recv();
+            cache.unreserve(file, a);
+        }
+        drop(want_tx);
+        result
+    })
+}

@@ -1,0 +1,185 @@
+//! The renderer-facing tracer: one opened `.mlbvh` on one [`Device`], with
+//! its caches kept between calls.
+
+use super::gpu::{GpuTracer, Rays};
+use super::paging::BlockCache;
+use super::{Hit, Query, Ray, TraceStats};
+use crate::build::Device;
+use crate::error::{Error, Result};
+use crate::format::MlbvhFile;
+
+/// Options of a [`Tracer`].
+#[derive(Clone, Copy, Debug)]
+pub struct TraceOptions {
+    /// Bytes of blocks held in RAM at once: an LRU cache plus the block
+    /// being read ahead. At least the largest block.
+    pub ram_budget: u64,
+    /// Rays traced together (their records are held at once, 16 B each);
+    /// the GPU makes its batches smaller where they would not fit its
+    /// budget.
+    pub batch: usize,
+    /// Most bytes of blocks kept in GPU memory between beams (within the
+    /// GPU budget, which bounds it anyway): leave room on a shared GPU.
+    pub gpu_cache: u64,
+}
+
+impl Default for TraceOptions {
+    fn default() -> Self {
+        TraceOptions { ram_budget: 1 << 30, batch: 1 << 20, gpu_cache: u64::MAX }
+    }
+}
+
+/// Traces rays through an opened `.mlbvh` file on the GPU or the CPU.
+///
+/// Blocks page from disk through a RAM cache (`ram_budget`) and, on the
+/// GPU, stay in GPU memory (the context's budget) until the room is needed;
+/// both caches last as long as the tracer, so a renderer tracing many
+/// batches keeps one.
+///
+/// ```
+/// use mlbvh::build::{Device, NoProgress, file::{build_file, BuildOptions}};
+/// use mlbvh::trace::{Query, Ray, TraceOptions, Tracer};
+/// let scene = mlbvh::scene::synthetic::Soup::new(5_000, 2);
+/// let path = std::env::temp_dir().join(format!("tracer-doc-{}.mlbvh", std::process::id()));
+/// build_file(&Device::Cpu, &scene, &BuildOptions::default(), &path, &NoProgress)?;
+/// let file = mlbvh::format::MlbvhFile::open(&path)?;
+/// let device = Device::Cpu; // or Device::open(Backend::Auto, GpuOptions::default())?.0
+/// let mut tracer = Tracer::new(&file, &device, TraceOptions::default())?;
+/// let ray = Ray::new(glam::Vec3::new(0.5, 0.5, -5.0), glam::Vec3::Z, 0.0, f32::INFINITY);
+/// let (hits, stats) = tracer.trace(&[ray], Query::Closest)?;
+/// assert_eq!(stats.rays, 1);
+/// println!("t = {}, triangle {}", hits[0].t, hits[0].tri);
+/// # std::fs::remove_file(path).ok();
+/// # Ok::<(), mlbvh::Error>(())
+/// ```
+pub struct Tracer<'a> {
+    file: &'a MlbvhFile,
+    options: TraceOptions,
+    cache: BlockCache,
+    gpu: Option<GpuTracer<'a>>,
+}
+
+impl<'a> Tracer<'a> {
+    /// A tracer of `file` on `device`. Refuses, naming the sizes, a RAM
+    /// budget smaller than the largest block, or a GPU budget that cannot
+    /// hold the largest block plus a minimal ray batch.
+    pub fn new(file: &'a MlbvhFile, device: &'a Device, options: TraceOptions) -> Result<Self> {
+        let largest = file.blocks().iter().map(|e| e.length).max().unwrap_or(0);
+        if options.ram_budget < largest {
+            return Err(Error::InvalidOption {
+                name: "RAM budget",
+                what: format!("{} bytes is smaller than the largest block ({largest} bytes)", options.ram_budget),
+            });
+        }
+        let gpu = match device {
+            Device::Gpu(ctx) => Some(GpuTracer::new(ctx, file, options.gpu_cache)?),
+            Device::Cpu => None,
+        };
+        Ok(Tracer { file, options, cache: BlockCache::new(options.ram_budget), gpu })
+    }
+
+    /// `"gpu"` or `"cpu"`.
+    pub fn backend(&self) -> &'static str {
+        if self.gpu.is_some() { "gpu" } else { "cpu" }
+    }
+
+    /// Blocks held in GPU memory now (0 on the CPU).
+    pub fn resident_blocks(&self) -> usize {
+        self.gpu.as_ref().map_or(0, |g| g.resident())
+    }
+
+    pub fn file(&self) -> &MlbvhFile {
+        self.file
+    }
+
+    /// Traces host rays; one hit per ray, in order. Invalid rays (non-finite,
+    /// zero direction, bad interval) are misses, counted in the stats.
+    pub fn trace(&mut self, rays: &[Ray], query: Query) -> Result<(Vec<Hit>, TraceStats)> {
+        let before = self.begin();
+        let mut stats = TraceStats::default();
+        let hits = match &mut self.gpu {
+            Some(g) => g.trace(&mut self.cache, Rays::Host(rays), query, self.options.batch, &mut stats)?,
+            None => super::cpu::trace(self.file, &mut self.cache, rays, query, self.options.batch, &mut stats)?,
+        };
+        if self.gpu.is_none() {
+            stats.hits = hits.iter().filter(|h| h.is_hit()).count() as u64;
+        }
+        self.end(before, &mut stats);
+        Ok((hits, stats))
+    }
+
+    /// Traces `count` rays from the caller's GPU buffer `rays` (32 bytes a
+    /// ray from byte 0, [`Ray`]'s layout) into the caller's `hits` (16 bytes
+    /// a ray, [`Hit`]'s layout) on this tracer's device, with no copy of
+    /// rays or hits through the host. Both need `STORAGE` usage and may be
+    /// larger than one binding; they must belong to the device the tracer
+    /// was made on ([`crate::gpu::GpuContext::from_device`] wraps a
+    /// renderer's device and queue). Hits are complete when this returns.
+    ///
+    /// ```
+    /// # use mlbvh::build::{Device, NoProgress, file::{build_file, BuildOptions}};
+    /// # use mlbvh::gpu::{GpuContext, GpuOptions};
+    /// # use mlbvh::trace::{Query, Ray, TraceOptions, Tracer};
+    /// # let scene = mlbvh::scene::synthetic::Soup::new(5_000, 2);
+    /// # let path = std::env::temp_dir().join(format!("tracer-buf-doc-{}.mlbvh", std::process::id()));
+    /// # build_file(&Device::Cpu, &scene, &BuildOptions::default(), &path, &NoProgress)?;
+    /// # let file = mlbvh::format::MlbvhFile::open(&path)?;
+    /// // A renderer's own device; here one mlbvh opens (skipped without an adapter).
+    /// let Ok(ctx) = GpuContext::new(GpuOptions::default()) else { return Ok(()) };
+    /// let (dev, queue) = (ctx.device().clone(), ctx.queue().clone());
+    /// use wgpu::util::DeviceExt;
+    /// let ray = Ray::new(glam::Vec3::new(0.5, 0.5, -5.0), glam::Vec3::Z, 0.0, f32::INFINITY);
+    /// let rays = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+    ///     label: Some("rays"), contents: bytemuck::bytes_of(&ray), usage: wgpu::BufferUsages::STORAGE,
+    /// });
+    /// let hits = dev.create_buffer(&wgpu::BufferDescriptor {
+    ///     label: Some("hits"), size: 16, usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC, mapped_at_creation: false,
+    /// });
+    /// let device = Device::Gpu(Box::new(ctx));
+    /// let mut tracer = Tracer::new(&file, &device, TraceOptions::default())?;
+    /// let stats = tracer.trace_buffers(&rays, &hits, 1, Query::Closest)?;
+    /// assert_eq!(stats.rays, 1);
+    /// # std::fs::remove_file(path).ok();
+    /// # Ok::<(), mlbvh::Error>(())
+    /// ```
+    pub fn trace_buffers(&mut self, rays: &wgpu::Buffer, hits: &wgpu::Buffer, count: u64, query: Query) -> Result<TraceStats> {
+        let bad = |what: String| Error::InvalidOption { name: "trace buffers", what };
+        if self.gpu.is_none() {
+            return Err(bad("tracing from GPU buffers needs a GPU device; this tracer runs on the CPU".into()));
+        }
+        for (name, b, per) in [("ray", rays, 32u64), ("hit", hits, 16u64)] {
+            if !b.usage().contains(wgpu::BufferUsages::STORAGE) {
+                return Err(bad(format!("the {name} buffer lacks STORAGE usage")));
+            }
+            if b.size() < count * per {
+                return Err(bad(format!("the {name} buffer holds {} bytes; {count} rays need {}", b.size(), count * per)));
+            }
+        }
+        if count > u32::MAX as u64 {
+            return Err(bad(format!("{count} rays; at most {} a call", u32::MAX)));
+        }
+        let before = self.begin();
+        let mut stats = TraceStats::default();
+        if let Some(g) = &mut self.gpu {
+            g.trace(&mut self.cache, Rays::Device { rays, hits, count }, query, self.options.batch, &mut stats)?;
+        }
+        self.end(before, &mut stats);
+        Ok(stats)
+    }
+
+    fn begin(&self) -> (u64, u64) {
+        if let Some(g) = &self.gpu {
+            g.budget().reset_peak();
+        }
+        let (reads, bytes, _) = self.cache.stats();
+        (reads, bytes)
+    }
+
+    fn end(&self, (reads, bytes): (u64, u64), stats: &mut TraceStats) {
+        let (r, b, peak) = self.cache.stats();
+        stats.block_reads = r - reads;
+        stats.bytes_read = b - bytes;
+        stats.peak_ram_bytes = peak;
+        stats.peak_gpu_bytes = self.gpu.as_ref().map_or(0, |g| g.budget().peak());
+    }
+}
