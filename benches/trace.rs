@@ -4,8 +4,10 @@
 //! CPU, and obvhs CWBVH closest-hit traversal on all cores, in one run: the
 //! bundled dragon and a generated 1M-triangle scene, 1M random rays (the
 //! paper's: origin in the scene box, direction on the sphere) and 1M camera
-//! rays (1000 x 1000). First a table from one timed run of each (with the
-//! agreement against obvhs), then criterion rows on every tenth ray (100k).
+//! rays (1000 x 1000). Each mlbvh tracer is made once and kept, as a
+//! renderer would (the resident one uploads its blocks on its first run).
+//! First a table from one timed run of each (with the agreement against
+//! obvhs), then criterion rows on every tenth ray (100k).
 //!
 //! `cargo bench --bench trace`
 
@@ -14,9 +16,9 @@ use glam::{Vec3, Vec3A};
 use mlbvh::build::file::{BuildOptions, build_file};
 use mlbvh::build::{BlockOptions, Device, NoProgress};
 use mlbvh::format::MlbvhFile;
-use mlbvh::trace::cpu::TraceOptions;
-use mlbvh::trace::{Hit, Query, Ray, agreement, random_rays};
+use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, agreement, random_rays};
 use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
+use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
 fn camera_rays(w: usize, h: usize, lo: Vec3, hi: Vec3) -> Vec<Ray> {
@@ -68,7 +70,6 @@ impl Obvhs {
     }
 }
 
-type Run<'a> = dyn Fn() -> (Vec<Hit>, mlbvh::trace::TraceStats) + 'a;
 
 fn bench(c: &mut Criterion) {
     let dragon = Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz")).unwrap();
@@ -86,38 +87,42 @@ fn bench(c: &mut Criterion) {
         let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
         let theirs = Obvhs::new(scene);
         let small = (f.header().file_len / 8).max(4 << 20);
-        let resident = GpuContext::new(GpuOptions { budget_bytes: 512 << 20, ..Default::default() }).ok();
-        let paged = GpuContext::new(GpuOptions { budget_bytes: small, ..Default::default() }).ok();
+        let gpu = |budget| GpuContext::new(GpuOptions { budget_bytes: budget, ..Default::default() }).ok().map(|c| Device::Gpu(Box::new(c)));
+        let (resident, paged, cpu) = (gpu(512 << 20), gpu(small), Device::Cpu);
+        // One tracer each, kept across runs as a renderer would: the
+        // resident GPU tracer uploads its blocks on the first run only.
+        let mut tracers: Vec<(&str, RefCell<Tracer>)> = vec![("mlbvh cpu", RefCell::new(Tracer::new(&f, &cpu, TraceOptions::default()).unwrap()))];
+        if let Some(d) = &resident {
+            tracers.push(("mlbvh gpu resident", RefCell::new(Tracer::new(&f, d, TraceOptions::default()).unwrap())));
+        }
+        if let Some(d) = &paged {
+            let opts = TraceOptions { ram_budget: f.header().file_len / 4, ..Default::default() };
+            tracers.push(("mlbvh gpu 1/8 budget", RefCell::new(Tracer::new(&f, d, opts).unwrap())));
+        }
         for (kind, rays) in [("random", random_rays(1_000_000, lo, hi, 3)), ("camera", camera_rays(1000, 1000, lo, hi))] {
             let t = Instant::now();
             let reference = theirs.trace(&rays);
             let obvhs_secs = t.elapsed().as_secs_f64();
             eprintln!("{name:12} {kind:7} obvhs cwbvh closest         {:7.3} Mrays/s", rays.len() as f64 / obvhs_secs / 1e6);
-            let (f, rays) = (&f, &rays);
             for query in [Query::Closest, Query::Any] {
-                let opts = TraceOptions { query, ..Default::default() };
-                let mut runs: Vec<(&str, Box<Run>)> =
-                    vec![("mlbvh cpu", Box::new(move || mlbvh::trace::cpu::trace(f, rays, &opts).unwrap()))];
-                if let Some(g) = &resident {
-                    runs.push(("mlbvh gpu resident", Box::new(move || mlbvh::trace::gpu::trace(g, f, rays, &opts).unwrap())));
-                }
-                if let Some(g) = &paged {
-                    runs.push(("mlbvh gpu 1/8 budget", Box::new(move || mlbvh::trace::gpu::trace(g, f, rays, &opts).unwrap())));
-                }
-                for (label, run) in runs {
+                for (label, tracer) in &tracers {
                     let t = Instant::now();
-                    let (hits, s) = run();
+                    let (hits, s): (Vec<Hit>, _) = tracer.borrow_mut().trace(&rays, query).unwrap();
                     let secs = t.elapsed().as_secs_f64();
                     let agree = if query == Query::Closest { format!("agreement {:.6}", agreement(&hits, &reference)) } else { String::new() };
                     eprintln!(
-                        "{name:12} {kind:7} {label:20} {query:?} {:7.3} Mrays/s  records {} skipped {} ({:.1}%)  uploads {}  read {:.1} MiB of {:.1} MiB  {agree}",
+                        "{name:12} {kind:7} {label:20} {query:?} {:7.3} Mrays/s  records {} skipped {} ({:.1}%)  uploads {}  read {:.1} MiB of {:.1} MiB  top {:.2} s cluster {:.2} s blocks {:.2} s io {:.2} s  {agree}",
                         rays.len() as f64 / secs / 1e6,
                         s.records,
                         s.records_skipped,
                         100.0 * s.records_skipped as f64 / s.records.max(1) as f64,
                         s.block_uploads,
                         s.bytes_read as f64 / (1 << 20) as f64,
-                        f.header().file_len as f64 / (1 << 20) as f64
+                        f.header().file_len as f64 / (1 << 20) as f64,
+                        s.seconds_top,
+                        s.seconds_cluster,
+                        s.seconds_blocks,
+                        s.seconds_io_wait
                     );
                 }
             }
@@ -126,13 +131,13 @@ fn bench(c: &mut Criterion) {
             let sub = &sub[..];
             let mut g = c.benchmark_group(format!("trace/{name}/{kind}"));
             g.throughput(Throughput::Elements(sub.len() as u64)).sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(3));
-            g.bench_function("mlbvh-cpu", |x| x.iter(|| mlbvh::trace::cpu::trace(f, sub, &TraceOptions::default()).unwrap()));
-            if let Some(ctx) = &resident {
-                g.bench_function("mlbvh-gpu", |x| x.iter(|| mlbvh::trace::gpu::trace(ctx, f, sub, &TraceOptions::default()).unwrap()));
+            for (label, tracer) in &tracers {
+                g.bench_function(label.replace(' ', "-"), |x| x.iter(|| tracer.borrow_mut().trace(sub, Query::Closest).unwrap()));
             }
             g.bench_function("obvhs-cwbvh", |x| x.iter(|| theirs.trace(sub)));
             g.finish();
         }
+        drop(tracers);
         std::fs::remove_file(path).ok();
     }
 }

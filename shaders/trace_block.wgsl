@@ -59,39 +59,74 @@ fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         atomicAdd(&counters[0], 1u);
         return;
     }
+    // Nearer child first; the farther one waits on the stack with its
+    // entry distance and is dropped if the hit has come closer by then.
     let inv = 1.0 / r.dir;
-    var stack: array<u32, 64>;
-    var sp = 1u;
-    stack[0] = 0u;
-    var done = false;
-    while sp > 0u && !done {
-        sp = sp - 1u;
-        let node = nodes[stack[sp]];
-        if ray_box(r.origin, inv, r.tmin, min(h.t, r.tmax), node.min, node.max) < 0.0 {
-            continue;
-        }
+    var stack: array<vec2<u32>, 64>;
+    var sp = 0u;
+    var idx = 0u;
+    let root = nodes[0];
+    var live = ray_box(r.origin, inv, r.tmin, min(h.t, r.tmax), root.min, root.max) >= 0.0;
+    while live {
+        let node = nodes[idx];
         if node.count == 0u {
-            if sp + 2u > 64u {
-                atomicAdd(&counters[1], 1u); // stack overflow: refused on the host
+            let tmax = min(h.t, r.tmax);
+            let a = nodes[node.first];
+            let b = nodes[node.first + 1u];
+            let ta = ray_box(r.origin, inv, r.tmin, tmax, a.min, a.max);
+            let tb = ray_box(r.origin, inv, r.tmin, tmax, b.min, b.max);
+            if ta >= 0.0 && tb >= 0.0 {
+                var near = node.first;
+                var far = vec2<u32>(node.first + 1u, bitcast<u32>(tb));
+                if tb < ta {
+                    near = node.first + 1u;
+                    far = vec2<u32>(node.first, bitcast<u32>(ta));
+                }
+                if sp < 64u {
+                    stack[sp] = far;
+                    sp = sp + 1u;
+                } else {
+                    atomicAdd(&counters[1], 1u); // stack overflow: refused on the host
+                }
+                idx = near;
                 continue;
             }
-            stack[sp] = node.first;
-            stack[sp + 1u] = node.first + 1u;
-            sp = sp + 2u;
-            continue;
-        }
-        for (var k = node.first; k < node.first + node.count; k = k + 1u) {
-            let a = tris[3u * k];
-            let b = tris[3u * k + 1u];
-            let c = tris[3u * k + 2u];
-            let id = bitcast<u32>(a.w);
-            let x = ray_triangle(r, a.xyz, b.xyz, c.xyz);
-            if x.x >= 0.0 && (x.x < h.t || (x.x == h.t && id < h.tri)) {
-                h = Hit(x.x, id, x.y, x.z);
-                if params.any_hit != 0u {
-                    done = true;
-                    break;
+            if ta >= 0.0 {
+                idx = node.first;
+                continue;
+            }
+            if tb >= 0.0 {
+                idx = node.first + 1u;
+                continue;
+            }
+        } else {
+            var done = false;
+            for (var k = node.first; k < node.first + node.count; k = k + 1u) {
+                let a = tris[3u * k];
+                let b = tris[3u * k + 1u];
+                let c = tris[3u * k + 2u];
+                let id = bitcast<u32>(a.w);
+                let x = ray_triangle(r, a.xyz, b.xyz, c.xyz);
+                if x.x >= 0.0 && (x.x < h.t || (x.x == h.t && id < h.tri)) {
+                    h = Hit(x.x, id, x.y, x.z);
+                    if params.any_hit != 0u {
+                        done = true;
+                        break;
+                    }
                 }
+            }
+            if done {
+                break;
+            }
+        }
+        // Next: the nearest waiting node the hit has not passed.
+        live = false;
+        while sp > 0u {
+            sp = sp - 1u;
+            if bitcast<f32>(stack[sp].y) <= min(h.t, r.tmax) {
+                idx = stack[sp].x;
+                live = true;
+                break;
             }
         }
     }

@@ -4,9 +4,9 @@
 //! closest hits on at least 99.99% of rays and with each other; then again
 //! with the GPU holding only 1/8 of the file's blocks (a budget of 1/8 of
 //! the file where that is above mlbvh's 4 MiB minimum, and a GPU block
-//! cache of 1/8 of the file in any case) and RAM a quarter of it: real
-//! paging (more uploads than blocks), peaks within the budgets, and the
-//! same hits.
+//! cache of 1/8 of the file in any case) and RAM a quarter of it (or the
+//! largest block, where one block is more: the small dragon): real paging
+//! (more uploads than blocks), peaks within the budgets, and the same hits.
 
 mod common;
 
@@ -49,7 +49,9 @@ fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
         let (file_bytes, blocks) = (f.header().file_len, f.header().blocks as u64);
         let eighth = file_bytes / 8;
         let gpu_paged = common::gpu_with(GpuOptions { budget_bytes: eighth.max(mlbvh::build::MIN_BUDGET_BYTES), ..Default::default() }).map(|c| Device::Gpu(Box::new(c)));
-        let paged = TraceOptions { ram_budget: file_bytes / 4, gpu_cache: eighth, ..Default::default() };
+        let largest = f.blocks().iter().map(|e| e.length).max().unwrap();
+        let ram = (file_bytes / 4).max(largest);
+        let paged = TraceOptions { ram_budget: ram, gpu_cache: eighth, ..Default::default() };
         for (kind, rays) in [("random", random_rays(1_000_000, lo, hi, 41)), ("camera", camera_rays(1000, 1000, lo, hi))] {
             let theirs = obvhs_hits(scene, &rays);
             let (cpu, cs) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
@@ -58,7 +60,7 @@ fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
             assert!(cs.hits > 0, "{name} {kind}: no hits at all");
             let (cpu_paged, cps) = Tracer::new(&f, &Device::Cpu, paged).unwrap().trace(&rays, Query::Closest).unwrap();
             assert!(cpu_paged == cpu, "{name} {kind}: RAM paging changed the CPU hits");
-            assert!(cps.peak_ram_bytes <= file_bytes / 4 || blocks == 1, "{name} {kind}: {} bytes in RAM", cps.peak_ram_bytes);
+            assert!(cps.peak_ram_bytes <= ram, "{name} {kind}: {} bytes in RAM", cps.peak_ram_bytes);
             let mut line = format!(
                 "{name:28} {kind:6} {blocks:3} blocks {:7.1} MiB  obvhs/CPU {a:.6}  records {:.2}/ray, {:.1}% skipped",
                 file_bytes as f64 / (1 << 20) as f64,
@@ -79,7 +81,7 @@ fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
                 assert!(ps.block_uploads > blocks, "{name} {kind}: {} uploads of {blocks} blocks", ps.block_uploads);
                 let limit = small.gpu().unwrap().budget().limit();
                 assert!(ps.peak_gpu_bytes <= limit, "{name} {kind}: GPU peak {} over {limit}", ps.peak_gpu_bytes);
-                assert!(ps.peak_ram_bytes <= file_bytes / 4 || blocks == 1, "{name} {kind}: {} bytes in RAM", ps.peak_ram_bytes);
+                assert!(ps.peak_ram_bytes <= ram, "{name} {kind}: {} bytes in RAM", ps.peak_ram_bytes);
                 line += &format!(
                     "  GPU {g:.6} (same as CPU {same:.6})  paged GPU {gpa:.6}: {} uploads, {:.1} MiB read, peak {:.1} of {:.1} MiB",
                     ps.block_uploads,

@@ -57,7 +57,20 @@ pub(crate) fn record_sort(
     vals: GpuBuffer,
     n: u64,
 ) -> Result<(GpuBuffer, GpuBuffer)> {
-    if n <= 1 {
+    record_sort_bits(ctx, keys, vals, n, 0..KEY_BITS)
+}
+
+/// [`record_sort`] by the key bits in `bits` only (whole 8-bit digits
+/// covering them): stable, so keys already ordered by the lower bits come
+/// out ordered by all of them in fewer passes.
+pub(crate) fn record_sort_bits(
+    ctx: &GpuContext,
+    keys: GpuBuffer,
+    vals: GpuBuffer,
+    n: u64,
+    bits: std::ops::Range<u32>,
+) -> Result<(GpuBuffer, GpuBuffer)> {
+    if n <= 1 || bits.is_empty() {
         return Ok((keys, vals));
     }
     let k = ctx.kernel("sort")?;
@@ -67,7 +80,7 @@ pub(crate) fn record_sort(
     let hist = ctx.buffer("sort", tiles * 256 * 4)?;
     let mut keep = Vec::new();
     let mut enc = ctx.encoder();
-    for pass in 0..KEY_BITS / 8 {
+    for pass in bits.start / 8..bits.end.min(KEY_BITS).div_ceil(8) {
         let params = ctx.uniform("sort", &Params { n: n as u32, shift: pass * 8, tiles: tiles as u32, _pad: 0 })?;
         ctx.dispatch(&mut enc, &k, "histogram", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
         scan::record(ctx, &mut enc, &hist, tiles * 256, &mut keep)?;

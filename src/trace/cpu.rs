@@ -103,7 +103,7 @@ fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCa
         let beam = beams[at[&b]];
         let hits_now: &[Hit] = hits;
         let parts = split(beam, |recs| {
-            let mut stack = Vec::with_capacity(64);
+            let mut stack: Vec<(u32, f32)> = Vec::with_capacity(64);
             let mut out = Vec::with_capacity(recs.len());
             let mut skip = 0u64;
             for rec in recs {
@@ -136,36 +136,57 @@ fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCa
     Ok(())
 }
 
-/// Traverses one block's tree, improving `hit`; true if it did. Equal
-/// distances keep the smaller triangle id, so the result does not depend
-/// on block order.
-fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &mut Vec<usize>) -> bool {
-    if b.nodes.is_empty() {
-        return false;
-    }
+/// Traverses one block's tree, improving `hit`; true if it did. The nearer
+/// child goes first, the farther waits with its entry distance (as
+/// trace_block.wgsl). Equal distances keep the smaller triangle id.
+fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &mut Vec<(u32, f32)>) -> bool {
+    let Some(root) = b.nodes.first() else { return false };
     let (o, inv) = (r.origin(), r.dir().recip());
+    let bx = |n: &crate::bvh::Node, tmax: f32| ray_box(o, inv, r.tmin, tmax, Vec3::from_array(n.min), Vec3::from_array(n.max));
     let mut better = false;
     stack.clear();
-    stack.push(0);
-    while let Some(n) = stack.pop() {
-        let node = &b.nodes[n];
-        let tmax = hit.t.min(r.tmax);
-        if ray_box(o, inv, r.tmin, tmax, Vec3::from_array(node.min), Vec3::from_array(node.max)).is_none() {
-            continue;
-        }
+    let mut at = bx(root, hit.t.min(r.tmax)).map(|_| 0u32);
+    while let Some(i) = at {
+        let node = &b.nodes[i as usize];
         if !node.is_leaf() {
-            stack.extend([node.first as usize, node.first as usize + 1]);
-            continue;
-        }
-        for t in &b.tris[node.first as usize..(node.first + node.count) as usize] {
-            if let Some((d, u, v)) = ray_triangle(r, t.vertices())
-                && (d < hit.t || (d == hit.t && t.id < hit.tri))
-            {
-                *hit = Hit { t: d, tri: t.id, u, v };
-                better = true;
-                if query == Query::Any {
-                    return true;
+            let tmax = hit.t.min(r.tmax);
+            let (ta, tb) = (bx(&b.nodes[node.first as usize], tmax), bx(&b.nodes[node.first as usize + 1], tmax));
+            match (ta, tb) {
+                (Some(ta), Some(tb)) => {
+                    let (near, far) = if tb < ta { ((node.first + 1), (node.first, ta)) } else { (node.first, (node.first + 1, tb)) };
+                    stack.push(far);
+                    at = Some(near);
+                    continue;
                 }
+                (Some(_), None) => {
+                    at = Some(node.first);
+                    continue;
+                }
+                (None, Some(_)) => {
+                    at = Some(node.first + 1);
+                    continue;
+                }
+                (None, None) => {}
+            }
+        } else {
+            for t in &b.tris[node.first as usize..(node.first + node.count) as usize] {
+                if let Some((d, u, v)) = ray_triangle(r, t.vertices())
+                    && (d < hit.t || (d == hit.t && t.id < hit.tri))
+                {
+                    *hit = Hit { t: d, tri: t.id, u, v };
+                    better = true;
+                    if query == Query::Any {
+                        return true;
+                    }
+                }
+            }
+        }
+        // Next: the nearest waiting node the hit has not passed.
+        at = None;
+        while let Some((n, te)) = stack.pop() {
+            if te <= hit.t.min(r.tmax) {
+                at = Some(n);
+                break;
             }
         }
     }

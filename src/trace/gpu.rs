@@ -299,9 +299,12 @@ impl<'a> GpuTracer<'a> {
         stats.seconds_top += t.elapsed().as_secs_f64();
 
         // Clustering: sort the (block, ray) keys, t_entry riding along.
+        // They were written in ray order, so a stable sort by the block
+        // bits alone orders them by (block, ray): one pass up to 256 blocks.
         let t = Instant::now();
         self.room(sort::footprint(r).saturating_sub(12 * r))?;
-        let (keys, t_entry) = sort::record_sort(ctx, keys, vals, r)?;
+        let block_bits = u32::BITS - (nblocks.max(2) as u32 - 1).leading_zeros();
+        let (keys, t_entry) = sort::record_sort_bits(ctx, keys, vals, r, 32..32 + block_bits)?;
         let per: Vec<u32> = ctx.read_pod("trace", &per_block, nblocks as usize + 1)?;
         drop(per_block);
         stats.invalid_rays += per[nblocks as usize] as u64;
