@@ -172,3 +172,39 @@ fn render_writes_png_and_exr_and_refuses_other_extensions() {
     assert_eq!(String::from_utf8_lossy(&bad.stderr).lines().filter(|l| l.starts_with("mlbvh:")).count(), 1);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A file built for GPU budget B traces on the GPU within B (batches shrink
+/// to fit); a budget that cannot hold the largest block is refused up
+/// front with one line naming both sizes.
+#[test]
+fn trace_on_the_gpu_within_the_build_budget_and_refuses_one_too_small() {
+    if common::gpu().is_none() {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("mlbvh-cli-budget-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (file, hits) = (dir.join("d.mlbvh"), dir.join("h.bin"));
+    let scene = common::data("good/dragon_vrip_res2.ply.gz");
+    let ok = cli().args(["build", scene.to_str().unwrap(), "-o", file.to_str().unwrap(), "--gpu-budget", "4MiB", "--backend", "cpu"]).output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let args = ["trace", file.to_str().unwrap(), "--random", "300000", "-o", hits.to_str().unwrap(), "--gpu-budget", "4MiB", "--ram-budget", "4MiB", "--backend", "gpu", "--json"];
+    let out = cli().args(args).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let j = json_of(&out);
+    assert_eq!(j["backend"], "gpu");
+    assert!(j["peak_gpu_bytes"].as_u64().unwrap() <= 4 << 20, "{j}");
+    assert!(j["peak_ram_bytes"].as_u64().unwrap() <= 4 << 20, "{j}");
+    assert!(j["block_uploads"].as_u64().unwrap() > j["blocks"].as_u64().unwrap(), "{j}");
+    for key in ["top", "cluster", "blocks", "io_wait", "total"] {
+        assert!(j["seconds"][key].as_f64().is_some(), "seconds lacks {key}");
+    }
+    // The bunny as one block needs more than 4 MiB.
+    let bunny = common::data("good/bunny.obj");
+    let one = dir.join("one.mlbvh");
+    assert!(cli().args(["build", bunny.to_str().unwrap(), "-o", one.to_str().unwrap(), "--gpu-budget", "64MiB", "--backend", "cpu"]).output().unwrap().status.success());
+    let bad = cli().args(["trace", one.to_str().unwrap(), "--random", "10", "-o", hits.to_str().unwrap(), "--gpu-budget", "4MiB", "--backend", "gpu"]).output().unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("largest block") && err.contains("minimal ray batch") && err.lines().count() == 1, "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
