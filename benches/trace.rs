@@ -97,7 +97,7 @@ fn bench(c: &mut Criterion) {
         }
         if let Some(d) = &paged {
             let opts = TraceOptions { ram_budget: f.header().file_len / 4, ..Default::default() };
-            tracers.push(("mlbvh gpu 1/8 budget", RefCell::new(Tracer::new(&f, d, opts).unwrap())));
+            tracers.push(("mlbvh gpu eighth", RefCell::new(Tracer::new(&f, d, opts).unwrap())));
         }
         for (kind, rays) in [("random", random_rays(1_000_000, lo, hi, 3)), ("camera", camera_rays(1000, 1000, lo, hi))] {
             let t = Instant::now();
@@ -111,11 +111,12 @@ fn bench(c: &mut Criterion) {
                     let secs = t.elapsed().as_secs_f64();
                     let agree = if query == Query::Closest { format!("agreement {:.6}", agreement(&hits, &reference)) } else { String::new() };
                     eprintln!(
-                        "{name:12} {kind:7} {label:20} {query:?} {:7.3} Mrays/s  records {} skipped {} ({:.1}%)  uploads {}  read {:.1} MiB of {:.1} MiB  top {:.2} s cluster {:.2} s blocks {:.2} s io {:.2} s  {agree}",
+                        "{name:12} {kind:7} {label:18} {query:?} {:7.3} Mrays/s  records {} skipped {} ({:.1}%)  batches {}  uploads {}  read {:.1} MiB of {:.1} MiB  top {:.2} s cluster {:.2} s blocks {:.2} s io {:.2} s  {agree}",
                         rays.len() as f64 / secs / 1e6,
                         s.records,
                         s.records_skipped,
                         100.0 * s.records_skipped as f64 / s.records.max(1) as f64,
+                        s.batches,
                         s.block_uploads,
                         s.bytes_read as f64 / (1 << 20) as f64,
                         f.header().file_len as f64 / (1 << 20) as f64,

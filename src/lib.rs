@@ -7,12 +7,17 @@
 //!
 //! Every stage is a WGSL compute pass (`shaders/`) with a CPU twin — the
 //! same algorithm and data layout — which is both the test oracle and the
-//! backend when no GPU exists. The stages so far:
+//! backend when no GPU exists. The stages, in the order the data flows:
 //!
 //! 1. [`build::bounds`]: centroid bounds;
 //! 2. [`build::morton`]: 63-bit Morton codes;
 //! 3. [`gpu::sort`]: stable radix sort, in segments merged on the host;
-//! 4. [`build::blocks`]: blocks at Morton-prefix boundaries within the budget.
+//! 4. [`build::blocks`]: blocks at Morton-prefix boundaries within the budget;
+//! 5. [`build::sbvh`]: an SBVH per block (binned SAH with spatial splits);
+//! 6. [`build::top`]: the top-level LBVH over the block roots;
+//! 7. [`build::file`] and [`format`]: the whole build streamed into a `.mlbvh`;
+//! 8. [`trace`]: the two-phase tracer ([`trace::Tracer`]) with its block
+//!    paging, on the GPU or the CPU.
 //!
 //! ```
 //! use mlbvh::build::{block_scene, BlockOptions, Backend, Device};

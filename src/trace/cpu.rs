@@ -81,6 +81,7 @@ fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCa
         stats.invalid_rays += invalid;
     }
     stats.records += records.len() as u64;
+    stats.batches += 1;
     stats.seconds_top += t.elapsed().as_secs_f64();
 
     // 2. Clustering: beams of one block, rays in order.

@@ -296,6 +296,7 @@ impl<'a> GpuTracer<'a> {
         ctx.run("trace", enc)?;
         drop(counts);
         stats.records += r;
+        stats.batches += 1;
         stats.seconds_top += t.elapsed().as_secs_f64();
 
         // Clustering: sort the (block, ray) keys, t_entry riding along.

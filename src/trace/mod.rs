@@ -122,7 +122,9 @@ pub struct TraceStats {
     /// Block uploads to the GPU (one a beam).
     pub block_uploads: u64,
     pub bytes_uploaded: u64,
-    /// GPU batches retried at half the size because they did not fit.
+    /// Ray batches traced (each runs all three phases).
+    pub batches: u64,
+    /// GPU batches redone smaller because they did not fit.
     pub batch_retries: u64,
     /// Beams traced (a block with records in a batch is one beam).
     pub beams: u64,
@@ -152,6 +154,7 @@ impl TraceStats {
         self.bytes_read += o.bytes_read;
         self.block_uploads += o.block_uploads;
         self.bytes_uploaded += o.bytes_uploaded;
+        self.batches += o.batches;
         self.batch_retries += o.batch_retries;
         self.beams += o.beams;
         self.resident_beams += o.resident_beams;
