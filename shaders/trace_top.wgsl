@@ -2,7 +2,9 @@
 // top-level tree. `count`: records per ray. After an exclusive scan of the
 // counts, `write`: the records (ray, block, t_entry) as sort keys
 // (block, ray) with the bits of t_entry as the value (clustering,
-// sort.wgsl), and records per block (`per_block[n_blocks]` counts invalid rays). The
+// sort.wgsl), records per block, and per block the nearest entry
+// (`per_block[n_blocks + 1 + b]`, bits of t_entry with -0 as +0: the beams
+// go nearest first); `per_block[n_blocks]` counts invalid rays. The
 // same traversal order as trace::cpu.
 #include "common.wgsl"
 #include "trace_common.wgsl"
@@ -52,6 +54,7 @@ fn visit(i: u32, emit: bool, at: u32) -> u32 {
                 keys[j] = vec2<u32>(i, node.first);
                 vals[j] = bitcast<u32>(te);
                 atomicAdd(&per_block[node.first], 1u);
+                atomicMin(&per_block[params.n_blocks + 1u + node.first], select(bitcast<u32>(te), 0u, te == 0.0));
             }
             n = n + 1u;
         } else if sp + 2u <= 64u {

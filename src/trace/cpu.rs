@@ -3,10 +3,9 @@
 //! threads; the results do not depend on how.
 
 use super::paging::{self, BlockCache};
-use super::{Hit, Query, Ray, Record, TraceStats, ray_box, ray_triangle};
+use super::{Hit, Query, Ray, RaySlabs, Record, TraceStats, ray_triangle};
 use crate::error::Result;
 use crate::format::{BlockData, MlbvhFile};
-use glam::Vec3;
 use std::time::Instant;
 
 /// Rays a thread takes at once; smaller beams stay on one thread.
@@ -60,12 +59,12 @@ fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCa
             if top.is_empty() {
                 continue;
             }
-            let (o, inv) = (r.origin(), r.dir().recip());
+            let slabs = RaySlabs::new(r);
             stack.clear();
             stack.push(0usize);
             while let Some(n) = stack.pop() {
                 let node = &top[n];
-                let Some(te) = ray_box(o, inv, r.tmin, r.tmax, Vec3::from_array(node.min), Vec3::from_array(node.max)) else { continue };
+                let Some(te) = slabs.enter(&node.min, &node.max, r.tmax) else { continue };
                 if node.is_leaf() {
                     records.push(Record { ray: i, block: node.first, t_entry: te, _pad: 0 });
                 } else {
@@ -89,13 +88,17 @@ fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCa
     records.sort_unstable_by_key(|r| (r.block, r.ray));
     stats.seconds_cluster += t.elapsed().as_secs_f64();
 
-    // 3. Block pass: beams in the RAM cache first, then the rest in file
-    // order, the next block read ahead while this one is traced.
+    // 3. Block pass: beams in the RAM cache first, then the rest; in each
+    // group the nearest entry first (as the GPU's order), so hits found
+    // early let farther records be skipped. The next block is read ahead
+    // while this one is traced.
     let t = Instant::now();
     let mut io_wait = 0.0;
     let beams: Vec<&[Record]> = records.chunk_by(|a, b| a.block == b.block).collect();
-    let mut order: Vec<(u32, bool)> = beams.iter().map(|b| (b[0].block, true)).collect();
-    order.sort_by_key(|&(b, _)| (!cache.contains(b), b));
+    let near = |beam: &[Record]| beam.iter().map(|r| if r.t_entry == 0.0 { 0 } else { r.t_entry.to_bits() }).min().unwrap_or(u32::MAX);
+    let mut order: Vec<(u32, bool, u32)> = beams.iter().map(|b| (b[0].block, true, near(b))).collect();
+    order.sort_by_key(|&(b, _, n)| (!cache.contains(b), n, b));
+    let order: Vec<(u32, bool)> = order.into_iter().map(|(b, needs, _)| (b, needs)).collect();
     let at: std::collections::HashMap<u32, usize> = beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
     stats.beams += beams.len() as u64;
     let mut skipped = 0u64;
@@ -142,8 +145,8 @@ fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCa
 /// trace_block.wgsl). Equal distances keep the smaller triangle id.
 fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &mut Vec<(u32, f32)>) -> bool {
     let Some(root) = b.nodes.first() else { return false };
-    let (o, inv) = (r.origin(), r.dir().recip());
-    let bx = |n: &crate::bvh::Node, tmax: f32| ray_box(o, inv, r.tmin, tmax, Vec3::from_array(n.min), Vec3::from_array(n.max));
+    let slabs = RaySlabs::new(r);
+    let bx = |n: &crate::bvh::Node, tmax: f32| slabs.enter(&n.min, &n.max, tmax);
     let mut better = false;
     stack.clear();
     let mut at = bx(root, hit.t.min(r.tmax)).map(|_| 0u32);

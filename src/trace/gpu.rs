@@ -265,9 +265,11 @@ impl<'a> GpuTracer<'a> {
         let kb = ctx.kernel("trace_block")?;
         let params = ctx.uniform("trace", &TopParams { n_rays: n as u32, n_top: file.top().len() as u32, n_blocks: nblocks as u32, _pad: 0 })?;
         let counts = self.buffer(4 * (n + 1))?;
-        let per_block = self.buffer(4 * (nblocks + 1))?;
+        let per_block = self.buffer(4 * (2 * nblocks + 1))?;
         let counters = self.buffer(16)?;
-        ctx.write("trace", &per_block, 0, &vec![0u8; 4 * (nblocks as usize + 1)])?;
+        let mut init = vec![0u32; 2 * nblocks as usize + 1];
+        init[nblocks as usize + 1..].fill(u32::MAX);
+        ctx.write("trace", &per_block, 0, bytemuck::cast_slice(&init))?;
         // Pass 1: clear the hits; count; scan; then the records can be sized exactly.
         let ph = [self.buffer(16)?, self.buffer(16)?];
         let mut keep = Vec::new();
@@ -306,23 +308,25 @@ impl<'a> GpuTracer<'a> {
         self.room(sort::footprint(r).saturating_sub(12 * r))?;
         let block_bits = u32::BITS - (nblocks.max(2) as u32 - 1).leading_zeros();
         let (keys, t_entry) = sort::record_sort_bits(ctx, keys, vals, r, 32..32 + block_bits)?;
-        let per: Vec<u32> = ctx.read_pod("trace", &per_block, nblocks as usize + 1)?;
+        let per: Vec<u32> = ctx.read_pod("trace", &per_block, 2 * nblocks as usize + 1)?;
         drop(per_block);
         stats.invalid_rays += per[nblocks as usize] as u64;
         stats.seconds_cluster += t.elapsed().as_secs_f64();
 
-        // Block pass: blocks on the GPU first, then those in RAM, then the
-        // rest in file order (sequential reads); one beam a block.
+        // Block pass, one beam a block: blocks on the GPU first, then those
+        // in RAM, then the rest; in each group the nearest entry first, so
+        // hits found early let farther records be skipped.
         let t = Instant::now();
         let mut io_wait = 0.0;
         let mut start = vec![0u32; nblocks as usize];
         let mut acc = 0u32;
-        for (s, &len) in start.iter_mut().zip(&per) {
+        for (s, &len) in start.iter_mut().zip(&per[..nblocks as usize]) {
             *s = acc;
             acc += len;
         }
         let mut beams: Vec<(u32, bool)> = (0..nblocks as u32).filter(|&b| per[b as usize] > 0).map(|b| (b, !self.slots.contains_key(&b))).collect();
-        beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), b));
+        let near = &per[nblocks as usize + 1..];
+        beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), near[b as usize], b));
         stats.beams += beams.len() as u64;
         stats.resident_beams += beams.iter().filter(|x| !x.1).count() as u64;
         let any_hit = (query == Query::Any) as u32;

@@ -179,6 +179,37 @@ pub fn ray_box(origin: Vec3, inv_dir: Vec3, tmin: f32, tmax: f32, lo: Vec3, hi: 
     (near <= far).then_some(near)
 }
 
+/// [`ray_box`] for one ray against many boxes, with the ray's reciprocal
+/// direction computed once. Where every component of it is finite no slab
+/// product can be NaN, so SIMD min/max give [`ray_box`]'s results exactly;
+/// other rays (an axis-parallel direction) take [`ray_box`] itself.
+#[derive(Clone, Copy, Debug)]
+pub struct RaySlabs {
+    origin: glam::Vec3A,
+    inv: glam::Vec3A,
+    tmin: f32,
+    finite: bool,
+}
+
+impl RaySlabs {
+    pub fn new(r: &Ray) -> Self {
+        let inv = r.dir().recip();
+        RaySlabs { origin: r.origin().into(), inv: inv.into(), tmin: r.tmin, finite: inv.is_finite() }
+    }
+    /// The entry distance into `[lo, hi]` within `[tmin, tmax]`, if any.
+    #[inline]
+    pub fn enter(&self, lo: &[f32; 3], hi: &[f32; 3], tmax: f32) -> Option<f32> {
+        if !self.finite {
+            return ray_box(self.origin.into(), self.inv.into(), self.tmin, tmax, Vec3::from_array(*lo), Vec3::from_array(*hi));
+        }
+        let t0 = (glam::Vec3A::from_array(*lo) - self.origin) * self.inv;
+        let t1 = (glam::Vec3A::from_array(*hi) - self.origin) * self.inv;
+        let near = t0.min(t1).max_element().max(self.tmin);
+        let far = t0.max(t1).min_element().min(tmax);
+        (near <= far).then_some(near)
+    }
+}
+
 /// Watertight ray/triangle test (Woop et al. 2013, f32). Returns
 /// `(t, u, v)` with `tmin <= t <= tmax`.
 pub fn ray_triangle(ray: &Ray, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
