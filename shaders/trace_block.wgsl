@@ -62,19 +62,20 @@ fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     // Nearer child first; the farther one waits on the stack with its
     // entry distance and is dropped if the hit has come closer by then.
     let inv = 1.0 / r.dir;
+    let fin = finite3(inv);
     var stack: array<vec2<u32>, 64>;
     var sp = 0u;
     var idx = 0u;
     let root = nodes[0];
-    var live = ray_box(r.origin, inv, r.tmin, min(h.t, r.tmax), root.min, root.max) >= 0.0;
+    var live = ray_box(r.origin, inv, fin, r.tmin, min(h.t, r.tmax), root.min, root.max) >= 0.0;
     while live {
         let node = nodes[idx];
         if node.count == 0u {
             let tmax = min(h.t, r.tmax);
             let a = nodes[node.first];
             let b = nodes[node.first + 1u];
-            let ta = ray_box(r.origin, inv, r.tmin, tmax, a.min, a.max);
-            let tb = ray_box(r.origin, inv, r.tmin, tmax, b.min, b.max);
+            let ta = ray_box(r.origin, inv, fin, r.tmin, tmax, a.min, a.max);
+            let tb = ray_box(r.origin, inv, fin, r.tmin, tmax, b.min, b.max);
             if ta >= 0.0 && tb >= 0.0 {
                 var near = node.first;
                 var far = vec2<u32>(node.first + 1u, bitcast<u32>(tb));

@@ -52,7 +52,7 @@ fn max_num(a: f32, b: f32) -> f32 {
     return max(a, b);
 }
 
-fn ray_box(o: vec3<f32>, inv: vec3<f32>, tmin: f32, tmax: f32, lo: vec3<f32>, hi: vec3<f32>) -> f32 {
+fn ray_box_nan(o: vec3<f32>, inv: vec3<f32>, tmin: f32, tmax: f32, lo: vec3<f32>, hi: vec3<f32>) -> f32 {
     let t0 = (lo - o) * inv;
     let t1 = (hi - o) * inv;
     // As glam: per-axis min/max, then the max (min) element, then the interval.
@@ -61,6 +61,26 @@ fn ray_box(o: vec3<f32>, inv: vec3<f32>, tmin: f32, tmax: f32, lo: vec3<f32>, hi
     let near = max_num(max_num(max_num(a0.x, a0.y), a0.z), tmin);
     let far = min_num(min_num(min_num(a1.x, a1.y), a1.z), tmax);
     return select(-1.0, near, near <= far);
+}
+
+// ray_box_nan where the reciprocal direction is finite (`finite_inv`): no
+// slab product can then be NaN and plain min/max give the same result
+// (trace::RaySlabs on the CPU); other rays take the NaN-aware path.
+fn ray_box(o: vec3<f32>, inv: vec3<f32>, finite_inv: bool, tmin: f32, tmax: f32, lo: vec3<f32>, hi: vec3<f32>) -> f32 {
+    if !finite_inv {
+        return ray_box_nan(o, inv, tmin, tmax, lo, hi);
+    }
+    let t0 = (lo - o) * inv;
+    let t1 = (hi - o) * inv;
+    let a0 = min(t0, t1);
+    let a1 = max(t0, t1);
+    let near = max(max(max(a0.x, a0.y), a0.z), tmin);
+    let far = min(min(min(a1.x, a1.y), a1.z), tmax);
+    return select(-1.0, near, near <= far);
+}
+
+fn finite3(v: vec3<f32>) -> bool {
+    return is_finite(v.x) && is_finite(v.y) && is_finite(v.z);
 }
 
 // Watertight ray/triangle test (Woop, Benthin, Wald 2013) in f32, as

@@ -17,7 +17,15 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> top: array<Node>;
+// trace::TopThread: the top tree in depth-first order with escape indices.
+struct TopThread {
+    min: vec3<f32>,
+    escape: u32,
+    max: vec3<f32>,
+    block: u32,
+}
+
+@group(0) @binding(1) var<storage, read> top: array<TopThread>;
 @group(0) @binding(2) var<storage, read> rays: array<Ray>;
 @group(0) @binding(3) var<storage, read_write> counts: array<u32>;
 @group(0) @binding(4) var<storage, read_write> keys: array<vec2<u32>>;
@@ -36,31 +44,30 @@ fn visit(i: u32, emit: bool, at: u32) -> u32 {
     if params.n_top == 0u {
         return 0u;
     }
+    // Stackless: into a hit inner node's subtree, past a missed one.
     let inv = 1.0 / r.dir;
-    var stack: array<u32, 64>;
-    var sp = 1u;
-    stack[0] = 0u;
+    let fin = finite3(inv);
+    var k = 0u;
     var n = 0u;
-    while sp > 0u {
-        sp = sp - 1u;
-        let node = top[stack[sp]];
-        let te = ray_box(r.origin, inv, r.tmin, r.tmax, node.min, node.max);
+    while k < params.n_top {
+        let node = top[k];
+        let te = ray_box(r.origin, inv, fin, r.tmin, r.tmax, node.min, node.max);
         if te < 0.0 {
+            k = node.escape;
             continue;
         }
-        if node.count > 0u {
+        if node.block != 0xffffffffu {
             if emit {
                 let j = at + n;
-                keys[j] = vec2<u32>(i, node.first);
+                keys[j] = vec2<u32>(i, node.block);
                 vals[j] = bitcast<u32>(te);
-                atomicAdd(&per_block[node.first], 1u);
-                atomicMin(&per_block[params.n_blocks + 1u + node.first], select(bitcast<u32>(te), 0u, te == 0.0));
+                atomicAdd(&per_block[node.block], 1u);
+                atomicMin(&per_block[params.n_blocks + 1u + node.block], select(bitcast<u32>(te), 0u, te == 0.0));
             }
             n = n + 1u;
-        } else if sp + 2u <= 64u {
-            stack[sp] = node.first;
-            stack[sp + 1u] = node.first + 1u;
-            sp = sp + 2u;
+            k = node.escape;
+        } else {
+            k = k + 1u;
         }
     }
     return n;

@@ -218,3 +218,84 @@ fn gpu_tracer_traces_caller_buffers_without_a_host_round_trip() {
     let e = Tracer::new(&f, &Device::Cpu, opts).unwrap().trace_buffers(&rays_buf, &hits_buf, 10, Query::Closest).unwrap_err();
     assert!(e.to_string().contains("needs a GPU"), "{e}");
 }
+
+/// The leaves a ray's stack walk of the top tree reaches.
+fn stack_walk(top: &[mlbvh::bvh::Node], r: &Ray) -> Vec<(u32, u32)> {
+    let mut out = Vec::new();
+    let mut stack = if top.is_empty() { vec![] } else { vec![0usize] };
+    while let Some(n) = stack.pop() {
+        let node = &top[n];
+        let Some(te) = mlbvh::trace::ray_box(r.origin(), r.dir().recip(), r.tmin, r.tmax, Vec3::from_array(node.min), Vec3::from_array(node.max)) else { continue };
+        if node.is_leaf() {
+            out.push((node.first, te.to_bits()));
+        } else {
+            stack.extend([node.first as usize, node.first as usize + 1]);
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The same through the threaded top tree, as the tracers walk it.
+fn threaded_walk(top: &[mlbvh::trace::TopThread], r: &Ray) -> Vec<(u32, u32)> {
+    let mut out = Vec::new();
+    let mut k = 0;
+    while let Some(node) = top.get(k) {
+        match mlbvh::trace::ray_box(r.origin(), r.dir().recip(), r.tmin, r.tmax, Vec3::from_array(node.min), Vec3::from_array(node.max)) {
+            None => k = node.escape as usize,
+            Some(te) if node.block != u32::MAX => {
+                out.push((node.block, te.to_bits()));
+                k = node.escape as usize;
+            }
+            Some(_) => k += 1,
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The threaded top tree reaches exactly the blocks (and entry distances)
+/// of a stack walk, on a real top tree and on a chain 200 levels deep
+/// (deeper than any traversal stack).
+#[test]
+fn the_threaded_top_tree_matches_a_stack_walk_at_any_depth() {
+    use mlbvh::bvh::Node;
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let f = build(&scene, "thread");
+    let (lo, hi) = scene_box(&f);
+    let mut chain = Vec::new();
+    for k in 0..200u32 {
+        let s = 1.0 + k as f32 * 0.01;
+        chain.push(Node { min: [-s; 3], first: 2 * k + 1, max: [s; 3], count: 0 });
+        chain.push(Node { min: [k as f32 * 0.001; 3], first: k, max: [1.0; 3], count: 1 });
+    }
+    chain.push(Node { min: [0.0; 3], first: 200, max: [0.5; 3], count: 1 });
+    // Children of inner node 2k are 2k+1 (a leaf) and 2k+2 (the next inner node).
+    for (top, rays) in [(f.top().to_vec(), random_rays(20_000, lo, hi, 37)), (chain, random_rays(2_000, Vec3::splat(-0.5), Vec3::splat(1.5), 39))] {
+        let threaded = mlbvh::trace::thread_top(&top);
+        assert_eq!(threaded.len(), top.len());
+        // Depth-first order, escapes just past each subtree.
+        fn dfs(top: &[Node], n: usize, out: &mut Vec<(usize, u32)>) {
+            let at = out.len();
+            out.push((n, 0));
+            if !top[n].is_leaf() {
+                dfs(top, top[n].first as usize, out);
+                dfs(top, top[n].first as usize + 1, out);
+            }
+            out[at].1 = out.len() as u32;
+        }
+        let mut order = Vec::new();
+        dfs(&top, 0, &mut order);
+        for (t, &(n, escape)) in threaded.iter().zip(&order) {
+            assert_eq!((t.min, t.max, t.escape), (top[n].min, top[n].max, escape));
+            assert_eq!(t.block, if top[n].is_leaf() { top[n].first } else { u32::MAX });
+        }
+        let mut reached = 0;
+        for r in &rays {
+            let want = stack_walk(&top, r);
+            assert_eq!(threaded_walk(&threaded, r), want);
+            reached += want.len();
+        }
+        assert!(reached > rays.len(), "the rays should reach blocks: {reached}");
+    }
+}

@@ -3,7 +3,7 @@
 //! threads; the results do not depend on how.
 
 use super::paging::{self, BlockCache};
-use super::{Hit, Query, Ray, RaySlabs, Record, TraceStats, ray_triangle};
+use super::{Hit, Query, Ray, RaySlabs, Record, TopThread, TraceStats, ray_triangle};
 use crate::error::Result;
 use crate::format::{BlockData, MlbvhFile};
 use std::time::Instant;
@@ -15,14 +15,15 @@ fn threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-/// Traces `rays` in batches of `batch` rays (their records are held at once).
-pub(crate) fn trace(file: &MlbvhFile, cache: &mut BlockCache, rays: &[Ray], query: Query, batch: usize, stats: &mut TraceStats) -> Result<Vec<Hit>> {
+/// Traces `rays` in batches of `batch` rays (their records are held at
+/// once); `top` is the file's top tree threaded ([`super::thread_top`]).
+pub(crate) fn trace(file: &MlbvhFile, top: &[TopThread], cache: &mut BlockCache, rays: &[Ray], query: Query, batch: usize, stats: &mut TraceStats) -> Result<Vec<Hit>> {
     let mut hits = vec![Hit::MISS; rays.len()];
     let batch = batch.max(1);
     for (k, chunk) in rays.chunks(batch).enumerate() {
         let base = k * batch;
         let out = &mut hits[base..base + chunk.len()];
-        trace_batch(file, chunk, query, cache, out, stats)?;
+        trace_batch(file, top, chunk, query, cache, out, stats)?;
     }
     stats.rays += rays.len() as u64;
     Ok(hits)
@@ -41,14 +42,12 @@ fn split<T: Sync, R: Send>(items: &[T], f: impl Fn(&[T]) -> R + Sync) -> Vec<R> 
     })
 }
 
-fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCache, hits: &mut [Hit], stats: &mut TraceStats) -> Result<()> {
+fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, cache: &mut BlockCache, hits: &mut [Hit], stats: &mut TraceStats) -> Result<()> {
     // 1. Top-level pass.
     let t = Instant::now();
-    let top = file.top();
     let idx: Vec<u32> = (0..rays.len() as u32).collect();
     let parts = split(&idx, |ids| {
         let mut records = Vec::new();
-        let mut stack = Vec::with_capacity(64);
         let mut invalid = 0u64;
         for &i in ids {
             let r = &rays[i as usize];
@@ -56,19 +55,19 @@ fn trace_batch(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCa
                 invalid += 1;
                 continue;
             }
-            if top.is_empty() {
-                continue;
-            }
+            // Stackless, as trace_top.wgsl.
             let slabs = RaySlabs::new(r);
-            stack.clear();
-            stack.push(0usize);
-            while let Some(n) = stack.pop() {
-                let node = &top[n];
-                let Some(te) = slabs.enter(&node.min, &node.max, r.tmax) else { continue };
-                if node.is_leaf() {
-                    records.push(Record { ray: i, block: node.first, t_entry: te, _pad: 0 });
+            let mut k = 0usize;
+            while let Some(node) = top.get(k) {
+                let Some(te) = slabs.enter(&node.min, &node.max, r.tmax) else {
+                    k = node.escape as usize;
+                    continue;
+                };
+                if node.block != u32::MAX {
+                    records.push(Record { ray: i, block: node.block, t_entry: te, _pad: 0 });
+                    k = node.escape as usize;
                 } else {
-                    stack.extend([node.first as usize, node.first as usize + 1]);
+                    k += 1;
                 }
             }
         }

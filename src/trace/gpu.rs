@@ -113,7 +113,7 @@ impl From<Error> for BatchError {
 }
 
 impl<'a> GpuTracer<'a> {
-    pub(crate) fn new(ctx: &'a GpuContext, file: &'a MlbvhFile, cache_cap: u64) -> Result<Self> {
+    pub(crate) fn new(ctx: &'a GpuContext, file: &'a MlbvhFile, top: &[super::TopThread], cache_cap: u64) -> Result<Self> {
         if let Some((i, e)) = file.blocks().iter().enumerate().find(|(_, e)| e.depth > MAX_DEPTH) {
             return Err(Error::InvalidOption {
                 name: "block depth",
@@ -135,7 +135,7 @@ impl<'a> GpuTracer<'a> {
                 ),
             });
         }
-        let top = ctx.upload("trace", bytemuck::cast_slice(file.top()))?;
+        let top = ctx.upload("trace", bytemuck::cast_slice(top))?;
         Ok(GpuTracer {
             ctx,
             file,

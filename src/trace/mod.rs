@@ -167,6 +167,50 @@ impl TraceStats {
     }
 }
 
+/// A top-level node in depth-first order with its escape index: the
+/// top pass walks these without a stack (`i + 1` into a hit inner node,
+/// `escape` past a missed subtree or a leaf), so the tree's depth is not
+/// limited. 32 bytes, shared with `trace_top.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct TopThread {
+    pub min: [f32; 3],
+    /// The index after this node's subtree.
+    pub escape: u32,
+    pub max: [f32; 3],
+    /// The block of a leaf; `u32::MAX` for an inner node.
+    pub block: u32,
+}
+const _: () = assert!(std::mem::size_of::<TopThread>() == 32);
+
+/// Threads a top-level tree (children at `first`, `first + 1`; leaves
+/// hold a block) into depth-first order with escape indices.
+pub fn thread_top(top: &[crate::bvh::Node]) -> Vec<TopThread> {
+    let mut out: Vec<TopThread> = Vec::with_capacity(top.len());
+    // (node, index of its entry once placed); escapes are filled on the way back.
+    let mut open: Vec<usize> = Vec::new();
+    let mut todo = if top.is_empty() { vec![] } else { vec![(0usize, 0usize)] };
+    while let Some((n, depth)) = todo.pop() {
+        // Close the subtrees this node is not inside.
+        while open.len() > depth {
+            let k = open.pop().unwrap_or_default();
+            out[k].escape = out.len() as u32;
+        }
+        let node = &top[n];
+        let leaf = node.is_leaf();
+        out.push(TopThread { min: node.min, escape: out.len() as u32 + 1, max: node.max, block: if leaf { node.first } else { u32::MAX } });
+        if !leaf {
+            open.push(out.len() - 1);
+            todo.push((node.first as usize + 1, depth + 1));
+            todo.push((node.first as usize, depth + 1));
+        }
+    }
+    while let Some(k) = open.pop() {
+        out[k].escape = out.len() as u32;
+    }
+    out
+}
+
 /// Ray / box slab test: the entry distance, if the ray's `[tmin, tmax]`
 /// meets the box.
 pub fn ray_box(origin: Vec3, inv_dir: Vec3, tmin: f32, tmax: f32, lo: Vec3, hi: Vec3) -> Option<f32> {

@@ -3,7 +3,7 @@
 
 use super::gpu::{GpuTracer, Rays};
 use super::paging::BlockCache;
-use super::{Hit, Query, Ray, TraceStats};
+use super::{Hit, Query, Ray, TopThread, TraceStats, thread_top};
 use crate::build::Device;
 use crate::error::{Error, Result};
 use crate::format::MlbvhFile;
@@ -54,6 +54,7 @@ impl Default for TraceOptions {
 /// ```
 pub struct Tracer<'a> {
     file: &'a MlbvhFile,
+    top: Vec<TopThread>,
     options: TraceOptions,
     cache: BlockCache,
     gpu: Option<GpuTracer<'a>>,
@@ -71,11 +72,12 @@ impl<'a> Tracer<'a> {
                 what: format!("{} bytes is smaller than the largest block ({largest} bytes)", options.ram_budget),
             });
         }
+        let top = thread_top(file.top());
         let gpu = match device {
-            Device::Gpu(ctx) => Some(GpuTracer::new(ctx, file, options.gpu_cache)?),
+            Device::Gpu(ctx) => Some(GpuTracer::new(ctx, file, &top, options.gpu_cache)?),
             Device::Cpu => None,
         };
-        Ok(Tracer { file, options, cache: BlockCache::new(options.ram_budget), gpu })
+        Ok(Tracer { file, top, options, cache: BlockCache::new(options.ram_budget), gpu })
     }
 
     /// `"gpu"` or `"cpu"`.
@@ -99,7 +101,7 @@ impl<'a> Tracer<'a> {
         let mut stats = TraceStats::default();
         let hits = match &mut self.gpu {
             Some(g) => g.trace(&mut self.cache, Rays::Host(rays), query, self.options.batch, &mut stats)?,
-            None => super::cpu::trace(self.file, &mut self.cache, rays, query, self.options.batch, &mut stats)?,
+            None => super::cpu::trace(self.file, &self.top, &mut self.cache, rays, query, self.options.batch, &mut stats)?,
         };
         if self.gpu.is_none() {
             stats.hits = hits.iter().filter(|h| h.is_hit()).count() as u64;
