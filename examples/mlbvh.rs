@@ -415,9 +415,9 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             mlbvh::trace::write_hits(&output, &hits)?;
             let mrays = st.rays as f64 / secs / 1e6;
             eprintln!(
-                "{}: {} rays, {} hits ({} invalid rays counted as misses), {mrays:.2} Mrays/s on {}; {} records, {} skipped; {} batches, {} beams, {} block reads ({}), {} uploads ({}); top {:.2} s, cluster {:.2} s, blocks {:.2} s, I/O wait {:.2} s",
+                "{}: {} rays, {} hits ({} invalid rays counted as misses), {mrays:.2} Mrays/s on {}; {} records, {} skipped; {} batches, {} beams, {} block reads ({}), {} uploads ({}); top {:.2} s, cluster {:.2} s, blocks {:.2} s, I/O wait {:.2} s (of {:.2} s reading)",
                 file.display(), st.rays, st.hits, st.invalid_rays, device.adapter(), st.records, st.records_skipped, st.batches, st.beams, st.block_reads, mib(st.bytes_read),
-                st.block_uploads, mib(st.bytes_uploaded), st.seconds_top, st.seconds_cluster, st.seconds_blocks, st.seconds_io_wait
+                st.block_uploads, mib(st.bytes_uploaded), st.seconds_top, st.seconds_cluster, st.seconds_blocks, st.seconds_io_wait, st.seconds_read
             );
             if json {
                 println!("{}", json!({
@@ -427,7 +427,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     "block_uploads": st.block_uploads, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": st.bytes_uploaded,
                     "batches": st.batches, "batch_retries": st.batch_retries, "peak_gpu_bytes": st.peak_gpu_bytes, "peak_ram_bytes": st.peak_ram_bytes,
                     "budget_bytes": gpu_budget, "ram_budget_bytes": ram_budget, "backend": device.name(), "adapter": device.adapter(),
-                    "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": st.seconds_io_wait, "total": secs },
+                    "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": st.seconds_io_wait, "read": st.seconds_read, "total": secs },
                 }));
             }
             Ok(())

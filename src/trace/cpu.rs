@@ -92,7 +92,7 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
     // early let farther records be skipped. The next block is read ahead
     // while this one is traced.
     let t = Instant::now();
-    let mut io_wait = 0.0;
+    let mut io = (0.0, 0.0);
     let beams: Vec<&[Record]> = records.chunk_by(|a, b| a.block == b.block).collect();
     let near = |beam: &[Record]| beam.iter().map(|r| if r.t_entry == 0.0 { 0 } else { r.t_entry.to_bits() }).min().unwrap_or(u32::MAX);
     let mut order: Vec<(u32, bool, u32)> = beams.iter().map(|b| (b[0].block, true, near(b))).collect();
@@ -101,7 +101,7 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
     let at: std::collections::HashMap<u32, usize> = beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
     stats.beams += beams.len() as u64;
     let mut skipped = 0u64;
-    paging::walk(file, cache, &order, &mut io_wait, &mut |b, data| {
+    paging::walk(file, cache, &order, &mut io, &mut |b, data| {
         let Some(block) = data else { return Ok(()) };
         let beam = beams[at[&b]];
         let hits_now: &[Hit] = hits;
@@ -134,8 +134,9 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
         Ok(())
     })?;
     stats.records_skipped += skipped;
-    stats.seconds_blocks += t.elapsed().as_secs_f64() - io_wait;
-        stats.seconds_io_wait += io_wait;
+    stats.seconds_blocks += t.elapsed().as_secs_f64() - io.0;
+        stats.seconds_io_wait += io.0;
+        stats.seconds_read += io.1;
     Ok(())
 }
 

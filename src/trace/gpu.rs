@@ -317,7 +317,7 @@ impl<'a> GpuTracer<'a> {
         // in RAM, then the rest; in each group the nearest entry first, so
         // hits found early let farther records be skipped.
         let t = Instant::now();
-        let mut io_wait = 0.0;
+        let mut io = (0.0, 0.0);
         let mut start = vec![0u32; nblocks as usize];
         let mut acc = 0u32;
         for (s, &len) in start.iter_mut().zip(&per[..nblocks as usize]) {
@@ -331,7 +331,7 @@ impl<'a> GpuTracer<'a> {
         stats.resident_beams += beams.iter().filter(|x| !x.1).count() as u64;
         let any_hit = (query == Query::Any) as u32;
         let mut uniforms = Vec::with_capacity(beams.len());
-        paging::walk(file, cache, &beams, &mut io_wait, &mut |b, data: Option<&BlockData>| {
+        paging::walk(file, cache, &beams, &mut io, &mut |b, data: Option<&BlockData>| {
             self.clock += 1;
             if let Some(d) = data {
                 let bytes = slot_bytes(&file.blocks()[b as usize]);
@@ -373,8 +373,9 @@ impl<'a> GpuTracer<'a> {
             Rays::Host(_) => ctx.read_pod("trace", &hit_buf, n as usize)?,
             Rays::Device { .. } => Vec::new(),
         };
-        stats.seconds_blocks += t.elapsed().as_secs_f64() - io_wait;
-        stats.seconds_io_wait += io_wait;
+        stats.seconds_blocks += t.elapsed().as_secs_f64() - io.0;
+        stats.seconds_io_wait += io.0;
+        stats.seconds_read += io.1;
         Ok(out)
     }
 }

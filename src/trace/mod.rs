@@ -140,6 +140,9 @@ pub struct TraceStats {
     pub seconds_blocks: f64,
     /// Time the block pass waited for a block to come off the disk.
     pub seconds_io_wait: f64,
+    /// Time spent reading blocks, most of it on the read-ahead thread while
+    /// the block pass ran (`seconds_read - seconds_io_wait` was hidden).
+    pub seconds_read: f64,
 }
 
 impl TraceStats {
@@ -164,6 +167,7 @@ impl TraceStats {
         self.seconds_cluster += o.seconds_cluster;
         self.seconds_blocks += o.seconds_blocks;
         self.seconds_io_wait += o.seconds_io_wait;
+        self.seconds_read += o.seconds_read;
     }
 }
 

@@ -113,20 +113,22 @@ impl BlockCache {
 /// block, the next block that needs reading is read on an I/O thread (when
 /// the RAM budget has room for both). Blocks marked `false` (already on the
 /// GPU) are visited without data. Seconds spent waiting for reads are
-/// added to `io_wait`.
+/// added to `io.0`, seconds spent reading (on either thread) to `io.1`.
 pub(crate) fn walk(
     file: &MlbvhFile,
     cache: &mut BlockCache,
     order: &[(u32, bool)],
-    io_wait: &mut f64,
+    io: &mut (f64, f64),
     visit: &mut dyn FnMut(u32, Option<&BlockData>) -> Result<()>,
 ) -> Result<()> {
     std::thread::scope(|s| {
         let (want_tx, want_rx) = mpsc::channel::<u32>();
-        let (got_tx, got_rx) = mpsc::sync_channel::<Result<BlockData>>(1);
+        let (got_tx, got_rx) = mpsc::sync_channel::<(Result<BlockData>, f64)>(1);
         s.spawn(move || {
             for b in want_rx {
-                if got_tx.send(file.read_block(b)).is_err() {
+                let t = Instant::now();
+                let d = file.read_block(b);
+                if got_tx.send((d, t.elapsed().as_secs_f64())).is_err() {
                     break;
                 }
             }
@@ -140,13 +142,21 @@ pub(crate) fn walk(
                     (false, _) => None,
                     (true, Some(a)) if a == b => {
                         ahead = None;
-                        let d = got_rx.recv().map_err(|_| lost())?;
+                        let (d, secs) = got_rx.recv().map_err(|_| lost())?;
+                        io.1 += secs;
                         cache.unreserve(file, b);
                         Some(cache.insert(file, b, d?))
                     }
-                    (true, _) => Some(cache.get(file, b)?),
+                    (true, _) => {
+                        let reading = !cache.contains(b);
+                        let d = cache.get(file, b)?;
+                        if reading {
+                            io.1 += t.elapsed().as_secs_f64();
+                        }
+                        Some(d)
+                    }
                 };
-                *io_wait += t.elapsed().as_secs_f64();
+                io.0 += t.elapsed().as_secs_f64();
                 // Read ahead: the next block that needs data, if not cached.
                 if ahead.is_none()
                     && let Some(&(next, _)) = order[k + 1..].iter().find(|x| x.1)
