@@ -4,7 +4,8 @@
 // (block, ray) with the bits of t_entry as the value (clustering,
 // sort.wgsl), records per block, and per block the nearest entry
 // (`per_block[n_blocks + 1 + b]`, bits of t_entry with -0 as +0: the beams
-// go nearest first); `per_block[n_blocks]` counts invalid rays. The
+// go nearest first); `per_block[n_blocks]` counts invalid rays and
+// `per_block[2 n_blocks + 1]` holds the most records of one ray. The
 // same traversal order as trace::cpu.
 #include "common.wgsl"
 #include "trace_common.wgsl"
@@ -80,7 +81,11 @@ fn count(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
         counts[params.n_rays] = 0u;
     }
     if i < params.n_rays {
-        counts[i] = visit(i, false, 0u);
+        let c = visit(i, false, 0u);
+        counts[i] = c;
+        // The most records of one ray: the host checks the u32 scan of
+        // the counts cannot have wrapped.
+        atomicMax(&per_block[2u * params.n_blocks + 1u], c);
     }
 }
 

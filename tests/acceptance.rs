@@ -35,6 +35,7 @@ fn six_dragons() -> Scene {
 }
 
 #[test]
+#[cfg_attr(debug_assertions, ignore = "10M rays through five tracers: run it with cargo test --release")]
 fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
     let gpu_resident = common::gpu_with(GpuOptions { budget_bytes: 1 << 30, ..Default::default() }).map(|c| Device::Gpu(Box::new(c)));
     let mut scenes: Vec<(&str, Scene)> = ["bunny.obj", "clearcoat/ClearCoatTest.gltf", "dragon_vrip_res2.ply.gz", "dragon_vrip_res4.ply.gz"]

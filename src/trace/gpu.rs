@@ -93,7 +93,7 @@ fn slot_bytes(e: &crate::format::BlockEntry) -> u64 {
 /// rays and hits are ours (not the caller's buffers).
 fn batch_bytes(n: u64, r: u64, nblocks: u64, host: bool) -> u64 {
     let io = if host { 48 * n } else { 0 };
-    io + 4 * (n + 1) + 4 * (nblocks + 1) + sort::footprint(r.max(1)) + 4 * 16 + 64
+    io + 4 * (n + 1) + 4 * (2 * nblocks + 2) + sort::footprint(r.max(1)) + 4 * 16 + 64
 }
 
 /// A batch whose records would not fit: how many there were.
@@ -213,7 +213,7 @@ impl<'a> GpuTracer<'a> {
         let n = rays.len();
         let g = granule(self.ctx);
         let host = matches!(rays, Rays::Host(_));
-        let mut cap = batch.max(1) as u64;
+        let mut cap = (batch.max(1) as u64).min(1 << 30);
         let mut hits = Vec::new();
         let mut at = 0u64;
         while at < n {
@@ -265,10 +265,10 @@ impl<'a> GpuTracer<'a> {
         let kb = ctx.kernel("trace_block")?;
         let params = ctx.uniform("trace", &TopParams { n_rays: n as u32, n_top: file.top().len() as u32, n_blocks: nblocks as u32, _pad: 0 })?;
         let counts = self.buffer(4 * (n + 1))?;
-        let per_block = self.buffer(4 * (2 * nblocks + 1))?;
+        let per_block = self.buffer(4 * (2 * nblocks + 2))?;
         let counters = self.buffer(16)?;
-        let mut init = vec![0u32; 2 * nblocks as usize + 1];
-        init[nblocks as usize + 1..].fill(u32::MAX);
+        let mut init = vec![0u32; 2 * nblocks as usize + 2];
+        init[nblocks as usize + 1..2 * nblocks as usize + 1].fill(u32::MAX);
         ctx.write("trace", &per_block, 0, bytemuck::cast_slice(&init))?;
         // Pass 1: clear the hits; count; scan; then the records can be sized exactly.
         let ph = [self.buffer(16)?, self.buffer(16)?];
@@ -285,6 +285,12 @@ impl<'a> GpuTracer<'a> {
         drop(keep);
         let r = ctx.read("trace", &counts, 4 * n, 4)?;
         let r = u32::from_le_bytes([r[0], r[1], r[2], r[3]]) as u64;
+        let most = ctx.read("trace", &per_block, 4 * (2 * nblocks + 1), 4)?;
+        let most = u32::from_le_bytes([most[0], most[1], most[2], most[3]]) as u64;
+        if n * most > u32::MAX as u64 {
+            // The records might have wrapped the u32 count: fewer rays.
+            return Err(BatchError::TooBig(TooBig { records: n * most }));
+        }
         // The sort's peak beside what is held now and the largest block
         // must fit, and the keys must fit one binding.
         let held = ctx.budget().in_use() - self.resident_bytes;
@@ -308,7 +314,7 @@ impl<'a> GpuTracer<'a> {
         self.room(sort::footprint(r).saturating_sub(12 * r))?;
         let block_bits = u32::BITS - (nblocks.max(2) as u32 - 1).leading_zeros();
         let (keys, t_entry) = sort::record_sort_bits(ctx, keys, vals, r, 32..32 + block_bits)?;
-        let per: Vec<u32> = ctx.read_pod("trace", &per_block, 2 * nblocks as usize + 1)?;
+        let per: Vec<u32> = ctx.read_pod("trace", &per_block, 2 * nblocks as usize + 2)?;
         drop(per_block);
         stats.invalid_rays += per[nblocks as usize] as u64;
         stats.seconds_cluster += t.elapsed().as_secs_f64();
