@@ -57,3 +57,8 @@ pub use scene::{DropStats, Scene, SceneBuilder, Triangle, TriangleSource};
 #[cfg(doctest)]
 #[doc = include_str!("../README.md")]
 struct ReadmeDoctests;
+
+/// docs/TRACING.md's example, compiled as a doctest.
+#[cfg(doctest)]
+#[doc = include_str!("../docs/TRACING.md")]
+struct TracingDoctests;
