@@ -424,7 +424,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     "rays": st.rays, "hits": st.hits, "invalid_rays": st.invalid_rays, "mrays_per_s": mrays,
                     "records": st.records, "records_skipped": st.records_skipped,
                     "beams": st.beams, "resident_beams": st.resident_beams, "blocks": h.blocks, "file_bytes": h.file_len,
-                    "block_uploads": st.block_uploads, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": st.bytes_uploaded,
+                    "block_uploads": st.block_uploads, "gpu_evictions": st.gpu_evictions, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": st.bytes_uploaded,
                     "batches": st.batches, "batch_retries": st.batch_retries, "peak_gpu_bytes": st.peak_gpu_bytes, "peak_ram_bytes": st.peak_ram_bytes,
                     "budget_bytes": gpu_budget, "ram_budget_bytes": ram_budget, "backend": device.name(), "adapter": device.adapter(),
                     "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": st.seconds_io_wait, "read": st.seconds_read, "total": secs },

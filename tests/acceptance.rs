@@ -5,8 +5,9 @@
 //! with the GPU holding only 1/8 of the file's blocks (a budget of 1/8 of
 //! the file where that is above mlbvh's 4 MiB minimum, and a GPU block
 //! cache of 1/8 of the file in any case) and RAM a quarter of it (or the
-//! largest block, where one block is more: the small dragon): real paging
-//! (more uploads than blocks), peaks within the budgets, and the same hits.
+//! largest block, where one block is more: the small dragon), in batches of
+//! 250k rays: real paging (blocks evicted, more uploads than blocks), peaks
+//! within the budgets, and the same hits.
 
 mod common;
 
@@ -52,7 +53,8 @@ fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
         let gpu_paged = common::gpu_with(GpuOptions { budget_bytes: eighth.max(mlbvh::build::MIN_BUDGET_BYTES), ..Default::default() }).map(|c| Device::Gpu(Box::new(c)));
         let largest = f.blocks().iter().map(|e| e.length).max().unwrap();
         let ram = (file_bytes / 4).max(largest);
-        let paged = TraceOptions { ram_budget: ram, gpu_cache: eighth, ..Default::default() };
+        // Four batches of 250k rays: each pages the blocks in again.
+        let paged = TraceOptions { ram_budget: ram, gpu_cache: eighth, batch: 250_000 };
         for (kind, rays) in [("random", random_rays(1_000_000, lo, hi, 41)), ("camera", camera_rays(1000, 1000, lo, hi))] {
             let theirs = obvhs_hits(scene, &rays);
             let (cpu, cs) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
@@ -79,7 +81,7 @@ fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
                 let gpa = agreement(&gp, &theirs);
                 assert!(gpa >= 0.9999, "{name} {kind}: paged GPU vs obvhs {gpa}");
                 assert!(same_hits(&gp, &gpu) >= 0.9999, "{name} {kind}: GPU paging changed the hits");
-                assert!(ps.block_uploads > blocks, "{name} {kind}: {} uploads of {blocks} blocks", ps.block_uploads);
+                assert!(ps.block_uploads > blocks && ps.gpu_evictions > 0, "{name} {kind}: {} uploads of {blocks} blocks, {} evictions", ps.block_uploads, ps.gpu_evictions);
                 let limit = small.gpu().unwrap().budget().limit();
                 assert!(ps.peak_gpu_bytes <= limit, "{name} {kind}: GPU peak {} over {limit}", ps.peak_gpu_bytes);
                 assert!(ps.peak_ram_bytes <= ram, "{name} {kind}: {} bytes in RAM", ps.peak_ram_bytes);

@@ -194,7 +194,10 @@ fn trace_on_the_gpu_within_the_build_budget_and_refuses_one_too_small() {
     assert_eq!(j["backend"], "gpu");
     assert!(j["peak_gpu_bytes"].as_u64().unwrap() <= 4 << 20, "{j}");
     assert!(j["peak_ram_bytes"].as_u64().unwrap() <= 4 << 20, "{j}");
-    assert!(j["block_uploads"].as_u64().unwrap() > j["blocks"].as_u64().unwrap(), "{j}");
+    // The blocks cannot all stay on the GPU: each is paged in once for the
+    // batch and most are evicted again.
+    assert_eq!(j["block_uploads"], j["blocks"], "{j}");
+    assert!(j["gpu_evictions"].as_u64().unwrap() > 0, "{j}");
     for key in ["top", "cluster", "blocks", "io_wait", "total"] {
         assert!(j["seconds"][key].as_f64().is_some(), "seconds lacks {key}");
     }

@@ -151,20 +151,38 @@ fn gpu_blocks_stay_resident_between_calls() {
     assert_eq!(paged, first);
 }
 
-/// A small GPU budget: batches shrink to fit, hits stay the same, the
-/// budget holds; a budget below the largest block is refused up front.
+/// A small GPU budget: host rays that need several GPU-sized pieces are
+/// clustered on the host, so each block is paged in once for the batch;
+/// hits stay the same and the budget holds. A budget below the largest
+/// block is refused up front.
 #[test]
-fn gpu_tracer_shrinks_batches_to_the_budget() {
+fn gpu_tracer_pages_each_block_once_a_batch_within_a_small_budget() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     let f = build(&scene, "budget");
     let (lo, hi) = scene_box(&f);
-    let rays = random_rays(60_000, lo, hi, 23);
+    let blocks = f.header().blocks as u64;
+    let rays = random_rays(200_000, lo, hi, 23);
     let (cpu, _) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     let Some(gpu) = gpu_device(6 << 20) else { return };
-    let (hits, s) = Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
-    assert!(s.beams > s.resident_beams + f.header().blocks as u64, "the batch should have shrunk: {} beams", s.beams);
+    let mut tracer = Tracer::new(&f, &gpu, TraceOptions { ram_budget: f.header().file_len / 4, ..Default::default() }).unwrap();
+    let (hits, s) = tracer.trace(&rays, Query::Closest).unwrap();
+    assert_eq!(s.batches, 1, "one batch, clustered on the host");
+    assert_eq!((s.beams, s.block_uploads, s.block_reads), (blocks, blocks, blocks), "each block paged in once");
+    assert!(s.gpu_evictions > 0 && tracer.resident_blocks() < blocks as usize, "the blocks cannot all stay on the GPU");
     assert!(s.peak_gpu_bytes <= 6 << 20, "peak {}", s.peak_gpu_bytes);
-    assert!(same_hits(&hits, &cpu) >= 0.9999, "hits changed with the batch size");
+    assert!(s.peak_ram_bytes <= f.header().file_len / 4, "RAM peak {}", s.peak_ram_bytes);
+    assert_eq!(hits, cpu, "clustering on the host changed the hits");
+    assert_eq!(s.hits, cpu.iter().filter(|h| h.is_hit()).count() as u64);
+    let (any, sa) = tracer.trace(&rays, Query::Any).unwrap();
+    assert!(any.iter().zip(&cpu).all(|(a, c)| a.is_hit() == c.is_hit()), "any-hit occlusion differs");
+    assert!(sa.records_skipped > s.records_skipped, "any hit skips the records of occluded rays");
+    // Smaller batches: the blocks are paged in again for each.
+    drop(tracer);
+    let mut small = Tracer::new(&f, &gpu, TraceOptions { batch: 50_000, ..Default::default() }).unwrap();
+    let (again, s2) = small.trace(&rays, Query::Closest).unwrap();
+    assert_eq!(s2.batches, 4);
+    assert!(s2.block_uploads > blocks, "{} uploads", s2.block_uploads);
+    assert_eq!(again, cpu);
     // The bunny as one 5.9 MB block cannot trace within 4 MiB.
     let out = std::env::temp_dir().join(format!("mlbvh-trace-{}-oneblock.mlbvh", std::process::id()));
     let one = BuildOptions { blocks: BlockOptions { gpu_budget: 64 << 20, ..Default::default() }, ..Default::default() };
@@ -210,6 +228,21 @@ fn gpu_tracer_traces_caller_buffers_without_a_host_round_trip() {
     dev.poll(wgpu::PollType::Wait { submission_index: None, timeout: None }).unwrap();
     let got: Vec<Hit> = bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap()[..16 * rays.len()]);
     assert_eq!(got, host);
+    // On a small budget the device rays go in smaller batches (they are
+    // never clustered on the host), with the same hits.
+    let tight = mlbvh::GpuContext::from_device(dev.clone(), queue.clone(), GpuOptions { budget_bytes: 4 << 20, ..Default::default() }).unwrap();
+    let tight = Device::Gpu(Box::new(tight));
+    let mut t2 = Tracer::new(&f, &tight, TraceOptions::default()).unwrap();
+    let s2 = t2.trace_buffers(&rays_buf, &hits_buf, rays.len() as u64, Query::Closest).unwrap();
+    assert!(s2.batches > 1 && s2.peak_gpu_bytes <= 4 << 20, "{} batches, peak {}", s2.batches, s2.peak_gpu_bytes);
+    let mut enc = dev.create_command_encoder(&Default::default());
+    read.unmap();
+    enc.copy_buffer_to_buffer(&hits_buf, 0, &read, 0, size);
+    queue.submit([enc.finish()]);
+    read.slice(..).map_async(wgpu::MapMode::Read, |r| r.unwrap());
+    dev.poll(wgpu::PollType::Wait { submission_index: None, timeout: None }).unwrap();
+    let got2: Vec<Hit> = bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap()[..16 * rays.len()]);
+    assert_eq!(got2, host);
     // Misuse is refused with a line naming the problem.
     let e = tracer.trace_buffers(&rays_buf, &hits_buf, rays.len() as u64 + 100, Query::Closest).unwrap_err();
     assert!(e.to_string().contains("ray buffer holds"), "{e}");

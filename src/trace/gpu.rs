@@ -79,6 +79,12 @@ pub(crate) struct GpuTracer<'a> {
     largest: u64,
     /// Records per ray seen so far (sizes the next batch).
     records_per_ray: Option<f64>,
+    /// GPU bytes of every block's slot together.
+    all_blocks: u64,
+    /// The block whose beam is being traced: not to be evicted.
+    pinned: Option<u32>,
+    /// Slots freed so far.
+    evictions: u64,
 }
 
 /// GPU bytes of one block's slot.
@@ -148,6 +154,9 @@ impl<'a> GpuTracer<'a> {
             headroom,
             largest,
             records_per_ray: None,
+            all_blocks: file.blocks().iter().map(slot_bytes).sum(),
+            pinned: None,
+            evictions: 0,
         })
     }
 
@@ -160,8 +169,14 @@ impl<'a> GpuTracer<'a> {
         self.slots.len()
     }
 
+    /// Blocks freed from the GPU so far.
+    pub(crate) fn evictions(&self) -> u64 {
+        self.evictions
+    }
+
     fn evict_lru(&mut self) -> Result<bool> {
-        let Some(lru) = self.slots.iter().min_by_key(|(_, s)| s.used).map(|(&b, _)| b) else { return Ok(false) };
+        let pinned = self.pinned;
+        let Some(lru) = self.slots.iter().filter(|(b, _)| Some(**b) != pinned).min_by_key(|(_, s)| s.used).map(|(&b, _)| b) else { return Ok(false) };
         if self.pending {
             // The freed memory must be free on the device too.
             self.ctx.wait("trace")?;
@@ -169,6 +184,7 @@ impl<'a> GpuTracer<'a> {
         }
         if let Some(s) = self.slots.remove(&lru) {
             self.resident_bytes -= s.bytes;
+            self.evictions += 1;
         }
         Ok(true)
     }
@@ -194,7 +210,10 @@ impl<'a> GpuTracer<'a> {
         // retried from the count it measured.
         let rpr = self.records_per_ray.unwrap_or(4.0);
         let nblocks = self.file.blocks().len() as u64;
-        let room = self.ctx.budget().limit().saturating_sub(self.top.size() + self.headroom + self.largest);
+        // What the budget leaves besides our top tree and anything else on
+        // this context (another tracer's blocks, say); our own blocks can go.
+        let held = self.ctx.budget().in_use().saturating_sub(self.resident_bytes).max(self.top.size());
+        let room = self.ctx.budget().limit().saturating_sub(held + self.headroom + self.largest);
         let fits = |n: u64| {
             let r = (n as f64 * rpr * 1.1).ceil() as u64;
             batch_bytes(n, r, nblocks, host) <= room && 8 * r <= self.ctx.max_binding_bytes()
@@ -217,9 +236,22 @@ impl<'a> GpuTracer<'a> {
         let mut hits = Vec::new();
         let mut at = 0u64;
         while at < n {
-            let len = self.batch_size(cap, host).min(n - at);
+            let mut len = self.batch_size(cap, host).min(n - at);
             let mut s = TraceStats::default();
-            match self.batch(cache, rays, at, len, query, &mut s) {
+            // Host rays that would need several batches while the blocks
+            // do not all stay on the GPU beside one: one batch clustered on
+            // the host instead, so each block is paged in once for it.
+            let outer = cap.min(n - at);
+            let others = self.ctx.budget().in_use().saturating_sub(self.resident_bytes);
+            let clustered = len < outer && others + self.all_blocks + self.headroom + batch_bytes(len, len, 1, true) > self.ctx.budget().limit();
+            let result = match rays {
+                Rays::Host(r) if clustered => {
+                    len = outer;
+                    self.batch_clustered(cache, &r[at as usize..(at + len) as usize], query, &mut s)
+                }
+                _ => self.batch(cache, rays, at, len, query, &mut s),
+            };
+            match result {
                 Ok(h) => {
                     hits.extend(h);
                     let rpr = s.records as f64 / len as f64;
@@ -239,7 +271,11 @@ impl<'a> GpuTracer<'a> {
                     stats.batch_retries += 1;
                 }
                 Err(BatchError::TooBig(t)) => {
-                    return Err(Error::Budget { stage: "trace records", requested: 12 * t.records, in_use: self.ctx.budget().in_use(), budget: self.ctx.budget().limit() });
+                    // Not even the smallest batch fits beside what else holds
+                    // this context's budget.
+                    let nblocks = self.file.blocks().len() as u64;
+                    let requested = batch_bytes(len, t.records, nblocks, host) + self.largest + self.headroom;
+                    return Err(Error::Budget { stage: "trace batch", requested, in_use: self.ctx.budget().in_use(), budget: self.ctx.budget().limit() });
                 }
                 Err(BatchError::Other(e)) => return Err(e),
             }
@@ -248,41 +284,31 @@ impl<'a> GpuTracer<'a> {
         Ok(hits)
     }
 
-    fn batch(&mut self, cache: &mut BlockCache, rays: Rays<'_>, at: u64, n: u64, query: Query, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
+    /// The top-level pass over the `n` rays in `ray_buf`: sorted-to-be keys
+    /// (ray, block) and t_entry bits, their number, and the per-block
+    /// counters (records, then invalid rays, nearest entries, most records
+    /// of one ray).
+    fn top_pass(&mut self, ray_buf: &GpuBuffer, n: u64) -> std::result::Result<(GpuBuffer, GpuBuffer, u64, GpuBuffer), BatchError> {
         let ctx = self.ctx;
-        let file = self.file;
-        let nblocks = file.blocks().len() as u64;
-        let t = Instant::now();
-        let (ray_buf, hit_buf) = match rays {
-            Rays::Host(r) => {
-                let r = &r[at as usize..(at + n) as usize];
-                self.room(32 * n + 16 * n)?;
-                (ctx.upload("trace", bytemuck::cast_slice(r))?, ctx.buffer("trace", 16 * n)?)
-            }
-            Rays::Device { rays, hits, .. } => (GpuBuffer::view(rays, 32 * at, 32 * n), GpuBuffer::view(hits, 16 * at, 16 * n)),
-        };
+        let nblocks = self.file.blocks().len() as u64;
         let kt = ctx.kernel("trace_top")?;
-        let kb = ctx.kernel("trace_block")?;
-        let params = ctx.uniform("trace", &TopParams { n_rays: n as u32, n_top: file.top().len() as u32, n_blocks: nblocks as u32, _pad: 0 })?;
+        let params = ctx.uniform("trace", &TopParams { n_rays: n as u32, n_top: self.file.top().len() as u32, n_blocks: nblocks as u32, _pad: 0 })?;
         let counts = self.buffer(4 * (n + 1))?;
         let per_block = self.buffer(4 * (2 * nblocks + 2))?;
-        let counters = self.buffer(16)?;
         let mut init = vec![0u32; 2 * nblocks as usize + 2];
         init[nblocks as usize + 1..2 * nblocks as usize + 1].fill(u32::MAX);
         ctx.write("trace", &per_block, 0, bytemuck::cast_slice(&init))?;
-        // Pass 1: clear the hits; count; scan; then the records can be sized exactly.
+        // Count; scan; then the records can be sized exactly.
         let ph = [self.buffer(16)?, self.buffer(16)?];
         let mut keep = Vec::new();
         let mut enc = ctx.encoder();
-        let all = ctx.uniform("trace", &BlockParams { start: 0, len: n as u32, any_hit: 0, _pad: 0 })?;
-        let clear = [&all, &ray_buf, &ph[0], &ph[0], &ph[0], &ph[0], &hit_buf, &counters];
-        ctx.dispatch(&mut enc, &kb, "clear", &clear, GpuContext::groups(n.max(4), 64))?;
         let groups = GpuContext::groups(n, 256);
-        ctx.dispatch(&mut enc, &kt, "count", &[&params, &self.top, &ray_buf, &counts, &ph[0], &ph[1], &per_block], groups)?;
+        ctx.dispatch(&mut enc, &kt, "count", &[&params, &self.top, ray_buf, &counts, &ph[0], &ph[1], &per_block], groups)?;
         crate::gpu::scan::record(ctx, &mut enc, &counts, n + 1, &mut keep)?;
         ctx.run("trace", enc)?;
         self.pending = false;
         drop(keep);
+        drop(ph);
         let r = ctx.read("trace", &counts, 4 * n, 4)?;
         let r = u32::from_le_bytes([r[0], r[1], r[2], r[3]]) as u64;
         let most = ctx.read("trace", &per_block, 4 * (2 * nblocks + 1), 4)?;
@@ -300,9 +326,34 @@ impl<'a> GpuTracer<'a> {
         let keys = self.buffer(8 * r.max(1))?;
         let vals = self.buffer(4 * r.max(1))?;
         let mut enc = ctx.encoder();
-        ctx.dispatch(&mut enc, &kt, "write", &[&params, &self.top, &ray_buf, &counts, &keys, &vals, &per_block], groups)?;
+        ctx.dispatch(&mut enc, &kt, "write", &[&params, &self.top, ray_buf, &counts, &keys, &vals, &per_block], groups)?;
         ctx.run("trace", enc)?;
-        drop(counts);
+        Ok((keys, vals, r, per_block))
+    }
+
+    fn batch(&mut self, cache: &mut BlockCache, rays: Rays<'_>, at: u64, n: u64, query: Query, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
+        let ctx = self.ctx;
+        let file = self.file;
+        let nblocks = file.blocks().len() as u64;
+        let t = Instant::now();
+        let (ray_buf, hit_buf) = match rays {
+            Rays::Host(r) => {
+                let r = &r[at as usize..(at + n) as usize];
+                self.room(32 * n + 16 * n)?;
+                (ctx.upload("trace", bytemuck::cast_slice(r))?, ctx.buffer("trace", 16 * n)?)
+            }
+            Rays::Device { rays, hits, .. } => (GpuBuffer::view(rays, 32 * at, 32 * n), GpuBuffer::view(hits, 16 * at, 16 * n)),
+        };
+        let kb = ctx.kernel("trace_block")?;
+        let counters = self.buffer(16)?;
+        // Clear the hits and counters (runs before the top pass).
+        let ph = self.buffer(16)?;
+        let all = ctx.uniform("trace", &BlockParams { start: 0, len: n as u32, any_hit: 0, _pad: 0 })?;
+        let clear = [&all, &ray_buf, &ph, &ph, &ph, &ph, &hit_buf, &counters];
+        let mut enc = ctx.encoder();
+        ctx.dispatch(&mut enc, &kb, "clear", &clear, GpuContext::groups(n.max(4), 64))?;
+        ctx.submit("trace", enc)?;
+        let (keys, vals, r, per_block) = self.top_pass(&ray_buf, n)?;
         stats.records += r;
         stats.batches += 1;
         stats.seconds_top += t.elapsed().as_secs_f64();
@@ -383,6 +434,151 @@ impl<'a> GpuTracer<'a> {
         stats.seconds_io_wait += io.0;
         stats.seconds_read += io.1;
         Ok(out)
+    }
+}
+
+impl GpuTracer<'_> {
+    /// One batch of host rays clustered on the host: the top pass in pieces
+    /// that fit the GPU, records back to RAM (12 bytes each), grouped by
+    /// block (a stable counting sort: pieces and their records are in ray
+    /// order), then block by block — each paged in once — its beam's rays
+    /// and hits sent up in chunks that fit beside it and the hits read back.
+    fn batch_clustered(&mut self, cache: &mut BlockCache, rays: &[Ray], query: Query, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
+        let ctx = self.ctx;
+        let file = self.file;
+        let nb = file.blocks().len();
+        let t = Instant::now();
+        let (mut keys, mut vals): (Vec<[u32; 2]>, Vec<u32>) = (Vec::new(), Vec::new());
+        let mut count = vec![0u32; nb];
+        let mut near = vec![u32::MAX; nb];
+        let g = granule(ctx);
+        let mut piece = self.batch_size(rays.len() as u64, true);
+        let mut at = 0usize;
+        while at < rays.len() {
+            let len = (piece as usize).min(rays.len() - at);
+            self.room(32 * len as u64)?;
+            let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&rays[at..at + len]))?;
+            match self.top_pass(&ray_buf, len as u64) {
+                Ok((kb, vb, r, per_block)) => {
+                    let k: Vec<[u32; 2]> = ctx.read_pod("trace", &kb, r as usize)?;
+                    keys.extend(k.iter().map(|&[ray, block]| [ray + at as u32, block]));
+                    vals.extend(ctx.read_pod::<u32>("trace", &vb, r as usize)?);
+                    let per: Vec<u32> = ctx.read_pod("trace", &per_block, 2 * nb + 2)?;
+                    for b in 0..nb {
+                        count[b] += per[b];
+                        near[b] = near[b].min(per[nb + 1 + b]);
+                    }
+                    stats.invalid_rays += per[nb] as u64;
+                    let rpr = r as f64 / len as f64;
+                    self.records_per_ray = Some(self.records_per_ray.map_or(rpr, |x| x.max(rpr)));
+                    at += len;
+                }
+                Err(BatchError::TooBig(_) | BatchError::Other(Error::Budget { .. })) if len as u64 > g => {
+                    piece = (len as u64 / 2).next_multiple_of(g);
+                    stats.batch_retries += 1;
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        let r = keys.len();
+        stats.records += r as u64;
+        stats.batches += 1;
+        stats.seconds_top += t.elapsed().as_secs_f64();
+
+        // Clustering on the host, stable by block.
+        let t = Instant::now();
+        let mut start = vec![0usize; nb + 1];
+        for b in 0..nb {
+            start[b + 1] = start[b] + count[b] as usize;
+        }
+        let mut cursor = start.clone();
+        let mut beam_rays = vec![0u32; r];
+        let mut beam_t = vec![0u32; r];
+        for (k, v) in keys.iter().zip(&vals) {
+            let c = &mut cursor[k[1] as usize];
+            beam_rays[*c] = k[0];
+            beam_t[*c] = *v;
+            *c += 1;
+        }
+        drop((keys, vals));
+        stats.seconds_cluster += t.elapsed().as_secs_f64();
+
+        // Block pass: the same order as the GPU-resident batches.
+        let t = Instant::now();
+        let mut io = (0.0, 0.0);
+        let mut hits = vec![Hit::MISS; rays.len()];
+        let mut beams: Vec<(u32, bool)> = (0..nb as u32).filter(|&b| count[b as usize] > 0).map(|b| (b, !self.slots.contains_key(&b))).collect();
+        beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), near[b as usize], b));
+        stats.beams += beams.len() as u64;
+        stats.resident_beams += beams.iter().filter(|x| !x.1).count() as u64;
+        let any_hit = (query == Query::Any) as u32;
+        let kb = ctx.kernel("trace_block")?;
+        let counters = self.buffer(16)?;
+        ctx.write("trace", &counters, 0, &[0u8; 16])?;
+        let max_chunk = (ctx.max_binding_bytes() / 32) as usize;
+        paging::walk(file, cache, &beams, &mut io, &mut |b, data: Option<&BlockData>| {
+            self.clock += 1;
+            if let Some(d) = data {
+                let bytes = slot_bytes(&file.blocks()[b as usize]);
+                while self.resident_bytes + bytes > self.cache_cap && self.evict_lru()? {}
+                self.room(bytes)?;
+                let nodes = ctx.upload("trace", bytemuck::cast_slice(&d.nodes))?;
+                let tris = ctx.upload("trace", bytemuck::cast_slice(&d.tris))?;
+                stats.block_uploads += 1;
+                stats.bytes_uploaded += (d.nodes.len() * 32 + d.tris.len() * 48) as u64;
+                self.resident_bytes += bytes;
+                self.slots.insert(b, Slot { nodes, tris, bytes, used: 0 });
+            }
+            self.pinned = Some(b);
+            let (lo, hi) = (start[b as usize], start[b as usize + 1]);
+            let mut i = lo;
+            while i < hi {
+                // A chunk of the beam: its rays, hits, keys and t_entry
+                // (60 bytes a record) in what the budget has left.
+                let per = 60u64;
+                let want = (hi - i).min(max_chunk);
+                self.room(per * want.min(1 << 16) as u64)?;
+                let len = ((ctx.budget().available().saturating_sub(self.headroom + 256) / per) as usize).min(want);
+                if len == 0 {
+                    return Err(Error::Budget { stage: "trace beam", requested: per, in_use: ctx.budget().in_use(), budget: ctx.budget().limit() });
+                }
+                let ids = &beam_rays[i..i + len];
+                let chunk_rays: Vec<Ray> = ids.iter().map(|&k| rays[k as usize]).collect();
+                let chunk_hits: Vec<Hit> = ids.iter().map(|&k| hits[k as usize]).collect();
+                let chunk_keys: Vec<[u32; 2]> = (0..len as u32).map(|k| [k, b]).collect();
+                let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_rays))?;
+                let hit_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_hits))?;
+                let key_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_keys))?;
+                let t_buf = ctx.upload("trace", bytemuck::cast_slice(&beam_t[i..i + len]))?;
+                let bp = ctx.uniform("trace", &BlockParams { start: 0, len: len as u32, any_hit, _pad: 0 })?;
+                let clock = self.clock;
+                let slot = self.slots.get_mut(&b).ok_or_else(|| Error::Gpu { stage: "trace", what: format!("block {b} left the GPU before its beam") })?;
+                slot.used = clock;
+                let mut enc = ctx.encoder();
+                let bind = [&bp, &ray_buf, &key_buf, &t_buf, &slot.nodes, &slot.tris, &hit_buf, &counters];
+                ctx.dispatch(&mut enc, &kb, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
+                ctx.run("trace", enc)?;
+                drop((ray_buf, key_buf, t_buf));
+                let back: Vec<Hit> = ctx.read_pod("trace", &hit_buf, len)?;
+                for (&k, h) in ids.iter().zip(back) {
+                    hits[k as usize] = h;
+                }
+                i += len;
+            }
+            self.pinned = None;
+            Ok(())
+        })
+        .inspect_err(|_| self.pinned = None)?;
+        let c: Vec<u32> = ctx.read_pod("trace", &counters, 2)?;
+        if c[1] != 0 {
+            return Err(Error::Gpu { stage: "trace", what: format!("{} traversals overflowed the stack", c[1]) }.into());
+        }
+        stats.records_skipped += c[0] as u64;
+        stats.hits += hits.iter().filter(|h| h.is_hit()).count() as u64;
+        stats.seconds_blocks += t.elapsed().as_secs_f64() - io.0;
+        stats.seconds_io_wait += io.0;
+        stats.seconds_read += io.1;
+        Ok(hits)
     }
 }
 

@@ -119,8 +119,10 @@ pub struct TraceStats {
     /// Blocks read from disk (a block evicted and needed again counts again).
     pub block_reads: u64,
     pub bytes_read: u64,
-    /// Block uploads to the GPU (one a beam).
+    /// Block uploads to the GPU.
     pub block_uploads: u64,
+    /// Blocks freed from GPU memory to make room (paging on the GPU).
+    pub gpu_evictions: u64,
     pub bytes_uploaded: u64,
     /// Ray batches traced (each runs all three phases).
     pub batches: u64,
@@ -156,6 +158,7 @@ impl TraceStats {
         self.block_reads += o.block_reads;
         self.bytes_read += o.bytes_read;
         self.block_uploads += o.block_uploads;
+        self.gpu_evictions += o.gpu_evictions;
         self.bytes_uploaded += o.bytes_uploaded;
         self.batches += o.batches;
         self.batch_retries += o.batch_retries;

@@ -169,18 +169,19 @@ impl<'a> Tracer<'a> {
         Ok(stats)
     }
 
-    fn begin(&self) -> (u64, u64) {
+    fn begin(&self) -> (u64, u64, u64) {
         if let Some(g) = &self.gpu {
             g.budget().reset_peak();
         }
         let (reads, bytes, _) = self.cache.stats();
-        (reads, bytes)
+        (reads, bytes, self.gpu.as_ref().map_or(0, |g| g.evictions()))
     }
 
-    fn end(&self, (reads, bytes): (u64, u64), stats: &mut TraceStats) {
+    fn end(&self, (reads, bytes, evictions): (u64, u64, u64), stats: &mut TraceStats) {
         let (r, b, peak) = self.cache.stats();
         stats.block_reads = r - reads;
         stats.bytes_read = b - bytes;
+        stats.gpu_evictions = self.gpu.as_ref().map_or(0, |g| g.evictions()) - evictions;
         stats.peak_ram_bytes = peak;
         stats.peak_gpu_bytes = self.gpu.as_ref().map_or(0, |g| g.budget().peak());
     }
