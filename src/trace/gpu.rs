@@ -225,6 +225,39 @@ impl<'a> GpuTracer<'a> {
         n
     }
 
+    /// The batch's beams in order, each with whether its block must come
+    /// from RAM or disk: blocks on the GPU first, then those in RAM, then
+    /// the rest; in each group the nearest entry (`near`, t_entry bits)
+    /// first, so hits found early let farther records be skipped.
+    fn schedule(&self, cache: &BlockCache, records: &[u32], near: &[u32], stats: &mut TraceStats) -> Vec<(u32, bool)> {
+        let mut beams: Vec<(u32, bool)> = (0..records.len() as u32).filter(|&b| records[b as usize] > 0).map(|b| (b, !self.slots.contains_key(&b))).collect();
+        beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), near[b as usize], b));
+        stats.beams += beams.len() as u64;
+        stats.resident_beams += beams.iter().filter(|x| !x.1).count() as u64;
+        beams
+    }
+
+    /// Puts block `b` in a slot from `data` (making room, within the GPU
+    /// cache cap), or finds it there without data; marks it used now.
+    fn make_resident(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()> {
+        self.clock += 1;
+        if let Some(d) = data {
+            let bytes = slot_bytes(&self.file.blocks()[b as usize]);
+            while self.resident_bytes + bytes > self.cache_cap && self.evict_lru()? {}
+            self.room(bytes)?;
+            let nodes = self.ctx.upload("trace", bytemuck::cast_slice(&d.nodes))?;
+            let tris = self.ctx.upload("trace", bytemuck::cast_slice(&d.tris))?;
+            stats.block_uploads += 1;
+            stats.bytes_uploaded += (d.nodes.len() * 32 + d.tris.len() * 48) as u64;
+            self.resident_bytes += bytes;
+            self.slots.insert(b, Slot { nodes, tris, bytes, used: 0 });
+        }
+        let clock = self.clock;
+        let slot = self.slots.get_mut(&b).ok_or_else(|| Error::Gpu { stage: "trace", what: format!("block {b} left the GPU before its beam") })?;
+        slot.used = clock;
+        Ok(())
+    }
+
     /// Traces `rays` in batches of at most `batch` rays, each sized to fit
     /// the budget (and one binding); one that still does not fit is retried
     /// smaller. Returns the hits of host rays (none for device rays).
@@ -370,9 +403,7 @@ impl<'a> GpuTracer<'a> {
         stats.invalid_rays += per[nblocks as usize] as u64;
         stats.seconds_cluster += t.elapsed().as_secs_f64();
 
-        // Block pass, one beam a block: blocks on the GPU first, then those
-        // in RAM, then the rest; in each group the nearest entry first, so
-        // hits found early let farther records be skipped.
+        // Block pass, one beam a block, in the order of `schedule`.
         let t = Instant::now();
         let mut io = (0.0, 0.0);
         let mut start = vec![0u32; nblocks as usize];
@@ -381,29 +412,12 @@ impl<'a> GpuTracer<'a> {
             *s = acc;
             acc += len;
         }
-        let mut beams: Vec<(u32, bool)> = (0..nblocks as u32).filter(|&b| per[b as usize] > 0).map(|b| (b, !self.slots.contains_key(&b))).collect();
-        let near = &per[nblocks as usize + 1..];
-        beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), near[b as usize], b));
-        stats.beams += beams.len() as u64;
-        stats.resident_beams += beams.iter().filter(|x| !x.1).count() as u64;
+        let beams = self.schedule(cache, &per[..nblocks as usize], &per[nblocks as usize + 1..], stats);
         let any_hit = (query == Query::Any) as u32;
         let mut uniforms = Vec::with_capacity(beams.len());
         paging::walk(file, cache, &beams, &mut io, &mut |b, data: Option<&BlockData>| {
-            self.clock += 1;
-            if let Some(d) = data {
-                let bytes = slot_bytes(&file.blocks()[b as usize]);
-                while self.resident_bytes + bytes > self.cache_cap && self.evict_lru()? {}
-                self.room(bytes)?;
-                let nodes = ctx.upload("trace", bytemuck::cast_slice(&d.nodes))?;
-                let tris = ctx.upload("trace", bytemuck::cast_slice(&d.tris))?;
-                stats.block_uploads += 1;
-                stats.bytes_uploaded += (d.nodes.len() * 32 + d.tris.len() * 48) as u64;
-                self.resident_bytes += bytes;
-                self.slots.insert(b, Slot { nodes, tris, bytes, used: 0 });
-            }
-            let clock = self.clock;
-            let slot = self.slots.get_mut(&b).ok_or_else(|| Error::Gpu { stage: "trace", what: format!("block {b} left the GPU before its beam") })?;
-            slot.used = clock;
+            self.make_resident(b, data, stats)?;
+            let slot = &self.slots[&b];
             let len = per[b as usize];
             let bp = ctx.uniform("trace", &BlockParams { start: start[b as usize], len, any_hit, _pad: 0 })?;
             let mut enc = ctx.encoder();
@@ -507,28 +521,14 @@ impl GpuTracer<'_> {
         let t = Instant::now();
         let mut io = (0.0, 0.0);
         let mut hits = vec![Hit::MISS; rays.len()];
-        let mut beams: Vec<(u32, bool)> = (0..nb as u32).filter(|&b| count[b as usize] > 0).map(|b| (b, !self.slots.contains_key(&b))).collect();
-        beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), near[b as usize], b));
-        stats.beams += beams.len() as u64;
-        stats.resident_beams += beams.iter().filter(|x| !x.1).count() as u64;
+        let beams = self.schedule(cache, &count, &near, stats);
         let any_hit = (query == Query::Any) as u32;
         let kb = ctx.kernel("trace_block")?;
         let counters = self.buffer(16)?;
         ctx.write("trace", &counters, 0, &[0u8; 16])?;
         let max_chunk = (ctx.max_binding_bytes() / 32) as usize;
         paging::walk(file, cache, &beams, &mut io, &mut |b, data: Option<&BlockData>| {
-            self.clock += 1;
-            if let Some(d) = data {
-                let bytes = slot_bytes(&file.blocks()[b as usize]);
-                while self.resident_bytes + bytes > self.cache_cap && self.evict_lru()? {}
-                self.room(bytes)?;
-                let nodes = ctx.upload("trace", bytemuck::cast_slice(&d.nodes))?;
-                let tris = ctx.upload("trace", bytemuck::cast_slice(&d.tris))?;
-                stats.block_uploads += 1;
-                stats.bytes_uploaded += (d.nodes.len() * 32 + d.tris.len() * 48) as u64;
-                self.resident_bytes += bytes;
-                self.slots.insert(b, Slot { nodes, tris, bytes, used: 0 });
-            }
+            self.make_resident(b, data, stats)?;
             self.pinned = Some(b);
             let (lo, hi) = (start[b as usize], start[b as usize + 1]);
             let mut i = lo;
@@ -551,9 +551,7 @@ impl GpuTracer<'_> {
                 let key_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_keys))?;
                 let t_buf = ctx.upload("trace", bytemuck::cast_slice(&beam_t[i..i + len]))?;
                 let bp = ctx.uniform("trace", &BlockParams { start: 0, len: len as u32, any_hit, _pad: 0 })?;
-                let clock = self.clock;
-                let slot = self.slots.get_mut(&b).ok_or_else(|| Error::Gpu { stage: "trace", what: format!("block {b} left the GPU before its beam") })?;
-                slot.used = clock;
+                let slot = &self.slots[&b];
                 let mut enc = ctx.encoder();
                 let bind = [&bp, &ray_buf, &key_buf, &t_buf, &slot.nodes, &slot.tris, &hit_buf, &counters];
                 ctx.dispatch(&mut enc, &kb, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
