@@ -18,7 +18,9 @@
 //! **Intersection:** the watertight test of Woop, Benthin and Wald (JCGT
 //! 2013) in f32, without its f64 fallback on exact edge hits (a GPU may
 //! lack f64): watertight up to those exact zeros, and identical on every
-//! backend that rounds f32 the same way.
+//! backend that rounds f32 the same way. It decides hit or miss and gives
+//! the barycentrics; the distance comes from the triangle's plane, which
+//! stays precise where the test's own sum cancels.
 
 pub mod cpu;
 pub mod gpu;
@@ -261,8 +263,9 @@ impl RaySlabs {
     }
 }
 
-/// Watertight ray/triangle test (Woop et al. 2013, f32). Returns
-/// `(t, u, v)` with `tmin <= t <= tmax`.
+/// Watertight ray/triangle test (Woop et al. 2013, f32): hit or miss and
+/// the barycentrics from it, the distance from the triangle's plane
+/// ([`plane_distance`]). Returns `(t, u, v)` with `tmin <= t <= tmax`.
 pub fn ray_triangle(ray: &Ray, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
     let d = ray.dir();
     let kz = d.abs().max_position();
@@ -290,11 +293,24 @@ pub fn ray_triangle(ray: &Ray, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
     let (az, bz, cz) = (sz * a[kz], sz * b[kz], sz * c[kz]);
     let t_scaled = u * az + vv * bz + w * cz;
     let inv = 1.0 / det;
-    let t = t_scaled * inv;
+    let t = plane_distance(a, v[1] - v[0], v[2] - v[0], d).unwrap_or(t_scaled * inv);
     if !(t >= ray.tmin && t <= ray.tmax) {
         return None;
     }
     Some((t, vv * inv, w * inv))
+}
+
+/// The distance along `d` to the plane of a triangle with edges `e1`, `e2`
+/// whose first vertex is at `a` from the ray origin: `(a·n)/(d·n)` with
+/// `n = e1×e2`, spelled out so that trace_common.wgsl computes the same
+/// bits. The hit itself is decided by the watertight test; this distance
+/// keeps its precision where the test's sheared sum cancels (a hit close to
+/// the origin on an axis-aligned triangle far from it: 1e-8 relative there
+/// instead of 1e-4). `None` where it is not finite (edge-on).
+fn plane_distance(a: Vec3, e1: Vec3, e2: Vec3, d: Vec3) -> Option<f32> {
+    let n = Vec3::new(e1.y * e2.z - e2.y * e1.z, e1.z * e2.x - e2.z * e1.x, e1.x * e2.y - e2.x * e1.y);
+    let t = (a.x * n.x + a.y * n.y + a.z * n.z) / (d.x * n.x + d.y * n.y + d.z * n.z);
+    t.is_finite().then_some(t)
 }
 
 /// The paper's random rays: origin uniform in the box `[lo, hi]`,
