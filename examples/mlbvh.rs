@@ -409,8 +409,10 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             }
             let options = mlbvh::trace::TraceOptions { ram_budget, batch, gpu_cache: gpu_cache.unwrap_or(u64::MAX) };
             let t = Instant::now();
-            let mut tracer = mlbvh::trace::Tracer::new(&f, &device, options)?;
+            let bar = Bar::new();
+            let mut tracer = mlbvh::trace::Tracer::new(&f, &device, options)?.with_progress(&bar);
             let (hits, st) = tracer.trace(&rays, query)?;
+            bar.clear();
             let secs = t.elapsed().as_secs_f64();
             mlbvh::trace::write_hits(&output, &hits)?;
             let mrays = st.rays as f64 / secs / 1e6;
@@ -466,7 +468,8 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let right = fw.cross(up0).normalize();
             let up = right.cross(fw);
             // One tracer for primary and AO rays: blocks stay cached between them.
-            let mut tracer = mlbvh::trace::Tracer::new(&f, &device, mlbvh::trace::TraceOptions { ram_budget, ..Default::default() })?;
+            let bar = Bar::new();
+            let mut tracer = mlbvh::trace::Tracer::new(&f, &device, mlbvh::trace::TraceOptions { ram_budget, ..Default::default() })?.with_progress(&bar);
             let mut run = |rays: &[mlbvh::trace::Ray], query| tracer.trace(rays, query);
             let tt = Instant::now();
             let (hits, _) = run(&rays, mlbvh::trace::Query::Closest)?;
@@ -524,6 +527,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 }
             }
             let trace_secs = tt.elapsed().as_secs_f64();
+            bar.clear();
             if ext == "exr" {
                 let (v, c) = (&value, w);
                 let n = &normals;

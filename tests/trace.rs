@@ -228,11 +228,11 @@ fn gpu_tracer_traces_caller_buffers_without_a_host_round_trip() {
     dev.poll(wgpu::PollType::Wait { submission_index: None, timeout: None }).unwrap();
     let got: Vec<Hit> = bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap()[..16 * rays.len()]);
     assert_eq!(got, host);
-    // On a small budget the device rays go in smaller batches (they are
-    // never clustered on the host), with the same hits.
+    // On the smallest budget, in several batches, device rays stay on the
+    // GPU (never clustered on the host), with the same hits.
     let tight = mlbvh::GpuContext::from_device(dev.clone(), queue.clone(), GpuOptions { budget_bytes: 4 << 20, ..Default::default() }).unwrap();
     let tight = Device::Gpu(Box::new(tight));
-    let mut t2 = Tracer::new(&f, &tight, TraceOptions::default()).unwrap();
+    let mut t2 = Tracer::new(&f, &tight, TraceOptions { batch: 8_000, ..Default::default() }).unwrap();
     let s2 = t2.trace_buffers(&rays_buf, &hits_buf, rays.len() as u64, Query::Closest).unwrap();
     assert!(s2.batches > 1 && s2.peak_gpu_bytes <= 4 << 20, "{} batches, peak {}", s2.batches, s2.peak_gpu_bytes);
     let mut enc = dev.create_command_encoder(&Default::default());
@@ -330,5 +330,31 @@ fn the_threaded_top_tree_matches_a_stack_walk_at_any_depth() {
             reached += want.len();
         }
         assert!(reached > rays.len(), "the rays should reach blocks: {reached}");
+    }
+}
+
+/// Progress is reported per beam, ending at every ray, on both backends.
+#[test]
+fn tracing_reports_progress_up_to_every_ray() {
+    struct Seen(std::cell::RefCell<Vec<(u64, u64)>>);
+    impl mlbvh::build::Progress for Seen {
+        fn update(&self, stage: &'static str, done: u64, total: u64) {
+            assert_eq!(stage, "trace");
+            self.0.borrow_mut().push((done, total));
+        }
+    }
+    let f = build(&Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap(), "progress");
+    let (lo, hi) = scene_box(&f);
+    let rays = random_rays(30_000, lo, hi, 43);
+    let mut devices = vec![Device::Cpu];
+    devices.extend(gpu_device(64 << 20));
+    for device in &devices {
+        let seen = Seen(Default::default());
+        let opts = TraceOptions { batch: 10_000, ..Default::default() };
+        Tracer::new(&f, device, opts).unwrap().with_progress(&seen).trace(&rays, Query::Closest).unwrap();
+        let v = seen.0.borrow();
+        assert!(v.len() >= 3, "{}: {} reports", device.name(), v.len());
+        assert!(v.windows(2).all(|w| w[0].0 <= w[1].0) && v.iter().all(|&(_, t)| t == 30_000), "{}: {v:?}", device.name());
+        assert_eq!(v.last().unwrap().0, 30_000, "{}", device.name());
     }
 }

@@ -2,7 +2,8 @@
 //! and the oracle for the GPU passes. Each phase is split over the CPU's
 //! threads; the results do not depend on how.
 
-use super::paging::{self, BlockCache};
+use super::paging::{self, BlockCache, Report};
+use crate::build::Progress;
 use super::{Hit, Query, Ray, RaySlabs, Record, TopThread, TraceStats, ray_triangle};
 use crate::error::Result;
 use crate::format::{BlockData, MlbvhFile};
@@ -17,13 +18,15 @@ fn threads() -> usize {
 
 /// Traces `rays` in batches of `batch` rays (their records are held at
 /// once); `top` is the file's top tree threaded ([`super::thread_top`]).
-pub(crate) fn trace(file: &MlbvhFile, top: &[TopThread], cache: &mut BlockCache, rays: &[Ray], query: Query, batch: usize, stats: &mut TraceStats) -> Result<Vec<Hit>> {
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn trace(file: &MlbvhFile, top: &[TopThread], cache: &mut BlockCache, rays: &[Ray], query: Query, batch: usize, progress: &dyn Progress, stats: &mut TraceStats) -> Result<Vec<Hit>> {
     let mut hits = vec![Hit::MISS; rays.len()];
     let batch = batch.max(1);
     for (k, chunk) in rays.chunks(batch).enumerate() {
         let base = k * batch;
         let out = &mut hits[base..base + chunk.len()];
-        trace_batch(file, top, chunk, query, cache, out, stats)?;
+        let report = Report { progress, done: base as u64, batch: chunk.len() as u64, total: rays.len() as u64 };
+        trace_batch(file, top, chunk, query, cache, out, &report, stats)?;
     }
     stats.rays += rays.len() as u64;
     Ok(hits)
@@ -42,7 +45,8 @@ fn split<T: Sync, R: Send>(items: &[T], f: impl Fn(&[T]) -> R + Sync) -> Vec<R> 
     })
 }
 
-fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, cache: &mut BlockCache, hits: &mut [Hit], stats: &mut TraceStats) -> Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, cache: &mut BlockCache, hits: &mut [Hit], report: &Report<'_>, stats: &mut TraceStats) -> Result<()> {
     // 1. Top-level pass.
     let t = Instant::now();
     let idx: Vec<u32> = (0..rays.len() as u32).collect();
@@ -101,7 +105,7 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
     let at: std::collections::HashMap<u32, usize> = beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
     stats.beams += beams.len() as u64;
     let mut skipped = 0u64;
-    paging::walk(file, cache, &order, &mut io, &mut |b, data| {
+    paging::walk(file, cache, &order, &mut io, report, &mut |b, data| {
         let Some(block) = data else { return Ok(()) };
         let beam = beams[at[&b]];
         let hits_now: &[Hit] = hits;

@@ -4,7 +4,8 @@
 //! so resident blocks are traced first and a block is uploaded again only
 //! after it had to go.
 
-use super::paging::{self, BlockCache};
+use super::paging::{self, BlockCache, Report};
+use crate::build::Progress;
 use super::{Hit, Query, Ray, TraceStats};
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
@@ -261,7 +262,7 @@ impl<'a> GpuTracer<'a> {
     /// Traces `rays` in batches of at most `batch` rays, each sized to fit
     /// the budget (and one binding); one that still does not fit is retried
     /// smaller. Returns the hits of host rays (none for device rays).
-    pub(crate) fn trace(&mut self, cache: &mut BlockCache, rays: Rays<'_>, query: Query, batch: usize, stats: &mut TraceStats) -> Result<Vec<Hit>> {
+    pub(crate) fn trace(&mut self, cache: &mut BlockCache, rays: Rays<'_>, query: Query, batch: usize, progress: &dyn Progress, stats: &mut TraceStats) -> Result<Vec<Hit>> {
         let n = rays.len();
         let g = granule(self.ctx);
         let host = matches!(rays, Rays::Host(_));
@@ -277,12 +278,13 @@ impl<'a> GpuTracer<'a> {
             let outer = cap.min(n - at);
             let others = self.ctx.budget().in_use().saturating_sub(self.resident_bytes);
             let clustered = len < outer && others + self.all_blocks + self.headroom + batch_bytes(len, len, 1, true) > self.ctx.budget().limit();
+            if clustered {
+                len = outer;
+            }
+            let report = Report { progress, done: at, batch: len, total: n };
             let result = match rays {
-                Rays::Host(r) if clustered => {
-                    len = outer;
-                    self.batch_clustered(cache, &r[at as usize..(at + len) as usize], query, &mut s)
-                }
-                _ => self.batch(cache, rays, at, len, query, &mut s),
+                Rays::Host(r) if clustered => self.batch_clustered(cache, &r[at as usize..(at + len) as usize], query, &report, &mut s),
+                _ => self.batch(cache, rays, at, len, query, &report, &mut s),
             };
             match result {
                 Ok(h) => {
@@ -364,7 +366,8 @@ impl<'a> GpuTracer<'a> {
         Ok((keys, vals, r, per_block))
     }
 
-    fn batch(&mut self, cache: &mut BlockCache, rays: Rays<'_>, at: u64, n: u64, query: Query, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
+    #[allow(clippy::too_many_arguments)]
+    fn batch(&mut self, cache: &mut BlockCache, rays: Rays<'_>, at: u64, n: u64, query: Query, report: &Report<'_>, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
         let ctx = self.ctx;
         let file = self.file;
         let nblocks = file.blocks().len() as u64;
@@ -415,7 +418,7 @@ impl<'a> GpuTracer<'a> {
         let beams = self.schedule(cache, &per[..nblocks as usize], &per[nblocks as usize + 1..], stats);
         let any_hit = (query == Query::Any) as u32;
         let mut uniforms = Vec::with_capacity(beams.len());
-        paging::walk(file, cache, &beams, &mut io, &mut |b, data: Option<&BlockData>| {
+        paging::walk(file, cache, &beams, &mut io, report, &mut |b, data: Option<&BlockData>| {
             self.make_resident(b, data, stats)?;
             let slot = &self.slots[&b];
             let len = per[b as usize];
@@ -457,7 +460,7 @@ impl GpuTracer<'_> {
     /// block (a stable counting sort: pieces and their records are in ray
     /// order), then block by block — each paged in once — its beam's rays
     /// and hits sent up in chunks that fit beside it and the hits read back.
-    fn batch_clustered(&mut self, cache: &mut BlockCache, rays: &[Ray], query: Query, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
+    fn batch_clustered(&mut self, cache: &mut BlockCache, rays: &[Ray], query: Query, report: &Report<'_>, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
         let ctx = self.ctx;
         let file = self.file;
         let nb = file.blocks().len();
@@ -527,7 +530,7 @@ impl GpuTracer<'_> {
         let counters = self.buffer(16)?;
         ctx.write("trace", &counters, 0, &[0u8; 16])?;
         let max_chunk = (ctx.max_binding_bytes() / 32) as usize;
-        paging::walk(file, cache, &beams, &mut io, &mut |b, data: Option<&BlockData>| {
+        paging::walk(file, cache, &beams, &mut io, report, &mut |b, data: Option<&BlockData>| {
             self.make_resident(b, data, stats)?;
             self.pinned = Some(b);
             let (lo, hi) = (start[b as usize], start[b as usize + 1]);

@@ -2,6 +2,7 @@
 //! the RAM budget, and a walk over a batch's beams that reads the next
 //! uncached block on an I/O thread while the current one is intersected.
 
+use crate::build::Progress;
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
 use std::collections::{HashMap, VecDeque};
@@ -108,6 +109,23 @@ impl BlockCache {
     }
 }
 
+/// Where one batch stands in a trace call, for progress reports ("trace",
+/// rays done, rays in all) after each beam.
+pub(crate) struct Report<'p> {
+    pub progress: &'p dyn Progress,
+    /// Rays of the call before this batch.
+    pub done: u64,
+    /// Rays in this batch.
+    pub batch: u64,
+    pub total: u64,
+}
+
+impl Report<'_> {
+    fn beam(&self, k: usize, of: usize) {
+        self.progress.update("trace", self.done + self.batch * k as u64 / of.max(1) as u64, self.total);
+    }
+}
+
 /// Visits the blocks of `order` in turn. A block marked `true` needs its
 /// data: it comes from `cache`, or from the file; while `visit` runs on one
 /// block, the next block that needs reading is read on an I/O thread (when
@@ -119,6 +137,7 @@ pub(crate) fn walk(
     cache: &mut BlockCache,
     order: &[(u32, bool)],
     io: &mut (f64, f64),
+    report: &Report<'_>,
     visit: &mut dyn FnMut(u32, Option<&BlockData>) -> Result<()>,
 ) -> Result<()> {
     std::thread::scope(|s| {
@@ -167,6 +186,7 @@ pub(crate) fn walk(
                     ahead = Some(next);
                 }
                 visit(b, data.as_deref())?;
+                report.beam(k + 1, order.len());
             }
             Ok(())
         })();

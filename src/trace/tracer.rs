@@ -4,7 +4,7 @@
 use super::gpu::{GpuTracer, Rays};
 use super::paging::BlockCache;
 use super::{Hit, Query, Ray, TopThread, TraceStats, thread_top};
-use crate::build::Device;
+use crate::build::{Device, NoProgress, Progress};
 use crate::error::{Error, Result};
 use crate::format::MlbvhFile;
 
@@ -58,6 +58,7 @@ pub struct Tracer<'a> {
     options: TraceOptions,
     cache: BlockCache,
     gpu: Option<GpuTracer<'a>>,
+    progress: &'a dyn Progress,
 }
 
 impl<'a> Tracer<'a> {
@@ -77,7 +78,14 @@ impl<'a> Tracer<'a> {
             Device::Gpu(ctx) => Some(GpuTracer::new(ctx, file, &top, options.gpu_cache)?),
             Device::Cpu => None,
         };
-        Ok(Tracer { file, top, options, cache: BlockCache::new(options.ram_budget), gpu })
+        Ok(Tracer { file, top, options, cache: BlockCache::new(options.ram_budget), gpu, progress: &NoProgress })
+    }
+
+    /// Reports progress of each trace to `progress` as ("trace", rays done,
+    /// rays in all), after every beam.
+    pub fn with_progress(mut self, progress: &'a dyn Progress) -> Self {
+        self.progress = progress;
+        self
     }
 
     /// `"gpu"` or `"cpu"`.
@@ -100,8 +108,8 @@ impl<'a> Tracer<'a> {
         let before = self.begin();
         let mut stats = TraceStats::default();
         let hits = match &mut self.gpu {
-            Some(g) => g.trace(&mut self.cache, Rays::Host(rays), query, self.options.batch, &mut stats)?,
-            None => super::cpu::trace(self.file, &self.top, &mut self.cache, rays, query, self.options.batch, &mut stats)?,
+            Some(g) => g.trace(&mut self.cache, Rays::Host(rays), query, self.options.batch, self.progress, &mut stats)?,
+            None => super::cpu::trace(self.file, &self.top, &mut self.cache, rays, query, self.options.batch, self.progress, &mut stats)?,
         };
         if self.gpu.is_none() {
             stats.hits = hits.iter().filter(|h| h.is_hit()).count() as u64;
@@ -163,7 +171,7 @@ impl<'a> Tracer<'a> {
         let before = self.begin();
         let mut stats = TraceStats::default();
         if let Some(g) = &mut self.gpu {
-            g.trace(&mut self.cache, Rays::Device { rays, hits, count }, query, self.options.batch, &mut stats)?;
+            g.trace(&mut self.cache, Rays::Device { rays, hits, count }, query, self.options.batch, self.progress, &mut stats)?;
         }
         self.end(before, &mut stats);
         Ok(stats)
