@@ -4,7 +4,7 @@
 
 use super::paging::{self, BlockCache, Report};
 use crate::build::Progress;
-use super::{Hit, Query, Ray, RaySlabs, Record, TopThread, TraceStats, ray_triangle};
+use super::{Hit, Query, Ray, RaySlabs, RayTriangles, Record, TopThread, TraceStats};
 use crate::error::Result;
 use crate::format::{BlockData, MlbvhFile};
 use std::time::Instant;
@@ -88,7 +88,8 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
 
     // 2. Clustering: beams of one block, rays in order.
     let t = Instant::now();
-    records.sort_unstable_by_key(|r| (r.block, r.ray));
+    // A stable counting sort by block: the records are in ray order.
+    let records = by_block(records, file.blocks().len());
     stats.seconds_cluster += t.elapsed().as_secs_f64();
 
     // 3. Block pass: beams in the RAM cache first, then the rest; in each
@@ -144,6 +145,24 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
     Ok(())
 }
 
+/// `records` (in ray order) stably grouped by block: (block, ray) order.
+fn by_block(records: Vec<Record>, blocks: usize) -> Vec<Record> {
+    let mut at = vec![0usize; blocks + 1];
+    for r in &records {
+        at[r.block as usize + 1] += 1;
+    }
+    for b in 0..blocks {
+        at[b + 1] += at[b];
+    }
+    let mut out = vec![Record { ray: 0, block: 0, t_entry: 0.0, _pad: 0 }; records.len()];
+    for r in records {
+        let k = &mut at[r.block as usize];
+        out[*k] = r;
+        *k += 1;
+    }
+    out
+}
+
 /// Traverses one block's tree, improving `hit`; true if it did. The nearer
 /// child goes first, the farther waits with its entry distance (as
 /// trace_block.wgsl). Equal distances keep the smaller triangle id.
@@ -151,6 +170,7 @@ fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &
     let Some(root) = b.nodes.first() else { return false };
     let slabs = RaySlabs::new(r);
     let bx = |n: &crate::bvh::Node, tmax: f32| slabs.enter(&n.min, &n.max, tmax);
+    let tris = RayTriangles::new(r);
     let mut better = false;
     stack.clear();
     let mut at = bx(root, hit.t.min(r.tmax)).map(|_| 0u32);
@@ -178,7 +198,7 @@ fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &
             }
         } else {
             for t in &b.tris[node.first as usize..(node.first + node.count) as usize] {
-                if let Some((d, u, v)) = ray_triangle(r, t.vertices())
+                if let Some((d, u, v)) = tris.hit(t.vertices())
                     && (d < hit.t || (d == hit.t && t.id < hit.tri))
                 {
                     *hit = Hit { t: d, tri: t.id, u, v };

@@ -267,37 +267,60 @@ impl RaySlabs {
 /// the barycentrics from it, the distance from the triangle's plane
 /// ([`plane_distance`]). Returns `(t, u, v)` with `tmin <= t <= tmax`.
 pub fn ray_triangle(ray: &Ray, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
-    let d = ray.dir();
-    let kz = d.abs().max_position();
-    let mut kx = (kz + 1) % 3;
-    let mut ky = (kx + 1) % 3;
-    if d[kz] < 0.0 {
-        std::mem::swap(&mut kx, &mut ky);
+    RayTriangles::new(ray).hit(v)
+}
+
+/// [`ray_triangle`] for one ray against many triangles: the test's
+/// per-ray setup (the dominant axis and the shear) done once.
+#[derive(Clone, Copy, Debug)]
+pub struct RayTriangles {
+    o: Vec3,
+    d: Vec3,
+    k: [usize; 3],
+    s: [f32; 3],
+    tmin: f32,
+    tmax: f32,
+}
+
+impl RayTriangles {
+    pub fn new(ray: &Ray) -> Self {
+        let d = ray.dir();
+        let kz = d.abs().max_position();
+        let mut kx = (kz + 1) % 3;
+        let mut ky = (kx + 1) % 3;
+        if d[kz] < 0.0 {
+            std::mem::swap(&mut kx, &mut ky);
+        }
+        let s = [d[kx] / d[kz], d[ky] / d[kz], 1.0 / d[kz]];
+        RayTriangles { o: ray.origin(), d, k: [kx, ky, kz], s, tmin: ray.tmin, tmax: ray.tmax }
     }
-    let (sx, sy, sz) = (d[kx] / d[kz], d[ky] / d[kz], 1.0 / d[kz]);
-    let o = ray.origin();
-    let (a, b, c) = (v[0] - o, v[1] - o, v[2] - o);
-    let (ax, ay) = (a[kx] - sx * a[kz], a[ky] - sy * a[kz]);
-    let (bx, by) = (b[kx] - sx * b[kz], b[ky] - sy * b[kz]);
-    let (cx, cy) = (c[kx] - sx * c[kz], c[ky] - sy * c[kz]);
-    let u = cx * by - cy * bx;
-    let vv = ax * cy - ay * cx;
-    let w = bx * ay - by * ax;
-    if (u < 0.0 || vv < 0.0 || w < 0.0) && (u > 0.0 || vv > 0.0 || w > 0.0) {
-        return None;
+
+    /// `(t, u, v)` of a hit on the triangle `v` within `[tmin, tmax]`.
+    #[inline]
+    pub fn hit(&self, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
+        let ([kx, ky, kz], [sx, sy, sz]) = (self.k, self.s);
+        let (a, b, c) = (v[0] - self.o, v[1] - self.o, v[2] - self.o);
+        let (aa, ba, ca) = (a.to_array(), b.to_array(), c.to_array());
+        let (ax, ay) = (aa[kx] - sx * aa[kz], aa[ky] - sy * aa[kz]);
+        let (bx, by) = (ba[kx] - sx * ba[kz], ba[ky] - sy * ba[kz]);
+        let (cx, cy) = (ca[kx] - sx * ca[kz], ca[ky] - sy * ca[kz]);
+        let u = cx * by - cy * bx;
+        let vv = ax * cy - ay * cx;
+        let w = bx * ay - by * ax;
+        if (u < 0.0 || vv < 0.0 || w < 0.0) && (u > 0.0 || vv > 0.0 || w > 0.0) {
+            return None;
+        }
+        let det = u + vv + w;
+        if det == 0.0 {
+            return None;
+        }
+        let inv = 1.0 / det;
+        let t = plane_distance(a, v[1] - v[0], v[2] - v[0], self.d).unwrap_or_else(|| (u * (sz * aa[kz]) + vv * (sz * ba[kz]) + w * (sz * ca[kz])) * inv);
+        if !(t >= self.tmin && t <= self.tmax) {
+            return None;
+        }
+        Some((t, vv * inv, w * inv))
     }
-    let det = u + vv + w;
-    if det == 0.0 {
-        return None;
-    }
-    let (az, bz, cz) = (sz * a[kz], sz * b[kz], sz * c[kz]);
-    let t_scaled = u * az + vv * bz + w * cz;
-    let inv = 1.0 / det;
-    let t = plane_distance(a, v[1] - v[0], v[2] - v[0], d).unwrap_or(t_scaled * inv);
-    if !(t >= ray.tmin && t <= ray.tmax) {
-        return None;
-    }
-    Some((t, vv * inv, w * inv))
 }
 
 /// The distance along `d` to the plane of a triangle with edges `e1`, `e2`
