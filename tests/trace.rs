@@ -358,3 +358,19 @@ fn tracing_reports_progress_up_to_every_ray() {
         assert_eq!(v.last().unwrap().0, 30_000, "{}", device.name());
     }
 }
+
+/// Every buffer stays within one binding: with bindings capped at 1 MiB,
+/// 100k rays (3.2 MB of rays) go in batches, and the hits stay the same.
+#[test]
+fn gpu_batches_fit_one_binding() {
+    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 256 << 20, max_binding_bytes: Some(1 << 20), ..Default::default() }) else { return };
+    let gpu = Device::Gpu(Box::new(ctx));
+    let f = build(&Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap(), "binding");
+    let (lo, hi) = scene_box(&f);
+    let rays = random_rays(100_000, lo, hi, 47);
+    let (cpu, _) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (hits, s) = Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    assert!(s.batches >= 4, "{} batches", s.batches);
+    assert!(s.peak_gpu_bytes <= 256 << 20);
+    assert_eq!(hits, cpu);
+}

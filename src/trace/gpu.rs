@@ -217,7 +217,8 @@ impl<'a> GpuTracer<'a> {
         let room = self.ctx.budget().limit().saturating_sub(held + self.headroom + self.largest);
         let fits = |n: u64| {
             let r = (n as f64 * rpr * 1.1).ceil() as u64;
-            batch_bytes(n, r, nblocks, host) <= room && 8 * r <= self.ctx.max_binding_bytes()
+            // The rays (32 B each) and the keys must each fit one binding.
+            batch_bytes(n, r, nblocks, host) <= room && 8 * r <= self.ctx.max_binding_bytes() && 32 * n <= self.ctx.max_binding_bytes()
         };
         let mut n = cap;
         while n > g && !fits(n) {
