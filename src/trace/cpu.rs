@@ -4,7 +4,7 @@
 
 use super::paging::{self, BlockCache, Report};
 use crate::build::Progress;
-use super::{Hit, Query, Ray, RaySlabs, RayTriangles, Record, TopThread, TraceStats};
+use super::{Hit, Query, Ray, RaySlabs, RayTriangles, Record, TopThread, TraceStats, entry_key, group_by_block};
 use crate::error::Result;
 use crate::format::{BlockData, MlbvhFile};
 use std::time::Instant;
@@ -88,22 +88,18 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
 
     // 2. Clustering: beams of one block, rays in order.
     let t = Instant::now();
-    // A stable counting sort by block: the records are in ray order.
-    let records = by_block(records, file.blocks().len());
+    let records = group_by_block(records, file.blocks().len());
     stats.seconds_cluster += t.elapsed().as_secs_f64();
 
-    // 3. Block pass: beams in the RAM cache first, then the rest; in each
-    // group the nearest entry first (as the GPU's order), so hits found
-    // early let farther records be skipped. The next block is read ahead
-    // while this one is traced.
+    // 3. Block pass, in the order of `paging::order_beams` (as the GPU's);
+    // the next block is read ahead while this one is traced.
     let t = Instant::now();
     let mut io = (0.0, 0.0);
     let beams: Vec<&[Record]> = records.chunk_by(|a, b| a.block == b.block).collect();
-    let near = |beam: &[Record]| beam.iter().map(|r| if r.t_entry == 0.0 { 0 } else { r.t_entry.to_bits() }).min().unwrap_or(u32::MAX);
-    let mut order: Vec<(u32, bool, u32)> = beams.iter().map(|b| (b[0].block, true, near(b))).collect();
-    order.sort_by_key(|&(b, _, n)| (!cache.contains(b), n, b));
-    let order: Vec<(u32, bool)> = order.into_iter().map(|(b, needs, _)| (b, needs)).collect();
     let at: std::collections::HashMap<u32, usize> = beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
+    let near = |b: u32| beams[at[&b]].iter().map(|r| entry_key(r.t_entry)).min().unwrap_or(u32::MAX);
+    let mut order: Vec<(u32, bool)> = beams.iter().map(|b| (b[0].block, true)).collect();
+    paging::order_beams(&mut order, cache, near);
     stats.beams += beams.len() as u64;
     let mut skipped = 0u64;
     paging::walk(file, cache, &order, &mut io, report, &mut |b, data| {
@@ -139,28 +135,8 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
         Ok(())
     })?;
     stats.records_skipped += skipped;
-    stats.seconds_blocks += t.elapsed().as_secs_f64() - io.0;
-        stats.seconds_io_wait += io.0;
-        stats.seconds_read += io.1;
+    stats.add_block_pass(t.elapsed().as_secs_f64(), io);
     Ok(())
-}
-
-/// `records` (in ray order) stably grouped by block: (block, ray) order.
-fn by_block(records: Vec<Record>, blocks: usize) -> Vec<Record> {
-    let mut at = vec![0usize; blocks + 1];
-    for r in &records {
-        at[r.block as usize + 1] += 1;
-    }
-    for b in 0..blocks {
-        at[b + 1] += at[b];
-    }
-    let mut out = vec![Record { ray: 0, block: 0, t_entry: 0.0, _pad: 0 }; records.len()];
-    for r in records {
-        let k = &mut at[r.block as usize];
-        out[*k] = r;
-        *k += 1;
-    }
-    out
 }
 
 /// Traverses one block's tree, improving `hit`; true if it did. The nearer

@@ -6,7 +6,7 @@
 
 use super::paging::{self, BlockCache, Report};
 use crate::build::Progress;
-use super::{Hit, Query, Ray, TraceStats};
+use super::{Hit, Query, Ray, Record, TraceStats};
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
 use crate::gpu::{GpuBuffer, GpuContext, sort};
@@ -202,6 +202,30 @@ impl<'a> GpuTracer<'a> {
         self.ctx.buffer("trace", bytes)
     }
 
+    /// Reads the block pass's counters (skipped records, stack overflows,
+    /// and the `tally` of hits, which it returns); overflows are an error.
+    fn block_counters(&self, counters: &GpuBuffer, stats: &mut TraceStats) -> Result<u32> {
+        let c: Vec<u32> = self.ctx.read_pod("trace", counters, 3)?;
+        if c[1] != 0 {
+            return Err(Error::Gpu { stage: "trace", what: format!("{} traversals overflowed the stack", c[1]) });
+        }
+        stats.records_skipped += c[0] as u64;
+        Ok(c[2])
+    }
+
+    /// Notes `records` records from `rays` rays: the next batches are sized
+    /// for the most records per ray seen.
+    fn note_records(&mut self, records: u64, rays: u64) {
+        let rpr = records as f64 / rays.max(1) as f64;
+        self.records_per_ray = Some(self.records_per_ray.map_or(rpr, |x| x.max(rpr)));
+    }
+
+    /// One u32 of `buf` at index `i`.
+    fn read_u32(&self, buf: &GpuBuffer, i: u64) -> Result<u32> {
+        let b = self.ctx.read("trace", buf, 4 * i, 4)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+
     /// Rays in the next batch: as many as fit beside the largest block at
     /// the most records per ray seen so far (with a margin), at most `cap`.
     fn batch_size(&self, cap: u64, host: bool) -> u64 {
@@ -227,13 +251,12 @@ impl<'a> GpuTracer<'a> {
         n
     }
 
-    /// The batch's beams in order, each with whether its block must come
-    /// from RAM or disk: blocks on the GPU first, then those in RAM, then
-    /// the rest; in each group the nearest entry (`near`, t_entry bits)
-    /// first, so hits found early let farther records be skipped.
+    /// The batch's beams (blocks with `records`), each with whether its
+    /// block must come from RAM or disk, in [`paging::order_beams`]'s order
+    /// (`near`: per block the nearest entry's key).
     fn schedule(&self, cache: &BlockCache, records: &[u32], near: &[u32], stats: &mut TraceStats) -> Vec<(u32, bool)> {
         let mut beams: Vec<(u32, bool)> = (0..records.len() as u32).filter(|&b| records[b as usize] > 0).map(|b| (b, !self.slots.contains_key(&b))).collect();
-        beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), near[b as usize], b));
+        paging::order_beams(&mut beams, cache, |b| near[b as usize]);
         stats.beams += beams.len() as u64;
         stats.resident_beams += beams.iter().filter(|x| !x.1).count() as u64;
         beams
@@ -290,15 +313,13 @@ impl<'a> GpuTracer<'a> {
             match result {
                 Ok(h) => {
                     hits.extend(h);
-                    let rpr = s.records as f64 / len as f64;
-                    self.records_per_ray = Some(self.records_per_ray.map_or(rpr, |x| x.max(rpr)));
+                    self.note_records(s.records, len);
                     stats.add(&s);
                     at += len;
                 }
                 Err(BatchError::TooBig(t)) if len > g => {
                     // Now the records per ray are known: size from them.
-                    let rpr = t.records as f64 / len as f64;
-                    self.records_per_ray = Some(self.records_per_ray.map_or(rpr, |x| x.max(rpr)));
+                    self.note_records(t.records, len);
                     cap = cap.min(len / 2).max(g);
                     stats.batch_retries += 1;
                 }
@@ -345,10 +366,8 @@ impl<'a> GpuTracer<'a> {
         self.pending = false;
         drop(keep);
         drop(ph);
-        let r = ctx.read("trace", &counts, 4 * n, 4)?;
-        let r = u32::from_le_bytes([r[0], r[1], r[2], r[3]]) as u64;
-        let most = ctx.read("trace", &per_block, 4 * (2 * nblocks + 1), 4)?;
-        let most = u32::from_le_bytes([most[0], most[1], most[2], most[3]]) as u64;
+        let r = self.read_u32(&counts, n)? as u64;
+        let most = self.read_u32(&per_block, 2 * nblocks + 1)? as u64;
         if n * most > u32::MAX as u64 {
             // The records might have wrapped the u32 count: fewer rays.
             return Err(BatchError::TooBig(TooBig { records: n * most }));
@@ -410,12 +429,7 @@ impl<'a> GpuTracer<'a> {
         // Block pass, one beam a block, in the order of `schedule`.
         let t = Instant::now();
         let mut io = (0.0, 0.0);
-        let mut start = vec![0u32; nblocks as usize];
-        let mut acc = 0u32;
-        for (s, &len) in start.iter_mut().zip(&per[..nblocks as usize]) {
-            *s = acc;
-            acc += len;
-        }
+        let start = super::beam_starts(&per[..nblocks as usize]);
         let beams = self.schedule(cache, &per[..nblocks as usize], &per[nblocks as usize + 1..], stats);
         let any_hit = (query == Query::Any) as u32;
         let mut uniforms = Vec::with_capacity(beams.len());
@@ -423,7 +437,7 @@ impl<'a> GpuTracer<'a> {
             self.make_resident(b, data, stats)?;
             let slot = &self.slots[&b];
             let len = per[b as usize];
-            let bp = ctx.uniform("trace", &BlockParams { start: start[b as usize], len, any_hit, _pad: 0 })?;
+            let bp = ctx.uniform("trace", &BlockParams { start: start[b as usize] as u32, len, any_hit, _pad: 0 })?;
             let mut enc = ctx.encoder();
             let bind = [&bp, &ray_buf, &keys, &t_entry, &slot.nodes, &slot.tris, &hit_buf, &counters];
             ctx.dispatch(&mut enc, &kb, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
@@ -438,19 +452,12 @@ impl<'a> GpuTracer<'a> {
         self.pending = false;
         drop(uniforms);
         drop((keys, t_entry));
-        let c: Vec<u32> = ctx.read_pod("trace", &counters, 3)?;
-        if c[1] != 0 {
-            return Err(Error::Gpu { stage: "trace", what: format!("{} traversals overflowed the stack", c[1]) }.into());
-        }
-        stats.records_skipped += c[0] as u64;
-        stats.hits += c[2] as u64;
+        stats.hits += self.block_counters(&counters, stats)? as u64;
         let out = match rays {
             Rays::Host(_) => ctx.read_pod("trace", &hit_buf, n as usize)?,
             Rays::Device { .. } => Vec::new(),
         };
-        stats.seconds_blocks += t.elapsed().as_secs_f64() - io.0;
-        stats.seconds_io_wait += io.0;
-        stats.seconds_read += io.1;
+        stats.add_block_pass(t.elapsed().as_secs_f64(), io);
         Ok(out)
     }
 }
@@ -466,7 +473,7 @@ impl GpuTracer<'_> {
         let file = self.file;
         let nb = file.blocks().len();
         let t = Instant::now();
-        let (mut keys, mut vals): (Vec<[u32; 2]>, Vec<u32>) = (Vec::new(), Vec::new());
+        let mut records: Vec<Record> = Vec::new();
         let mut count = vec![0u32; nb];
         let mut near = vec![u32::MAX; nb];
         let g = granule(ctx);
@@ -479,16 +486,15 @@ impl GpuTracer<'_> {
             match self.top_pass(&ray_buf, len as u64) {
                 Ok((kb, vb, r, per_block)) => {
                     let k: Vec<[u32; 2]> = ctx.read_pod("trace", &kb, r as usize)?;
-                    keys.extend(k.iter().map(|&[ray, block]| [ray + at as u32, block]));
-                    vals.extend(ctx.read_pod::<u32>("trace", &vb, r as usize)?);
+                    let v: Vec<u32> = ctx.read_pod("trace", &vb, r as usize)?;
+                    records.extend(k.iter().zip(v).map(|(&[ray, block], t)| Record { ray: ray + at as u32, block, t_entry: f32::from_bits(t), _pad: 0 }));
                     let per: Vec<u32> = ctx.read_pod("trace", &per_block, 2 * nb + 2)?;
                     for b in 0..nb {
                         count[b] += per[b];
                         near[b] = near[b].min(per[nb + 1 + b]);
                     }
                     stats.invalid_rays += per[nb] as u64;
-                    let rpr = r as f64 / len as f64;
-                    self.records_per_ray = Some(self.records_per_ray.map_or(rpr, |x| x.max(rpr)));
+                    self.note_records(r, len as u64);
                     at += len;
                 }
                 Err(BatchError::TooBig(_) | BatchError::Other(Error::Budget { .. })) if len as u64 > g => {
@@ -498,27 +504,15 @@ impl GpuTracer<'_> {
                 Err(e) => return Err(e),
             }
         }
-        let r = keys.len();
-        stats.records += r as u64;
+        stats.records += records.len() as u64;
         stats.batches += 1;
         stats.seconds_top += t.elapsed().as_secs_f64();
 
-        // Clustering on the host, stable by block.
+        // Clustering on the host, as the CPU tracer's: pieces and their
+        // records are in ray order.
         let t = Instant::now();
-        let mut start = vec![0usize; nb + 1];
-        for b in 0..nb {
-            start[b + 1] = start[b] + count[b] as usize;
-        }
-        let mut cursor = start.clone();
-        let mut beam_rays = vec![0u32; r];
-        let mut beam_t = vec![0u32; r];
-        for (k, v) in keys.iter().zip(&vals) {
-            let c = &mut cursor[k[1] as usize];
-            beam_rays[*c] = k[0];
-            beam_t[*c] = *v;
-            *c += 1;
-        }
-        drop((keys, vals));
+        let records = super::group_by_block(records, nb);
+        let start = super::beam_starts(&count);
         stats.seconds_cluster += t.elapsed().as_secs_f64();
 
         // Block pass: the same order as the GPU-resident batches.
@@ -546,14 +540,15 @@ impl GpuTracer<'_> {
                 if len == 0 {
                     return Err(Error::Budget { stage: "trace beam", requested: per, in_use: ctx.budget().in_use(), budget: ctx.budget().limit() });
                 }
-                let ids = &beam_rays[i..i + len];
-                let chunk_rays: Vec<Ray> = ids.iter().map(|&k| rays[k as usize]).collect();
-                let chunk_hits: Vec<Hit> = ids.iter().map(|&k| hits[k as usize]).collect();
+                let recs = &records[i..i + len];
+                let chunk_rays: Vec<Ray> = recs.iter().map(|r| rays[r.ray as usize]).collect();
+                let chunk_hits: Vec<Hit> = recs.iter().map(|r| hits[r.ray as usize]).collect();
                 let chunk_keys: Vec<[u32; 2]> = (0..len as u32).map(|k| [k, b]).collect();
+                let chunk_t: Vec<u32> = recs.iter().map(|r| r.t_entry.to_bits()).collect();
                 let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_rays))?;
                 let hit_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_hits))?;
                 let key_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_keys))?;
-                let t_buf = ctx.upload("trace", bytemuck::cast_slice(&beam_t[i..i + len]))?;
+                let t_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_t))?;
                 let bp = ctx.uniform("trace", &BlockParams { start: 0, len: len as u32, any_hit, _pad: 0 })?;
                 let slot = &self.slots[&b];
                 let mut enc = ctx.encoder();
@@ -562,8 +557,8 @@ impl GpuTracer<'_> {
                 ctx.run("trace", enc)?;
                 drop((ray_buf, key_buf, t_buf));
                 let back: Vec<Hit> = ctx.read_pod("trace", &hit_buf, len)?;
-                for (&k, h) in ids.iter().zip(back) {
-                    hits[k as usize] = h;
+                for (r, h) in recs.iter().zip(back) {
+                    hits[r.ray as usize] = h;
                 }
                 i += len;
             }
@@ -571,15 +566,9 @@ impl GpuTracer<'_> {
             Ok(())
         })
         .inspect_err(|_| self.pinned = None)?;
-        let c: Vec<u32> = ctx.read_pod("trace", &counters, 2)?;
-        if c[1] != 0 {
-            return Err(Error::Gpu { stage: "trace", what: format!("{} traversals overflowed the stack", c[1]) }.into());
-        }
-        stats.records_skipped += c[0] as u64;
+        self.block_counters(&counters, stats)?;
         stats.hits += hits.iter().filter(|h| h.is_hit()).count() as u64;
-        stats.seconds_blocks += t.elapsed().as_secs_f64() - io.0;
-        stats.seconds_io_wait += io.0;
-        stats.seconds_read += io.1;
+        stats.add_block_pass(t.elapsed().as_secs_f64(), io);
         Ok(hits)
     }
 }

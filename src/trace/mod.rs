@@ -108,6 +108,42 @@ pub struct Record {
 }
 const _: () = assert!(std::mem::size_of::<Record>() == 16);
 
+/// Where each block's beam starts among records grouped by block, from the
+/// records per block; one entry more: the total.
+pub(crate) fn beam_starts(counts: &[u32]) -> Vec<usize> {
+    let mut at = Vec::with_capacity(counts.len() + 1);
+    at.push(0);
+    for &c in counts {
+        at.push(at[at.len() - 1] + c as usize);
+    }
+    at
+}
+
+/// `records` (in ray order) stably grouped by block, so in (block, ray)
+/// order: a counting sort, the clustering of the CPU tracer and of the GPU
+/// tracer's host-clustered batches.
+pub(crate) fn group_by_block(records: Vec<Record>, blocks: usize) -> Vec<Record> {
+    let mut counts = vec![0u32; blocks];
+    for r in &records {
+        counts[r.block as usize] += 1;
+    }
+    let mut at = beam_starts(&counts);
+    let mut out = vec![Record { ray: 0, block: 0, t_entry: 0.0, _pad: 0 }; records.len()];
+    for r in records {
+        let k = &mut at[r.block as usize];
+        out[*k] = r;
+        *k += 1;
+    }
+    out
+}
+
+/// A beam's entry distance as the beam order compares it: the bits of a
+/// non-negative f32 (which order as the values do), with -0 as +0. The
+/// GPU's twin is in trace_top.wgsl.
+pub(crate) fn entry_key(t: f32) -> u32 {
+    if t == 0.0 { 0 } else { t.to_bits() }
+}
+
 /// What a trace did.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct TraceStats {
@@ -150,6 +186,14 @@ pub struct TraceStats {
 }
 
 impl TraceStats {
+    /// Adds a block pass that took `secs` in all, of which `io.0` waiting
+    /// for reads; `io.1` seconds were spent reading.
+    pub(crate) fn add_block_pass(&mut self, secs: f64, io: (f64, f64)) {
+        self.seconds_blocks += secs - io.0;
+        self.seconds_io_wait += io.0;
+        self.seconds_read += io.1;
+    }
+
     /// Adds the counts and times of `o` (peaks take the larger).
     pub fn add(&mut self, o: &TraceStats) {
         self.rays += o.rays;

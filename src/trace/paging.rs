@@ -109,6 +109,15 @@ impl BlockCache {
     }
 }
 
+/// Orders a batch's beams, `(block, needs its data)`: blocks already on
+/// the GPU (`false`) first, then those in RAM, then the rest; in each group
+/// the nearest entry first (`near(block)`, an [`super::entry_key`]), so hits
+/// found early let farther records be skipped; then by block. Both tracers
+/// use this order.
+pub(crate) fn order_beams(beams: &mut [(u32, bool)], cache: &BlockCache, near: impl Fn(u32) -> u32) {
+    beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), near(b), b));
+}
+
 /// Where one batch stands in a trace call, for progress reports ("trace",
 /// rays done, rays in all) after each beam.
 pub(crate) struct Report<'p> {
