@@ -37,13 +37,19 @@ fn obvhs_sah(b: &obvhs::bvh2::Bvh2) -> f64 {
     let nodes: Vec<mlbvh::bvh::Node> = b
         .nodes
         .iter()
-        .map(|n| mlbvh::bvh::Node { min: n.aabb.min.to_array(), first: 0, max: n.aabb.max.to_array(), count: n.prim_count })
+        .map(|n| mlbvh::bvh::Node {
+            min: n.aabb.min.to_array(),
+            first: 0,
+            max: n.aabb.max.to_array(),
+            count: n.prim_count,
+        })
         .collect();
     mlbvh::bvh::sah(&nodes)
 }
 
 fn build(c: &mut Criterion) {
-    let dragon = Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz")).unwrap();
+    let dragon =
+        Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz")).unwrap();
     let soup = Soup::new(1_000_000, 11);
     let mut b = SceneBuilder::new();
     for i in 0..soup.len() {
@@ -60,7 +66,10 @@ fn build(c: &mut Criterion) {
     };
     for (name, scene) in [("dragon-202k", &dragon), ("soup-1M", &soup)] {
         let n = scene.len_kept();
-        let options = BuildOptions { blocks: BlockOptions { gpu_budget: 16 << 20, ..Default::default() }, ..Default::default() };
+        let options = BuildOptions {
+            blocks: BlockOptions { gpu_budget: 16 << 20, ..Default::default() },
+            ..Default::default()
+        };
         let tris = obvhs_tris(scene);
         let mut rows = Vec::new();
         let mut timed = |label: &str, f: &mut dyn FnMut() -> f64| {
@@ -72,23 +81,59 @@ fn build(c: &mut Criterion) {
             timed("mlbvh gpu", &mut || build_file(g, scene, &options, &out, &NoProgress).unwrap().sah);
         }
         timed("mlbvh cpu", &mut || build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap().sah);
-        timed("obvhs medium", &mut || obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Duration::default())));
-        timed("obvhs slow", &mut || obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::slow_build(), &mut Duration::default())));
+        timed("obvhs medium", &mut || {
+            obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
+                &tris,
+                obvhs::BvhBuildParams::medium_build(),
+                &mut Duration::default(),
+            ))
+        });
+        timed("obvhs slow", &mut || {
+            obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
+                &tris,
+                obvhs::BvhBuildParams::slow_build(),
+                &mut Duration::default(),
+            ))
+        });
         let medium = rows.iter().find(|r| r.0 == "obvhs medium").map_or(1.0, |r| r.2);
         for (label, secs, sah) in &rows {
-            eprintln!("{name:12} {label:13} {:8.3} s {:7.3} Mtris/s  SAH {sah:8.2}  ({:.3}x obvhs medium)", secs, n as f64 / secs / 1e6, sah / medium);
+            eprintln!(
+                "{name:12} {label:13} {:8.3} s {:7.3} Mtris/s  SAH {sah:8.2}  ({:.3}x obvhs medium)",
+                secs,
+                n as f64 / secs / 1e6,
+                sah / medium
+            );
         }
         let mut g = c.benchmark_group(format!("build/{name}"));
-        g.throughput(Throughput::Elements(n)).sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
-        g.bench_function("mlbvh-cpu", |x| x.iter(|| build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap()));
+        g.throughput(Throughput::Elements(n))
+            .sample_size(10)
+            .warm_up_time(Duration::from_millis(100))
+            .measurement_time(Duration::from_secs(5));
+        g.bench_function("mlbvh-cpu", |x| {
+            x.iter(|| build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap())
+        });
         if let (Some(d), true) = (&gpu, n < 500_000) {
-            g.bench_function("mlbvh-gpu", |x| x.iter(|| build_file(d, scene, &options, &out, &NoProgress).unwrap()));
+            g.bench_function("mlbvh-gpu", |x| {
+                x.iter(|| build_file(d, scene, &options, &out, &NoProgress).unwrap())
+            });
         }
         g.bench_function("obvhs-medium", |x| {
-            x.iter(|| obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Duration::default()))
+            x.iter(|| {
+                obvhs::bvh2::builder::build_bvh2_from_tris(
+                    &tris,
+                    obvhs::BvhBuildParams::medium_build(),
+                    &mut Duration::default(),
+                )
+            })
         });
         g.bench_function("obvhs-slow", |x| {
-            x.iter(|| obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::slow_build(), &mut Duration::default()))
+            x.iter(|| {
+                obvhs::bvh2::builder::build_bvh2_from_tris(
+                    &tris,
+                    obvhs::BvhBuildParams::slow_build(),
+                    &mut Duration::default(),
+                )
+            })
         });
         g.finish();
     }

@@ -18,7 +18,8 @@ use std::time::Duration;
 const BUDGET: u64 = 64 << 20;
 
 fn scenes() -> Vec<(&'static str, Box<dyn TriangleSource>)> {
-    let dragon = Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz")).expect("bundled dragon");
+    let dragon = Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz"))
+        .expect("bundled dragon");
     // The generated scene is materialised once, so its generator's cost
     // stays out of the stage timings.
     let soup = Soup::new(2_000_000, 5);
@@ -30,7 +31,11 @@ fn scenes() -> Vec<(&'static str, Box<dyn TriangleSource>)> {
 }
 
 fn stages(c: &mut Criterion) {
-    let device = match GpuContext::new(GpuOptions { budget_bytes: BUDGET, max_binding_bytes: None, ..Default::default() }) {
+    let device = match GpuContext::new(GpuOptions {
+        budget_bytes: BUDGET,
+        max_binding_bytes: None,
+        ..Default::default()
+    }) {
         Ok(g) => Some(Device::Gpu(Box::new(g))),
         Err(e) => {
             eprintln!("GPU rows skipped: {e}");
@@ -49,7 +54,10 @@ fn stages(c: &mut Criterion) {
         sort::cpu(&mut sk, &mut si);
 
         let mut g = c.benchmark_group(format!("stages/{name}"));
-        g.throughput(Throughput::Elements(n)).sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(3));
+        g.throughput(Throughput::Elements(n))
+            .sample_size(10)
+            .warm_up_time(Duration::from_millis(500))
+            .measurement_time(Duration::from_secs(3));
         g.bench_function(BenchmarkId::new("bounds", "cpu"), |x| x.iter(|| bounds::cpu(src).unwrap()));
         g.bench_function(BenchmarkId::new("morton", "cpu"), |x| x.iter(|| morton::cpu(src, &q).unwrap()));
         g.bench_function(BenchmarkId::new("sort", "cpu"), |x| {
@@ -59,12 +67,20 @@ fn stages(c: &mut Criterion) {
                 k
             })
         });
-        g.bench_function(BenchmarkId::new("blocking", "cpu"), |x| x.iter(|| blocks::plan(n, &mut CpuBoundaries(&sk), cap).unwrap()));
+        g.bench_function(BenchmarkId::new("blocking", "cpu"), |x| {
+            x.iter(|| blocks::plan(n, &mut CpuBoundaries(&sk), cap).unwrap())
+        });
         if let Some(ctx) = gpu {
-            g.bench_function(BenchmarkId::new("bounds", "gpu"), |x| x.iter(|| bounds::gpu(ctx, src).unwrap()));
-            g.bench_function(BenchmarkId::new("morton", "gpu"), |x| x.iter(|| morton::gpu(ctx, src, &q).unwrap()));
+            g.bench_function(BenchmarkId::new("bounds", "gpu"), |x| {
+                x.iter(|| bounds::gpu(ctx, src).unwrap())
+            });
+            g.bench_function(BenchmarkId::new("morton", "gpu"), |x| {
+                x.iter(|| morton::gpu(ctx, src, &q).unwrap())
+            });
             if n * 12 * 3 < BUDGET {
-                g.bench_function(BenchmarkId::new("sort", "gpu"), |x| x.iter(|| sort::gpu(ctx, &keys, &ids).unwrap()));
+                g.bench_function(BenchmarkId::new("sort", "gpu"), |x| {
+                    x.iter(|| sort::gpu(ctx, &keys, &ids).unwrap())
+                });
             }
             g.bench_function(BenchmarkId::new("blocking", "gpu"), |x| {
                 x.iter(|| blocks::plan(n, &mut GpuBoundaries { ctx, keys: &sk }, cap).unwrap())
@@ -73,7 +89,10 @@ fn stages(c: &mut Criterion) {
         g.finish();
 
         let mut g = c.benchmark_group(format!("pipeline/{name}"));
-        g.throughput(Throughput::Elements(n)).sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(5));
+        g.throughput(Throughput::Elements(n))
+            .sample_size(10)
+            .warm_up_time(Duration::from_millis(500))
+            .measurement_time(Duration::from_secs(5));
         let options = BlockOptions { gpu_budget: BUDGET, ..Default::default() };
         g.bench_function("cpu", |x| x.iter(|| block_scene(&Device::Cpu, src, &options).unwrap()));
         if let Some(dev) = &device {

@@ -36,12 +36,20 @@ impl Obvhs {
         let (mut tris, mut ids) = (Vec::new(), Vec::new());
         scene
             .for_each_chunk(&mut |c| {
-                tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle { v0: Vec3A::from_array(t.v[0]), v1: Vec3A::from_array(t.v[1]), v2: Vec3A::from_array(t.v[2]) }));
+                tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
+                    v0: Vec3A::from_array(t.v[0]),
+                    v1: Vec3A::from_array(t.v[1]),
+                    v2: Vec3A::from_array(t.v[2]),
+                }));
                 ids.extend_from_slice(c.ids);
                 Ok(())
             })
             .unwrap();
-        let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Duration::default());
+        let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(
+            &tris,
+            obvhs::BvhBuildParams::medium_build(),
+            &mut Duration::default(),
+        );
         Obvhs { bvh, tris, ids }
     }
     /// Closest hits on all cores: (t, triangle id).
@@ -57,9 +65,24 @@ impl Obvhs {
                             .iter()
                             .map(|r| {
                                 let mut hit = obvhs::ray::RayHit::none();
-                                let ray = obvhs::ray::Ray::new(Vec3A::from(r.origin()), Vec3A::from(r.dir()), r.tmin, r.tmax);
-                                self.bvh.ray_traverse(ray, &mut hit, |ray, i| self.tris[self.bvh.primitive_indices[i] as usize].intersect(ray));
-                                if hit.t < f32::INFINITY { (hit.t, self.ids[self.bvh.primitive_indices[hit.primitive_id as usize] as usize]) } else { (f32::INFINITY, u32::MAX) }
+                                let ray = obvhs::ray::Ray::new(
+                                    Vec3A::from(r.origin()),
+                                    Vec3A::from(r.dir()),
+                                    r.tmin,
+                                    r.tmax,
+                                );
+                                self.bvh.ray_traverse(ray, &mut hit, |ray, i| {
+                                    self.tris[self.bvh.primitive_indices[i] as usize].intersect(ray)
+                                });
+                                if hit.t < f32::INFINITY {
+                                    (
+                                        hit.t,
+                                        self.ids
+                                            [self.bvh.primitive_indices[hit.primitive_id as usize] as usize],
+                                    )
+                                } else {
+                                    (f32::INFINITY, u32::MAX)
+                                }
                             })
                             .collect::<Vec<_>>()
                     })
@@ -70,9 +93,9 @@ impl Obvhs {
     }
 }
 
-
 fn bench(c: &mut Criterion) {
-    let dragon = Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz")).unwrap();
+    let dragon =
+        Scene::load(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/good/dragon_vrip_res2.ply.gz")).unwrap();
     let soup_src = mlbvh::scene::synthetic::Soup::new(1_000_000, 11);
     let mut b = SceneBuilder::new();
     for i in 0..soup_src.len() {
@@ -80,36 +103,57 @@ fn bench(c: &mut Criterion) {
     }
     let soup = b.finish().unwrap();
     for (name, scene) in [("dragon-202k", &dragon), ("soup-1M", &soup)] {
-        let path = std::env::temp_dir().join(format!("mlbvh-bench-trace-{}-{name}.mlbvh", std::process::id()));
-        let options = BuildOptions { blocks: BlockOptions { gpu_budget: 16 << 20, ..Default::default() }, ..Default::default() };
+        let path =
+            std::env::temp_dir().join(format!("mlbvh-bench-trace-{}-{name}.mlbvh", std::process::id()));
+        let options = BuildOptions {
+            blocks: BlockOptions { gpu_budget: 16 << 20, ..Default::default() },
+            ..Default::default()
+        };
         build_file(&Device::Cpu, scene, &options, &path, &NoProgress).unwrap();
         let f = MlbvhFile::open(&path).unwrap();
         let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
         let theirs = Obvhs::new(scene);
         let small = (f.header().file_len / 8).max(4 << 20);
-        let gpu = |budget| GpuContext::new(GpuOptions { budget_bytes: budget, ..Default::default() }).ok().map(|c| Device::Gpu(Box::new(c)));
+        let gpu = |budget| {
+            GpuContext::new(GpuOptions { budget_bytes: budget, ..Default::default() })
+                .ok()
+                .map(|c| Device::Gpu(Box::new(c)))
+        };
         let (resident, paged, cpu) = (gpu(512 << 20), gpu(small), Device::Cpu);
         // One tracer each, kept across runs as a renderer would: the
         // resident GPU tracer uploads its blocks on the first run only.
-        let mut tracers: Vec<(&str, RefCell<Tracer>)> = vec![("mlbvh cpu", RefCell::new(Tracer::new(&f, &cpu, TraceOptions::default()).unwrap()))];
+        let mut tracers: Vec<(&str, RefCell<Tracer>)> =
+            vec![("mlbvh cpu", RefCell::new(Tracer::new(&f, &cpu, TraceOptions::default()).unwrap()))];
         if let Some(d) = &resident {
-            tracers.push(("mlbvh gpu resident", RefCell::new(Tracer::new(&f, d, TraceOptions::default()).unwrap())));
+            tracers.push((
+                "mlbvh gpu resident",
+                RefCell::new(Tracer::new(&f, d, TraceOptions::default()).unwrap()),
+            ));
         }
         if let Some(d) = &paged {
             let opts = TraceOptions { ram_budget: f.header().file_len / 4, ..Default::default() };
             tracers.push(("mlbvh gpu eighth", RefCell::new(Tracer::new(&f, d, opts).unwrap())));
         }
-        for (kind, rays) in [("random", random_rays(1_000_000, lo, hi, 3)), ("camera", camera_rays(1000, 1000, lo, hi))] {
+        for (kind, rays) in
+            [("random", random_rays(1_000_000, lo, hi, 3)), ("camera", camera_rays(1000, 1000, lo, hi))]
+        {
             let t = Instant::now();
             let reference = theirs.trace(&rays);
             let obvhs_secs = t.elapsed().as_secs_f64();
-            eprintln!("{name:12} {kind:7} obvhs cwbvh closest         {:7.3} Mrays/s", rays.len() as f64 / obvhs_secs / 1e6);
+            eprintln!(
+                "{name:12} {kind:7} obvhs cwbvh closest         {:7.3} Mrays/s",
+                rays.len() as f64 / obvhs_secs / 1e6
+            );
             for query in [Query::Closest, Query::Any] {
                 for (label, tracer) in &tracers {
                     let t = Instant::now();
                     let (hits, s): (Vec<Hit>, _) = tracer.borrow_mut().trace(&rays, query).unwrap();
                     let secs = t.elapsed().as_secs_f64();
-                    let agree = if query == Query::Closest { format!("agreement {:.6}", agreement(&hits, &reference)) } else { String::new() };
+                    let agree = if query == Query::Closest {
+                        format!("agreement {:.6}", agreement(&hits, &reference))
+                    } else {
+                        String::new()
+                    };
                     eprintln!(
                         "{name:12} {kind:7} {label:18} {query:?} {:7.3} Mrays/s  records {} skipped {} ({:.1}%)  batches {}  uploads {}  read {:.1} MiB of {:.1} MiB  top {:.2} s cluster {:.2} s blocks {:.2} s io {:.2} s  {agree}",
                         rays.len() as f64 / secs / 1e6,
@@ -131,9 +175,14 @@ fn bench(c: &mut Criterion) {
             let sub: Vec<Ray> = rays.iter().step_by(10).copied().collect();
             let sub = &sub[..];
             let mut g = c.benchmark_group(format!("trace/{name}/{kind}"));
-            g.throughput(Throughput::Elements(sub.len() as u64)).sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(3));
+            g.throughput(Throughput::Elements(sub.len() as u64))
+                .sample_size(10)
+                .warm_up_time(Duration::from_millis(100))
+                .measurement_time(Duration::from_secs(3));
             for (label, tracer) in &tracers {
-                g.bench_function(label.replace(' ', "-"), |x| x.iter(|| tracer.borrow_mut().trace(sub, Query::Closest).unwrap()));
+                g.bench_function(label.replace(' ', "-"), |x| {
+                    x.iter(|| tracer.borrow_mut().trace(sub, Query::Closest).unwrap())
+                });
             }
             g.bench_function("obvhs-cwbvh", |x| x.iter(|| theirs.trace(sub)));
             g.finish();

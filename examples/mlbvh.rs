@@ -10,12 +10,12 @@
 //! the last line of stdout. Any error exits non-zero with one line.
 
 use clap::{CommandFactory, Parser, Subcommand};
-use mlbvh::build::{BlockOptions, Backend, Device, Progress, block_scene_with};
-use std::cell::Cell;
-use std::io::IsTerminal;
+use mlbvh::build::{Backend, BlockOptions, Device, Progress, block_scene_with};
 use mlbvh::scene::synthetic::Soup;
 use mlbvh::{GpuOptions, Scene, TriangleSource};
 use serde_json::json;
+use std::cell::Cell;
+use std::io::IsTerminal;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -184,7 +184,10 @@ fn parse_camera(s: &str, lo: glam::Vec3, hi: glam::Vec3) -> mlbvh::Result<Camera
     if s == "auto" {
         return Ok(Camera { eye: mlbvh::trace::framing_eye(lo, hi), at: c, fov: 45.0 });
     }
-    let bad = || mlbvh::Error::InvalidOption { name: "camera", what: format!("{s:?} is not auto or eye=x,y,z,at=x,y,z,fov=deg") };
+    let bad = || mlbvh::Error::InvalidOption {
+        name: "camera",
+        what: format!("{s:?} is not auto or eye=x,y,z,at=x,y,z,fov=deg"),
+    };
     let mut cam = Camera { eye: c + glam::Vec3::Z * r * 2.4, at: c, fov: 45.0 };
     let mut rest = s;
     while !rest.is_empty() {
@@ -194,7 +197,11 @@ fn parse_camera(s: &str, lo: glam::Vec3, hi: glam::Vec3) -> mlbvh::Result<Camera
         if parts.len() < n {
             return Err(bad());
         }
-        let nums: Vec<f32> = parts[..n].iter().map(|p| p.trim().parse::<f32>()).collect::<Result<_, _>>().map_err(|_| bad())?;
+        let nums: Vec<f32> = parts[..n]
+            .iter()
+            .map(|p| p.trim().parse::<f32>())
+            .collect::<Result<_, _>>()
+            .map_err(|_| bad())?;
         match key.trim() {
             "eye" => cam.eye = glam::Vec3::from_slice(&nums),
             "at" => cam.at = glam::Vec3::from_slice(&nums),
@@ -205,7 +212,11 @@ fn parse_camera(s: &str, lo: glam::Vec3, hi: glam::Vec3) -> mlbvh::Result<Camera
     }
     // A view direction that normalises: not NaN, not too short to.
     let fw = (cam.at - cam.eye).normalize_or_zero();
-    if !(cam.fov > 0.0 && cam.fov < 180.0) || !cam.eye.is_finite() || !cam.at.is_finite() || fw == glam::Vec3::ZERO {
+    if !(cam.fov > 0.0 && cam.fov < 180.0)
+        || !cam.eye.is_finite()
+        || !cam.at.is_finite()
+        || fw == glam::Vec3::ZERO
+    {
         return Err(bad());
     }
     Ok(cam)
@@ -275,7 +286,14 @@ fn parse_max_triangles(s: &str) -> Result<u64, String> {
 /// Physical memory (Linux: MemTotal), where it is known.
 fn physical_memory() -> Option<u64> {
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let kib: u64 = info.lines().find_map(|l| l.strip_prefix("MemTotal:"))?.trim().strip_suffix("kB")?.trim().parse().ok()?;
+    let kib: u64 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))?
+        .trim()
+        .strip_suffix("kB")?
+        .trim()
+        .parse()
+        .ok()?;
     kib.checked_mul(1024)
 }
 
@@ -296,7 +314,11 @@ impl Cap {
         let memory = physical_memory();
         match given {
             Some(max) => Cap { max, given: true, memory },
-            None => Cap { max: memory.map_or(ids, |m| (m / BYTES_PER_TRIANGLE).clamp(1, ids)), given: false, memory },
+            None => Cap {
+                max: memory.map_or(ids, |m| (m / BYTES_PER_TRIANGLE).clamp(1, ids)),
+                given: false,
+                memory,
+            },
         }
     }
     /// The cap as a message says it: the flag, the number, and where a
@@ -306,7 +328,11 @@ impl Cap {
             format!("--max-triangles {}", self.max)
         } else {
             match self.memory {
-                Some(m) => format!("--max-triangles {} (the default: {:.1} GiB of physical memory at {BYTES_PER_TRIANGLE} bytes a triangle; give a larger --max-triangles to try)", self.max, m as f64 / (1u64 << 30) as f64),
+                Some(m) => format!(
+                    "--max-triangles {} (the default: {:.1} GiB of physical memory at {BYTES_PER_TRIANGLE} bytes a triangle; give a larger --max-triangles to try)",
+                    self.max,
+                    m as f64 / (1u64 << 30) as f64
+                ),
                 None => format!("--max-triangles {} (the default, 32-bit triangle ids)", self.max),
             }
         }
@@ -337,7 +363,10 @@ impl Input {
         if let Some((spec, rest)) = path.to_str().and_then(|s| Some((s, s.strip_prefix("synthetic:")?))) {
             // Refused before anything is generated: ids are 32-bit.
             let max = mlbvh::scene::MAX_TRIANGLE_IDS;
-            let bad = |what: String| mlbvh::Error::InvalidOption { name: "scene", what: format!("{spec}: {what} (synthetic:N[:SEED], N in 1..={max}, SEED in 0..=2^64-1)") };
+            let bad = |what: String| mlbvh::Error::InvalidOption {
+                name: "scene",
+                what: format!("{spec}: {what} (synthetic:N[:SEED], N in 1..={max}, SEED in 0..=2^64-1)"),
+            };
             let parts: Vec<&str> = rest.split(':').collect();
             if parts.len() > 2 {
                 return Err(bad("too many fields".into()));
@@ -355,10 +384,18 @@ impl Input {
                 None => 1,
             };
             if n == 0 {
-                return Err(mlbvh::Error::EmptyScene { name: spec.into(), input: 0, non_finite: 0, degenerate: 0 });
+                return Err(mlbvh::Error::EmptyScene {
+                    name: spec.into(),
+                    input: 0,
+                    non_finite: 0,
+                    degenerate: 0,
+                });
             }
             if n > cap.max {
-                return Err(mlbvh::Error::InvalidOption { name: "scene", what: format!("{spec}: {n} triangles is more than {}", cap.describe()) });
+                return Err(mlbvh::Error::InvalidOption {
+                    name: "scene",
+                    what: format!("{spec}: {n} triangles is more than {}", cap.describe()),
+                });
             }
             return Ok(Input::Synthetic(Soup::new(n, seed)));
         }
@@ -409,14 +446,20 @@ fn refuse_input(output: &Path, option: &str, inputs: &[PathBuf]) -> mlbvh::Resul
     if let Some(i) = inputs.iter().find(|i| mlbvh::format::same_file(output, i)) {
         return Err(mlbvh::Error::Output {
             path: output.to_path_buf(),
-            what: format!("{option} names the input {} (writing it would replace that); name another file", i.display()),
+            what: format!(
+                "{option} names the input {} (writing it would replace that); name another file",
+                i.display()
+            ),
         });
     }
     // Writing the output removes leftover temporaries of its name.
     if let Some(i) = inputs.iter().find(|i| mlbvh::format::is_temporary_of(i, output)) {
         return Err(mlbvh::Error::Output {
             path: i.clone(),
-            what: format!("is named like a leftover temporary of {option} {}, which writing it removes; rename it", output.display()),
+            what: format!(
+                "is named like a leftover temporary of {option} {}, which writing it removes; rename it",
+                output.display()
+            ),
         });
     }
     Ok(())
@@ -481,7 +524,10 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 dropped.degenerate
             );
             let options = BlockOptions { gpu_budget, ..Default::default() };
-            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, max_binding_bytes: None, ..Default::default() })?;
+            let (device, notice) = Device::open(
+                backend,
+                GpuOptions { budget_bytes: gpu_budget, max_binding_bytes: None, ..Default::default() },
+            )?;
             if let Some(n) = notice {
                 eprintln!("notice: {n}");
             }
@@ -490,9 +536,12 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let r = block_scene_with(&device, src, &options, &bar)?;
             bar.clear();
             let sizes: Vec<u64> = r.blocks().iter().map(|b| b.len).collect();
-            let (min, max) = (sizes.iter().copied().min().unwrap_or(0), sizes.iter().copied().max().unwrap_or(0));
-            let mean = if sizes.is_empty() { 0.0 } else { sizes.iter().sum::<u64>() as f64 / sizes.len() as f64 };
-            let max_block_bytes = if sizes.is_empty() { 0 } else { options.working_set.bytes(max, gpu_budget) };
+            let (min, max) =
+                (sizes.iter().copied().min().unwrap_or(0), sizes.iter().copied().max().unwrap_or(0));
+            let mean =
+                if sizes.is_empty() { 0.0 } else { sizes.iter().sum::<u64>() as f64 / sizes.len() as f64 };
+            let max_block_bytes =
+                if sizes.is_empty() { 0 } else { options.working_set.bytes(max, gpu_budget) };
             let s = r.seconds;
             let digest = format!("{:016x}", r.digest());
             eprintln!(
@@ -553,7 +602,8 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let src = input.source();
             let dropped = input.dropped();
             eprintln!("loaded {scene}: {} triangles ({} dropped) in {load:.2} s", src.len(), dropped.total());
-            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
+            let (device, notice) =
+                Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
             if let Some(n) = notice {
                 eprintln!("notice: {n}");
             }
@@ -569,33 +619,49 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let s = r.seconds;
             eprintln!(
                 "{}: {} triangles in {} blocks, {} references ({:.3}x), {} nodes, SAH {:.2}, {}",
-                output.display(), r.triangles, r.blocks, r.references, r.references as f64 / r.triangles as f64, r.nodes, r.sah, mib(r.file_bytes)
+                output.display(),
+                r.triangles,
+                r.blocks,
+                r.references,
+                r.references as f64 / r.triangles as f64,
+                r.nodes,
+                r.sah,
+                mib(r.file_bytes)
             );
             let saved = (s.sbvh + s.write - s.build_write).max(0.0);
             eprintln!(
                 "seconds: load {load:.2}, blocking {:.2}, distribute {:.2}, sbvh {:.2}, write {:.2} (on its own thread: sbvh+write took {:.2} wall, {saved:.2} s hidden), top {:.3}, total {:.2}",
-                s.bounds + s.morton + s.sort + s.blocking, s.distribute, s.sbvh, s.write, s.build_write, s.top, s.total
+                s.bounds + s.morton + s.sort + s.blocking,
+                s.distribute,
+                s.sbvh,
+                s.write,
+                s.build_write,
+                s.top,
+                s.total
             );
             if json {
-                println!("{}", json!({
-                    "scene": scene,
-                    "output": output,
-                    "triangles": r.triangles,
-                    "dropped": { "non_finite": dropped.non_finite, "degenerate": dropped.degenerate, "skipped_faces": dropped.skipped_faces },
-                    "blocks": r.blocks,
-                    "references": r.references,
-                    "nodes": r.nodes,
-                    "sah": r.sah,
-                    "file_bytes": r.file_bytes,
-                    "peak_gpu_bytes": r.peak_gpu_bytes,
-                    "budget_bytes": gpu_budget,
-                    "backend": device.name(),
-                    "adapter": device.adapter(),
-                    "seconds": { "load": load, "bounds": s.bounds, "morton": s.morton, "sort": s.sort, "blocking": s.blocking,
-                                 "distribute": s.distribute, "sbvh": s.sbvh, "write": s.write, "sbvh_and_write_wall": s.build_write,
-                                 "top": s.top, "total": s.total + load },
-                    "write_overlap_seconds": (s.sbvh + s.write - s.build_write).max(0.0),
-                }));
+                println!(
+                    "{}",
+                    json!({
+                        "scene": scene,
+                        "output": output,
+                        "triangles": r.triangles,
+                        "dropped": { "non_finite": dropped.non_finite, "degenerate": dropped.degenerate, "skipped_faces": dropped.skipped_faces },
+                        "blocks": r.blocks,
+                        "references": r.references,
+                        "nodes": r.nodes,
+                        "sah": r.sah,
+                        "file_bytes": r.file_bytes,
+                        "peak_gpu_bytes": r.peak_gpu_bytes,
+                        "budget_bytes": gpu_budget,
+                        "backend": device.name(),
+                        "adapter": device.adapter(),
+                        "seconds": { "load": load, "bounds": s.bounds, "morton": s.morton, "sort": s.sort, "blocking": s.blocking,
+                                     "distribute": s.distribute, "sbvh": s.sbvh, "write": s.write, "sbvh_and_write_wall": s.build_write,
+                                     "top": s.top, "total": s.total + load },
+                        "write_overlap_seconds": (s.sbvh + s.write - s.build_write).max(0.0),
+                    })
+                );
             }
             Ok(())
         }
@@ -608,31 +674,68 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let b = f.blocks();
             let tri: Vec<u32> = b.iter().map(|e| e.triangles).collect();
             let bytes: Vec<u64> = b.iter().map(|e| e.length).collect();
-            let (tmin, tmax) = (tri.iter().min().copied().unwrap_or(0), tri.iter().max().copied().unwrap_or(0));
-            let (bmin, bmax) = (bytes.iter().min().copied().unwrap_or(0), bytes.iter().max().copied().unwrap_or(0));
+            let (tmin, tmax) =
+                (tri.iter().min().copied().unwrap_or(0), tri.iter().max().copied().unwrap_or(0));
+            let (bmin, bmax) =
+                (bytes.iter().min().copied().unwrap_or(0), bytes.iter().max().copied().unwrap_or(0));
             let top_depth = mlbvh::bvh::depth(f.top());
             let depths: Vec<u32> = b.iter().map(|e| e.depth).collect();
-            let (dmin, dmax) = (depths.iter().min().copied().unwrap_or(0), depths.iter().max().copied().unwrap_or(0));
+            let (dmin, dmax) =
+                (depths.iter().min().copied().unwrap_or(0), depths.iter().max().copied().unwrap_or(0));
             let dmean = depths.iter().map(|&d| d as f64).sum::<f64>() / depths.len().max(1) as f64;
             eprintln!("{}: mlbvh version {}, {} bytes", file.display(), h.version, h.file_len);
-            eprintln!("{} triangles ({} input), {} references, {} blocks, {} top-level nodes (depth {top_depth})", h.triangles, h.input_triangles, h.references, h.blocks, h.top_nodes);
-            eprintln!("block triangles {tmin}..{tmax}, block sections {}..{}, block depths {dmin}..{dmax} (mean {dmean:.1})", mib(bmin), mib(bmax));
-            eprintln!("scene {:?} .. {:?}; SAH {:.2}; leaf size {}, split budget {}, built for a {} GPU budget", h.scene_min, h.scene_max, h.sah, h.leaf_size, h.split_budget, mib(h.gpu_budget));
+            eprintln!(
+                "{} triangles ({} input), {} references, {} blocks, {} top-level nodes (depth {top_depth})",
+                h.triangles, h.input_triangles, h.references, h.blocks, h.top_nodes
+            );
+            eprintln!(
+                "block triangles {tmin}..{tmax}, block sections {}..{}, block depths {dmin}..{dmax} (mean {dmean:.1})",
+                mib(bmin),
+                mib(bmax)
+            );
+            eprintln!(
+                "scene {:?} .. {:?}; SAH {:.2}; leaf size {}, split budget {}, built for a {} GPU budget",
+                h.scene_min,
+                h.scene_max,
+                h.sah,
+                h.leaf_size,
+                h.split_budget,
+                mib(h.gpu_budget)
+            );
             if json {
-                println!("{}", json!({
-                    "version": h.version, "file_bytes": h.file_len, "triangles": h.triangles, "input_triangles": h.input_triangles,
-                    "references": h.references, "blocks": h.blocks, "top_nodes": h.top_nodes, "top_depth": top_depth,
-                    "block_triangles": { "min": tmin, "max": tmax }, "block_bytes": { "min": bmin, "max": bmax },
-                    "block_depth": { "min": dmin, "max": dmax, "mean": dmean }, "max_depth": top_depth as u64 + dmax as u64,
-                    "scene": { "min": h.scene_min, "max": h.scene_max }, "sah": h.sah, "leaf_size": h.leaf_size,
-                    "split_budget": h.split_budget, "gpu_budget": h.gpu_budget,
-                }));
+                println!(
+                    "{}",
+                    json!({
+                        "version": h.version, "file_bytes": h.file_len, "triangles": h.triangles, "input_triangles": h.input_triangles,
+                        "references": h.references, "blocks": h.blocks, "top_nodes": h.top_nodes, "top_depth": top_depth,
+                        "block_triangles": { "min": tmin, "max": tmax }, "block_bytes": { "min": bmin, "max": bmax },
+                        "block_depth": { "min": dmin, "max": dmax, "mean": dmean }, "max_depth": top_depth as u64 + dmax as u64,
+                        "scene": { "min": h.scene_min, "max": h.scene_max }, "sah": h.sah, "leaf_size": h.leaf_size,
+                        "split_budget": h.split_budget, "gpu_budget": h.gpu_budget,
+                    })
+                );
             }
             Ok(())
         }
-        Command::Trace { file, rays, random, seed, output, any, ram_budget, gpu_budget, gpu_cache, batch, backend, json } => {
+        Command::Trace {
+            file,
+            rays,
+            random,
+            seed,
+            output,
+            any,
+            ram_budget,
+            gpu_budget,
+            gpu_cache,
+            batch,
+            backend,
+            json,
+        } => {
             if !(1..=MAX_BATCH).contains(&batch) {
-                return Err(mlbvh::Error::InvalidOption { name: "batch", what: format!("{batch} rays is not in 1..={MAX_BATCH}") });
+                return Err(mlbvh::Error::InvalidOption {
+                    name: "batch",
+                    what: format!("{batch} rays is not in 1..={MAX_BATCH}"),
+                });
             }
             let mut inputs = vec![file.clone()];
             inputs.extend(rays.clone());
@@ -648,8 +751,20 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             }
             let mut source = match (rays, random) {
                 (Some(p), None) => Source::File(mlbvh::trace::RayReader::open(&p)?),
-                (None, Some(n)) => Source::Random(mlbvh::trace::RandomRays::new(glam::Vec3::from_array(h.scene_min), glam::Vec3::from_array(h.scene_max), seed), n as u64),
-                _ => return Err(mlbvh::Error::InvalidOption { name: "rays", what: "give --rays FILE or --random N".into() }),
+                (None, Some(n)) => Source::Random(
+                    mlbvh::trace::RandomRays::new(
+                        glam::Vec3::from_array(h.scene_min),
+                        glam::Vec3::from_array(h.scene_max),
+                        seed,
+                    ),
+                    n as u64,
+                ),
+                _ => {
+                    return Err(mlbvh::Error::InvalidOption {
+                        name: "rays",
+                        what: "give --rays FILE or --random N".into(),
+                    });
+                }
             };
             let total = match &source {
                 Source::File(r) => r.rays().unwrap_or(0),
@@ -659,17 +774,22 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             // Refused up front rather than after hours of tracing.
             let need = total.saturating_mul(16);
             if let Some(free) = free_bytes(&output).filter(|&f| f < need) {
-                return Err(mlbvh::Error::Output { path: output.clone(), what: format!("{total} hits need {need} bytes, and its file system has {free} free") });
+                return Err(mlbvh::Error::Output {
+                    path: output.clone(),
+                    what: format!("{total} hits need {need} bytes, and its file system has {free} free"),
+                });
             }
             // Opened first: an unwritable output fails before any work.
             let out = mlbvh::format::AtomicFile::create(&output)?;
             notice_removed(out.removed_stale());
             let mut out = std::io::BufWriter::with_capacity(1 << 20, out);
-            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
+            let (device, notice) =
+                Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
             if let Some(n) = notice {
                 eprintln!("notice: {n}");
             }
-            let options = mlbvh::trace::TraceOptions { ram_budget, batch, gpu_cache: gpu_cache.unwrap_or(u64::MAX) };
+            let options =
+                mlbvh::trace::TraceOptions { ram_budget, batch, gpu_cache: gpu_cache.unwrap_or(u64::MAX) };
             let t = Instant::now();
             let bar = Bar::new();
             let overall = Overall { bar: &bar, before: Cell::new(0), total: Cell::new(total) };
@@ -698,41 +818,87 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 secs += t.elapsed().as_secs_f64();
                 st.add(&s);
                 overall.before.set(overall.before.get() + chunk.len() as u64);
-                out.write_all(bytemuck::cast_slice::<mlbvh::trace::Hit, u8>(&hits)).map_err(|e| mlbvh::Error::Io { path: output.clone(), source: e })?;
+                out.write_all(bytemuck::cast_slice::<mlbvh::trace::Hit, u8>(&hits))
+                    .map_err(|e| mlbvh::Error::Io { path: output.clone(), source: e })?;
             }
             bar.clear();
-            out.into_inner().map_err(|e| mlbvh::Error::Io { path: output.clone(), source: e.into_error() })?.commit()?;
+            out.into_inner()
+                .map_err(|e| mlbvh::Error::Io { path: output.clone(), source: e.into_error() })?
+                .commit()?;
             let mrays = st.rays as f64 / secs / 1e6;
             eprintln!(
                 "{}: {} rays, {} hits ({} invalid rays counted as misses), {mrays:.2} Mrays/s on {}; {} records, {} skipped; {} batches, {} beams, {} block reads ({}), {} uploads ({}); top {:.2} s, cluster {:.2} s, blocks {:.2} s, I/O wait {:.2} s (of {:.2} s reading)",
-                file.display(), st.rays, st.hits, st.invalid_rays, device.adapter(), st.records, st.records_skipped, st.batches, st.beams, st.block_reads, mib(st.bytes_read),
-                st.block_uploads, mib(st.bytes_uploaded), st.seconds_top, st.seconds_cluster, st.seconds_blocks, st.seconds_io_wait, st.seconds_read
+                file.display(),
+                st.rays,
+                st.hits,
+                st.invalid_rays,
+                device.adapter(),
+                st.records,
+                st.records_skipped,
+                st.batches,
+                st.beams,
+                st.block_reads,
+                mib(st.bytes_read),
+                st.block_uploads,
+                mib(st.bytes_uploaded),
+                st.seconds_top,
+                st.seconds_cluster,
+                st.seconds_blocks,
+                st.seconds_io_wait,
+                st.seconds_read
             );
             if json {
-                println!("{}", json!({
-                    "rays": st.rays, "hits": st.hits, "invalid_rays": st.invalid_rays, "mrays_per_s": mrays,
-                    "records": st.records, "records_skipped": st.records_skipped,
-                    "beams": st.beams, "resident_beams": st.resident_beams, "blocks": h.blocks, "file_bytes": h.file_len,
-                    "block_uploads": st.block_uploads, "gpu_evictions": st.gpu_evictions, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": st.bytes_uploaded,
-                    "batches": st.batches, "batch_retries": st.batch_retries, "peak_gpu_bytes": st.peak_gpu_bytes, "peak_ram_bytes": st.peak_ram_bytes,
-                    "budget_bytes": gpu_budget, "ram_budget_bytes": ram_budget, "backend": device.name(), "adapter": device.adapter(),
-                    "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": st.seconds_io_wait, "read": st.seconds_read, "total": secs },
-                }));
+                println!(
+                    "{}",
+                    json!({
+                        "rays": st.rays, "hits": st.hits, "invalid_rays": st.invalid_rays, "mrays_per_s": mrays,
+                        "records": st.records, "records_skipped": st.records_skipped,
+                        "beams": st.beams, "resident_beams": st.resident_beams, "blocks": h.blocks, "file_bytes": h.file_len,
+                        "block_uploads": st.block_uploads, "gpu_evictions": st.gpu_evictions, "block_reads": st.block_reads, "bytes_read": st.bytes_read, "bytes_uploaded": st.bytes_uploaded,
+                        "batches": st.batches, "batch_retries": st.batch_retries, "peak_gpu_bytes": st.peak_gpu_bytes, "peak_ram_bytes": st.peak_ram_bytes,
+                        "budget_bytes": gpu_budget, "ram_budget_bytes": ram_budget, "backend": device.name(), "adapter": device.adapter(),
+                        "seconds": { "top": st.seconds_top, "cluster": st.seconds_cluster, "blocks": st.seconds_blocks, "io_wait": st.seconds_io_wait, "read": st.seconds_read, "total": secs },
+                    })
+                );
             }
             Ok(())
         }
-        Command::Render { input, output, mlbvh: built, width, height, camera, shade, ao_samples, gpu_budget, ram_budget, backend, max_triangles, json } => {
-            let ext = output.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+        Command::Render {
+            input,
+            output,
+            mlbvh: built,
+            width,
+            height,
+            camera,
+            shade,
+            ao_samples,
+            gpu_budget,
+            ram_budget,
+            backend,
+            max_triangles,
+            json,
+        } => {
+            let ext =
+                output.extension().map(|e| e.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
             if ext != "png" && ext != "exr" {
-                return Err(mlbvh::Error::InvalidOption { name: "output", what: format!("{} is not a .png or .exr path", output.display()) });
+                return Err(mlbvh::Error::InvalidOption {
+                    name: "output",
+                    what: format!("{} is not a .png or .exr path", output.display()),
+                });
             }
             if width == 0 || height == 0 {
-                return Err(mlbvh::Error::InvalidOption { name: "width/height", what: format!("{width}x{height}: --width and --height must be at least 1") });
+                return Err(mlbvh::Error::InvalidOption {
+                    name: "width/height",
+                    what: format!("{width}x{height}: --width and --height must be at least 1"),
+                });
             }
             if width as u64 * height as u64 > MAX_PIXELS {
                 return Err(mlbvh::Error::InvalidOption {
                     name: "width/height",
-                    what: format!("{width}x{height} is {} pixels, more than the {MAX_PIXELS} (4096x4096) a render holds in memory", width as u64 * height as u64),
+                    what: format!(
+                        "{width}x{height} is {} pixels, more than the {MAX_PIXELS} (4096x4096) a render holds in memory",
+                        width as u64 * height as u64
+                    ),
                 });
             }
             // The camera's syntax, before any work (the box comes later).
@@ -749,7 +915,11 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             // no file the user named to be replaced).
             let build_to = match (is_mlbvh, built) {
                 (true, Some(_)) => {
-                    return Err(mlbvh::Error::InvalidOption { name: "mlbvh", what: "--mlbvh names where to build a scene; the input is a .mlbvh file already".into() });
+                    return Err(mlbvh::Error::InvalidOption {
+                        name: "mlbvh",
+                        what: "--mlbvh names where to build a scene; the input is a .mlbvh file already"
+                            .into(),
+                    });
                 }
                 (true, None) => None,
                 (false, Some(p)) => Some(p),
@@ -758,13 +928,22 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     let stem = if synthetic {
                         input.to_string_lossy().replace(':', "-")
                     } else {
-                        input.file_name().map(|n| n.to_string_lossy().split('.').next().unwrap_or("").to_string()).filter(|s| !s.is_empty()).unwrap_or_else(|| "scene".into())
+                        input
+                            .file_name()
+                            .map(|n| n.to_string_lossy().split('.').next().unwrap_or("").to_string())
+                            .filter(|s| !s.is_empty())
+                            .unwrap_or_else(|| "scene".into())
                     };
                     let p = output.with_file_name(format!("{stem}.mlbvh"));
                     if std::fs::symlink_metadata(&p).is_ok() {
                         return Err(mlbvh::Error::Output {
                             path: p.clone(),
-                            what: format!("exists and render would build {} into it: render it (mlbvh render {} -o {}), build elsewhere with --mlbvh PATH, or remove it", input.display(), p.display(), output.display()),
+                            what: format!(
+                                "exists and render would build {} into it: render it (mlbvh render {} -o {}), build elsewhere with --mlbvh PATH, or remove it",
+                                input.display(),
+                                p.display(),
+                                output.display()
+                            ),
                         });
                     }
                     Some(p)
@@ -774,13 +953,17 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 mlbvh::format::check_output(p)?;
                 refuse_input(p, "--mlbvh", &inputs)?;
                 if mlbvh::format::same_file(p, &output) {
-                    return Err(mlbvh::Error::Output { path: p.clone(), what: "--mlbvh and -o name the same file; name two".into() });
+                    return Err(mlbvh::Error::Output {
+                        path: p.clone(),
+                        what: "--mlbvh and -o name the same file; name two".into(),
+                    });
                 }
             }
             // Opened first: an unwritable output fails before any work.
             let image_file = mlbvh::format::AtomicFile::create(&output)?;
             notice_removed(image_file.removed_stale());
-            let (device, notice) = Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
+            let (device, notice) =
+                Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
             if let Some(n) = notice {
                 eprintln!("notice: {n}");
             }
@@ -792,16 +975,28 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     // Neither output may be a file the load read.
                     refuse_input(&output, "-o", scene.files())?;
                     refuse_input(&out, "--mlbvh", scene.files())?;
-                    let options = mlbvh::build::file::BuildOptions { blocks: BlockOptions { gpu_budget, ..Default::default() }, ..Default::default() };
+                    let options = mlbvh::build::file::BuildOptions {
+                        blocks: BlockOptions { gpu_budget, ..Default::default() },
+                        ..Default::default()
+                    };
                     notice_removed(&mlbvh::format::remove_stale_temporaries(&out));
-                    let r = mlbvh::build::file::build_file(&device, scene.source(), &options, &out, &Bar::new())?;
-                    eprintln!("built {}: {} triangles in {} blocks, SAH {:.2}, {:.2} s", out.display(), r.triangles, r.blocks, r.sah, r.seconds.total);
+                    let r =
+                        mlbvh::build::file::build_file(&device, scene.source(), &options, &out, &Bar::new())?;
+                    eprintln!(
+                        "built {}: {} triangles in {} blocks, SAH {:.2}, {:.2} s",
+                        out.display(),
+                        r.triangles,
+                        r.blocks,
+                        r.sah,
+                        r.seconds.total
+                    );
                     out
                 }
             };
             let f = mlbvh::format::MlbvhFile::open(&file_path)?;
             f.check_complete()?;
-            let (lo, hi) = (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
+            let (lo, hi) =
+                (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
             let cam = parse_camera(&camera, lo, hi)?;
             let (w, h) = (width as usize, height as usize);
             let rays = mlbvh::trace::pinhole_rays(w, h, cam.eye, cam.at, cam.fov);
@@ -814,7 +1009,12 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             // memory follows the batch, not the picture or the samples.
             let bar = Bar::new();
             let overall = Overall { bar: &bar, before: Cell::new(0), total: Cell::new(rays.len() as u64) };
-            let mut tracer = mlbvh::trace::Tracer::new(&f, &device, mlbvh::trace::TraceOptions { ram_budget, ..Default::default() })?.with_progress(&overall);
+            let mut tracer = mlbvh::trace::Tracer::new(
+                &f,
+                &device,
+                mlbvh::trace::TraceOptions { ram_budget, ..Default::default() },
+            )?
+            .with_progress(&overall);
             let mut run = |rays: &[mlbvh::trace::Ray], query| -> mlbvh::Result<Vec<mlbvh::trace::Hit>> {
                 let (hits, _) = tracer.trace(rays, query)?;
                 overall.before.set(overall.before.get() + rays.len() as u64);
@@ -830,10 +1030,14 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let p = |i: usize| hits[i].is_hit().then(|| rays[i].origin() + rays[i].dir() * hits[i].t);
             let normal = |x: usize, y: usize| -> Option<glam::Vec3> {
                 let c = p(y * w + x)?;
-                let dx = if x + 1 < w { p(y * w + x + 1).map(|q| q - c) } else { None }.or_else(|| if x > 0 { p(y * w + x - 1).map(|q| c - q) } else { None })?;
-                let dy = if y + 1 < h { p((y + 1) * w + x).map(|q| q - c) } else { None }.or_else(|| if y > 0 { p((y - 1) * w + x).map(|q| c - q) } else { None })?;
+                let dx = if x + 1 < w { p(y * w + x + 1).map(|q| q - c) } else { None }
+                    .or_else(|| if x > 0 { p(y * w + x - 1).map(|q| c - q) } else { None })?;
+                let dy = if y + 1 < h { p((y + 1) * w + x).map(|q| q - c) } else { None }
+                    .or_else(|| if y > 0 { p((y - 1) * w + x).map(|q| c - q) } else { None })?;
                 let n = dy.cross(dx).normalize_or_zero();
-                if n == glam::Vec3::ZERO { return None; }
+                if n == glam::Vec3::ZERO {
+                    return None;
+                }
                 Some(if n.dot(rays[y * w + x].dir()) > 0.0 { -n } else { n })
             };
             let normals: Vec<Option<glam::Vec3>> = (0..w * h).map(|i| normal(i % w, i / w)).collect();
@@ -850,23 +1054,32 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 Shade::Ao => {
                     // Cosine-weighted hemisphere rays, any hit, within a tenth of the scene.
                     let mut seed = 0x9E37_79B9u32;
-                    let mut rnd = move || { seed ^= seed << 13; seed ^= seed >> 17; seed ^= seed << 5; seed as f32 / u32::MAX as f32 };
-                    let shaded = (0..w * h).filter(|&i| normals[i].is_some() && p(i).is_some()).count() as u64;
+                    let mut rnd = move || {
+                        seed ^= seed << 13;
+                        seed ^= seed >> 17;
+                        seed ^= seed << 5;
+                        seed as f32 / u32::MAX as f32
+                    };
+                    let shaded =
+                        (0..w * h).filter(|&i| normals[i].is_some() && p(i).is_some()).count() as u64;
                     overall.before.set(0);
                     overall.total.set(shaded * ao_samples as u64);
                     let mut open = vec![0u32; w * h];
                     let mut ao = Vec::with_capacity(RENDER_BATCH.min((shaded * ao_samples as u64) as usize));
                     let mut owner: Vec<u32> = Vec::with_capacity(ao.capacity());
-                    let mut flush = |ao: &mut Vec<mlbvh::trace::Ray>, owner: &mut Vec<u32>| -> mlbvh::Result<()> {
-                        let occl = run(ao, mlbvh::trace::Query::Any)?;
-                        for (k, o) in occl.iter().enumerate() {
-                            if !o.is_hit() { open[owner[k] as usize] += 1; }
-                        }
-                        ao_rays += ao.len() as u64;
-                        ao.clear();
-                        owner.clear();
-                        Ok(())
-                    };
+                    let mut flush =
+                        |ao: &mut Vec<mlbvh::trace::Ray>, owner: &mut Vec<u32>| -> mlbvh::Result<()> {
+                            let occl = run(ao, mlbvh::trace::Query::Any)?;
+                            for (k, o) in occl.iter().enumerate() {
+                                if !o.is_hit() {
+                                    open[owner[k] as usize] += 1;
+                                }
+                            }
+                            ao_rays += ao.len() as u64;
+                            ao.clear();
+                            owner.clear();
+                            Ok(())
+                        };
                     for (i, n) in normals.iter().enumerate() {
                         let (Some(n), Some(pt)) = (*n, p(i)) else { continue };
                         let t = if n.x.abs() < 0.9 { glam::Vec3::X } else { glam::Vec3::Y };
@@ -888,23 +1101,33 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                         flush(&mut ao, &mut owner)?;
                     }
                     for i in 0..w * h {
-                        value[i] = if normals[i].is_some() { open[i] as f32 / ao_samples.max(1) as f32 } else { 1.0 };
+                        value[i] = if normals[i].is_some() {
+                            open[i] as f32 / ao_samples.max(1) as f32
+                        } else {
+                            1.0
+                        };
                     }
                 }
             }
             let trace_secs = tt.elapsed().as_secs_f64();
             bar.clear();
-            let img_err = |e: String| mlbvh::Error::Io { path: output.clone(), source: std::io::Error::other(e) };
+            let img_err =
+                |e: String| mlbvh::Error::Io { path: output.clone(), source: std::io::Error::other(e) };
             let mut image_file = std::io::BufWriter::with_capacity(1 << 20, image_file);
             if ext == "exr" {
                 use exr::prelude::{Image, SpecificChannels, Vec2, WritableImage};
                 let (v, c) = (&value, w);
                 let n = &normals;
-                let channels = SpecificChannels::rgb(|Vec2(x, y): Vec2<usize>| -> (f32, f32, f32) { match shade {
-                    Shade::Normal => n[y * c + x].map_or((0.0, 0.0, 0.0), |q| (q.x, q.y, q.z)),
-                    _ => (v[y * c + x], v[y * c + x], v[y * c + x]),
-                } });
-                Image::from_channels((w, h), channels).write().to_buffered(&mut image_file).map_err(|e| img_err(e.to_string()))?;
+                let channels = SpecificChannels::rgb(|Vec2(x, y): Vec2<usize>| -> (f32, f32, f32) {
+                    match shade {
+                        Shade::Normal => n[y * c + x].map_or((0.0, 0.0, 0.0), |q| (q.x, q.y, q.z)),
+                        _ => (v[y * c + x], v[y * c + x], v[y * c + x]),
+                    }
+                });
+                Image::from_channels((w, h), channels)
+                    .write()
+                    .to_buffered(&mut image_file)
+                    .map_err(|e| img_err(e.to_string()))?;
             } else {
                 let finite: Vec<f32> = value.iter().copied().filter(|x| x.is_finite()).collect();
                 let (dmin, dmax) = finite.iter().fold((f32::MAX, 0f32), |(a, b), &x| (a.min(x), b.max(x)));
@@ -934,11 +1157,16 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             let hitc = hits.iter().filter(|x| x.is_hit()).count();
             eprintln!(
                 "{}: {w}x{h}, {hitc} primary hits, {ao_rays} AO rays, traced in {trace_secs:.2} s on {}; total {:.2} s",
-                output.display(), device.adapter(), t0.elapsed().as_secs_f64()
+                output.display(),
+                device.adapter(),
+                t0.elapsed().as_secs_f64()
             );
             if json {
-                println!("{}", json!({ "output": output, "width": w, "height": h, "primary_hits": hitc, "ao_rays": ao_rays,
-                    "backend": device.name(), "seconds": { "trace": trace_secs, "total": t0.elapsed().as_secs_f64() } }));
+                println!(
+                    "{}",
+                    json!({ "output": output, "width": w, "height": h, "primary_hits": hitc, "ao_rays": ao_rays,
+                    "backend": device.name(), "seconds": { "trace": trace_secs, "total": t0.elapsed().as_secs_f64() } })
+                );
             }
             Ok(())
         }
@@ -991,7 +1219,13 @@ fn usage_error(e: clap::Error) -> ExitCode {
         return ExitCode::SUCCESS;
     }
     let text = e.render().to_string();
-    let mut line = text.lines().skip_while(|l| l.trim().is_empty()).take_while(|l| !l.trim().is_empty()).map(str::trim).collect::<Vec<_>>().join(" ");
+    let mut line = text
+        .lines()
+        .skip_while(|l| l.trim().is_empty())
+        .take_while(|l| !l.trim().is_empty())
+        .map(str::trim)
+        .collect::<Vec<_>>()
+        .join(" ");
     if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand || line.is_empty() {
         let names: Vec<String> = Cli::command().get_subcommands().map(|c| c.get_name().to_string()).collect();
         line = format!("no command given (one of {})", names.join(", "));
@@ -1003,7 +1237,9 @@ fn usage_error(e: clap::Error) -> ExitCode {
     });
     match sub {
         Some(sub) => match line.strip_suffix(" found") {
-            Some(arg) if e.kind() == ErrorKind::UnknownArgument => eprintln!("mlbvh: error: {arg} for '{sub}' (see mlbvh {sub} --help)"),
+            Some(arg) if e.kind() == ErrorKind::UnknownArgument => {
+                eprintln!("mlbvh: error: {arg} for '{sub}' (see mlbvh {sub} --help)")
+            }
             _ => eprintln!("mlbvh: error: {line} (see mlbvh {sub} --help)"),
         },
         None => eprintln!("mlbvh: error: {line} (see mlbvh --help)"),
@@ -1021,9 +1257,15 @@ fn clean_up_on_signals() {
     std::thread::spawn(move || {
         if let Some(sig) = signals.forever().next() {
             let removed = mlbvh::format::remove_temporaries();
-            let name = match sig { SIGTERM => "SIGTERM", SIGINT => "SIGINT", _ => "SIGHUP" };
+            let name = match sig {
+                SIGTERM => "SIGTERM",
+                SIGINT => "SIGINT",
+                _ => "SIGHUP",
+            };
             // An output already committed (render's .mlbvh) stays, whole.
-            eprintln!("mlbvh: error: stopped by {name}; its {removed} temporary file(s) removed (outputs already finished are kept)");
+            eprintln!(
+                "mlbvh: error: stopped by {name}; its {removed} temporary file(s) removed (outputs already finished are kept)"
+            );
             std::process::exit(128 + sig);
         }
     });

@@ -61,7 +61,10 @@ fn box_buffer(corner: fn(u32, u32) -> f32) -> Vec<u8> {
             b.extend_from_slice(&corner(i, k).to_le_bytes());
         }
     }
-    let faces: [u16; 36] = [0, 1, 3, 0, 3, 2, 4, 6, 7, 4, 7, 5, 0, 4, 5, 0, 5, 1, 2, 3, 7, 2, 7, 6, 0, 2, 6, 0, 6, 4, 1, 5, 7, 1, 7, 3];
+    let faces: [u16; 36] = [
+        0, 1, 3, 0, 3, 2, 4, 6, 7, 4, 7, 5, 0, 4, 5, 0, 5, 1, 2, 3, 7, 2, 7, 6, 0, 2, 6, 0, 6, 4, 1, 5, 7, 1,
+        7, 3,
+    ];
     for f in faces {
         b.extend_from_slice(&f.to_le_bytes());
     }
@@ -93,16 +96,25 @@ pub fn load_scene(bytes: &[u8], name: &str) {
 /// `outside.bin` (as it would, read through an untransformed node).
 fn check_contained(scene: &Scene, path: &Path) {
     let folder = scratch().join("scene").canonicalize().expect("scratch folder");
-    assert_eq!(scene.files().first().map(|f| f.as_path()), Some(path), "files() does not start with the scene file");
+    assert_eq!(
+        scene.files().first().map(|f| f.as_path()),
+        Some(path),
+        "files() does not start with the scene file"
+    );
     for f in scene.files() {
-        let real = f.canonicalize().unwrap_or_else(|e| panic!("the load read {}, which cannot be resolved: {e}", f.display()));
+        let real = f
+            .canonicalize()
+            .unwrap_or_else(|e| panic!("the load read {}, which cannot be resolved: {e}", f.display()));
         assert!(real.starts_with(&folder), "the load read {}, outside {}", real.display(), folder.display());
     }
     let corners: Vec<[f32; 3]> = (0..8).map(|i| [0, 1, 2].map(|k| outside_corner(i, k))).collect();
     scene
         .for_each_chunk(&mut |c| {
             for (t, id) in c.triangles.iter().zip(c.ids) {
-                assert!(!t.v.iter().any(|v| corners.contains(v)), "triangle {id} {t:?} has a vertex of outside.bin");
+                assert!(
+                    !t.v.iter().any(|v| corners.contains(v)),
+                    "triangle {id} {t:?} has a vertex of outside.bin"
+                );
             }
             Ok(())
         })
@@ -150,7 +162,11 @@ pub fn load_gzip(bytes: &[u8]) {
 fn probe_rays(f: &MlbvhFile) -> Vec<Ray> {
     let h = f.header();
     let (lo, hi) = (Vec3::from_array(h.scene_min), Vec3::from_array(h.scene_max));
-    let (lo, hi) = if lo.is_finite() && hi.is_finite() && lo.cmple(hi).all() { (lo, hi) } else { (Vec3::splat(-1.0), Vec3::ONE) };
+    let (lo, hi) = if lo.is_finite() && hi.is_finite() && lo.cmple(hi).all() {
+        (lo, hi)
+    } else {
+        (Vec3::splat(-1.0), Vec3::ONE)
+    };
     mlbvh::trace::random_rays(64, lo, hi, 1)
 }
 
@@ -210,7 +226,13 @@ fn check_hit(h: &Hit, r: &Ray, input_triangles: u64) {
         return;
     }
     assert!(r.is_valid(), "an invalid ray hit");
-    assert!(h.t.is_finite() && h.t >= r.tmin && h.t <= r.tmax, "hit t {} outside [{}, {}]", h.t, r.tmin, r.tmax);
+    assert!(
+        h.t.is_finite() && h.t >= r.tmin && h.t <= r.tmax,
+        "hit t {} outside [{}, {}]",
+        h.t,
+        r.tmin,
+        r.tmax
+    );
     assert!(h.u.is_finite() && h.v.is_finite(), "hit {h:?}: barycentrics not finite");
     assert!((h.tri as u64) < input_triangles, "hit id {} past {input_triangles}", h.tri);
 }
@@ -249,7 +271,11 @@ fn ray_scene() -> &'static RayScene {
         // And long slivers inside it, for spatial splits.
         for k in 0..64 {
             let a = k as f32 * 0.098;
-            tris.push([Vec3::new(-0.9, a.sin() * 0.5, a.cos() * 0.5), Vec3::new(0.9, a.cos() * 0.5, a.sin() * 0.5), Vec3::new(0.0, 0.6, -0.2 + 0.005 * k as f32)]);
+            tris.push([
+                Vec3::new(-0.9, a.sin() * 0.5, a.cos() * 0.5),
+                Vec3::new(0.9, a.cos() * 0.5, a.sin() * 0.5),
+                Vec3::new(0.0, 0.6, -0.2 + 0.005 * k as f32),
+            ]);
         }
         let mut b = mlbvh::SceneBuilder::new();
         for t in &tris {
@@ -257,7 +283,8 @@ fn ray_scene() -> &'static RayScene {
         }
         let scene = b.finish().expect("non-empty");
         let path = scratch().join("rays.mlbvh");
-        mlbvh::build::file::build_file(&Device::Cpu, &scene, &Default::default(), &path, &NoProgress).expect("build the ray scene");
+        mlbvh::build::file::build_file(&Device::Cpu, &scene, &Default::default(), &path, &NoProgress)
+            .expect("build the ray scene");
         RayScene { file: MlbvhFile::open(&path).expect("open the ray scene"), tris }
     })
 }
@@ -288,7 +315,11 @@ pub fn rays(bytes: &[u8]) {
     for (r, h) in rays.iter().zip(&hits) {
         check_hit(h, r, s.tris.len() as u64);
         if h.is_hit() {
-            assert_eq!(ray_triangle(r, s.tris[h.tri as usize]), Some((h.t, h.u, h.v)), "ray {r:?}: hit {h:?} is not its triangle's");
+            assert_eq!(
+                ray_triangle(r, s.tris[h.tri as usize]),
+                Some((h.t, h.u, h.v)),
+                "ray {r:?}: hit {h:?} is not its triangle's"
+            );
         }
         if !r.is_valid() {
             continue;
@@ -300,7 +331,10 @@ pub fn rays(bytes: &[u8]) {
                 continue;
             }
             if let Some((d, _, _)) = ray_triangle(r, *t) {
-                assert!(h.is_hit() && h.t <= d, "ray {r:?}: triangle {id} is hit at {d}, the tracer gave {h:?}");
+                assert!(
+                    h.is_hit() && h.t <= d,
+                    "ray {r:?}: triangle {id} is hit at {d}, the tracer gave {h:?}"
+                );
             }
         }
         let inside = r.origin().abs().cmplt(Vec3::splat(0.99)).all();

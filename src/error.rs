@@ -23,18 +23,17 @@ pub enum Error {
     #[error("{path}: {what}")]
     Mesh { path: PathBuf, what: String },
     /// The scene has no triangle left after dropping bad ones.
-    #[error("{name}: the scene has no valid triangles ({input} input triangles: {non_finite} with non-finite vertices, {degenerate} of zero area)")]
-    EmptyScene {
-        name: String,
-        input: u64,
-        non_finite: u64,
-        degenerate: u64,
-    },
+    #[error(
+        "{name}: the scene has no valid triangles ({input} input triangles: {non_finite} with non-finite vertices, {degenerate} of zero area)"
+    )]
+    EmptyScene { name: String, input: u64, non_finite: u64, degenerate: u64 },
     /// The scene has more triangles than 32-bit triangle ids can name.
     #[error("the scene has more than {max} input triangles (triangle ids are 32-bit)")]
     TooManyTriangles { max: u64 },
     /// No GPU adapter, and the caller (or `MLBVH_REQUIRE_GPU=1`) demanded one.
-    #[error("no GPU adapter found ({0}); install lavapipe (`apt-get install mesa-vulkan-drivers`) or use the CPU backend")]
+    #[error(
+        "no GPU adapter found ({0}); install lavapipe (`apt-get install mesa-vulkan-drivers`) or use the CPU backend"
+    )]
     NoAdapter(String),
     /// The adapter exists but the device could not be created.
     #[error("could not create a GPU device: {0}")]
@@ -44,12 +43,7 @@ pub enum Error {
     Gpu { stage: &'static str, what: String },
     /// An allocation would take mlbvh past its GPU memory budget.
     #[error("GPU budget exceeded in {stage}: {requested} more bytes with {in_use} in use, budget {budget}")]
-    Budget {
-        stage: &'static str,
-        requested: u64,
-        in_use: u64,
-        budget: u64,
-    },
+    Budget { stage: &'static str, requested: u64, in_use: u64, budget: u64 },
     /// A `.mlbvh` file's header, table or top-level tree is not sound.
     #[error("{path}: {what}")]
     Format { path: PathBuf, what: String },
@@ -67,15 +61,9 @@ pub enum Error {
 
 impl Error {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io {
-            path: path.into(),
-            source,
-        }
+        Error::Io { path: path.into(), source }
     }
     pub(crate) fn mesh(path: impl Into<PathBuf>, what: impl Into<String>) -> Self {
-        Error::Mesh {
-            path: path.into(),
-            what: what.into(),
-        }
+        Error::Mesh { path: path.into(), what: what.into() }
     }
 }

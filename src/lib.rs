@@ -48,10 +48,10 @@ pub mod scene;
 pub mod trace;
 
 pub use error::{Error, Result};
-/// The wgpu this crate is built on, for callers that hand it their own device.
-pub use wgpu;
 pub use gpu::{GpuContext, GpuOptions};
 pub use scene::{DropStats, LoadOptions, Scene, SceneBuilder, Triangle, TriangleSource};
+/// The wgpu this crate is built on, for callers that hand it their own device.
+pub use wgpu;
 
 /// The README's examples, compiled and run as doctests.
 #[cfg(doctest)]

@@ -16,18 +16,38 @@ fn cli() -> Command {
 
 fn json_of(out: &std::process::Output) -> serde_json::Value {
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let last = stdout.lines().last().unwrap_or_else(|| panic!("no stdout; stderr: {}", String::from_utf8_lossy(&out.stderr)));
+    let last = stdout
+        .lines()
+        .last()
+        .unwrap_or_else(|| panic!("no stdout; stderr: {}", String::from_utf8_lossy(&out.stderr)));
     serde_json::from_str(last).unwrap()
 }
 
 #[test]
 fn blocks_json_has_every_field_and_backends_agree() {
     let scene = common::data("good/dragon_vrip_res4.ply.gz");
-    let run = |backend: &str| cli().args(["blocks", scene.to_str().unwrap(), "--gpu-budget", "4MiB", "--backend", backend, "--json"]).output().unwrap();
+    let run = |backend: &str| {
+        cli()
+            .args(["blocks", scene.to_str().unwrap(), "--gpu-budget", "4MiB", "--backend", backend, "--json"])
+            .output()
+            .unwrap()
+    };
     let cpu = run("cpu");
     assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
     let c = json_of(&cpu);
-    for key in ["triangles", "dropped", "blocks", "block_triangles", "max_block_bytes", "budget_bytes", "peak_gpu_bytes", "backend", "adapter", "seconds", "digest"] {
+    for key in [
+        "triangles",
+        "dropped",
+        "blocks",
+        "block_triangles",
+        "max_block_bytes",
+        "budget_bytes",
+        "peak_gpu_bytes",
+        "backend",
+        "adapter",
+        "seconds",
+        "digest",
+    ] {
         assert!(c.get(key).is_some(), "missing {key}");
     }
     for key in ["load", "bounds", "morton", "sort", "blocking"] {
@@ -65,7 +85,8 @@ fn bad_inputs_exit_nonzero_with_one_line() {
         assert!(lines[0].starts_with("mlbvh: error: "), "{err}");
         assert!(!err.contains("panicked") && !err.contains("backtrace"), "{err}");
     }
-    let out = cli().args(["blocks", "synthetic:10", "--gpu-budget", "1KiB", "--backend", "cpu"]).output().unwrap();
+    let out =
+        cli().args(["blocks", "synthetic:10", "--gpu-budget", "1KiB", "--backend", "cpu"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--gpu-budget"));
 }
@@ -76,10 +97,33 @@ fn build_info_verify_and_a_corrupted_block() {
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("d.mlbvh");
     let scene = common::data("good/dragon_vrip_res4.ply.gz");
-    let r = cli().args(["build", scene.to_str().unwrap(), "-o", out.to_str().unwrap(), "--gpu-budget", "4MiB", "--json"]).output().unwrap();
+    let r = cli()
+        .args([
+            "build",
+            scene.to_str().unwrap(),
+            "-o",
+            out.to_str().unwrap(),
+            "--gpu-budget",
+            "4MiB",
+            "--json",
+        ])
+        .output()
+        .unwrap();
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let j = json_of(&r);
-    for key in ["triangles", "dropped", "blocks", "references", "nodes", "sah", "file_bytes", "peak_gpu_bytes", "budget_bytes", "backend", "seconds"] {
+    for key in [
+        "triangles",
+        "dropped",
+        "blocks",
+        "references",
+        "nodes",
+        "sah",
+        "file_bytes",
+        "peak_gpu_bytes",
+        "budget_bytes",
+        "backend",
+        "seconds",
+    ] {
         assert!(j.get(key).is_some(), "build JSON lacks {key}");
     }
     assert_eq!(j["triangles"], 11_102);
@@ -104,7 +148,8 @@ fn build_info_verify_and_a_corrupted_block() {
     assert_eq!(err.lines().count(), 1, "{err}");
 
     // Unwritable output and bad input: one line, no file.
-    let bad = cli().args(["build", scene.to_str().unwrap(), "-o", "/nonexistent-dir/x.mlbvh"]).output().unwrap();
+    let bad =
+        cli().args(["build", scene.to_str().unwrap(), "-o", "/nonexistent-dir/x.mlbvh"]).output().unwrap();
     assert!(!bad.status.success());
     assert_eq!(String::from_utf8_lossy(&bad.stderr).lines().filter(|l| l.starts_with("mlbvh:")).count(), 1);
     let broken = common::data("bad/IndexOutOfRange.gltf");
@@ -121,12 +166,34 @@ fn trace_writes_a_hit_file_and_refuses_bad_ray_files() {
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("d.mlbvh");
     let scene = common::data("good/dragon_vrip_res4.ply.gz");
-    assert!(cli().args(["build", scene.to_str().unwrap(), "-o", file.to_str().unwrap(), "--backend", "cpu"]).output().unwrap().status.success());
+    assert!(
+        cli()
+            .args(["build", scene.to_str().unwrap(), "-o", file.to_str().unwrap(), "--backend", "cpu"])
+            .output()
+            .unwrap()
+            .status
+            .success()
+    );
     let hits = dir.join("h.bin");
-    let out = cli().args(["trace", file.to_str().unwrap(), "--random", "20000", "-o", hits.to_str().unwrap(), "--json"]).output().unwrap();
+    let out = cli()
+        .args(["trace", file.to_str().unwrap(), "--random", "20000", "-o", hits.to_str().unwrap(), "--json"])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let j = json_of(&out);
-    for key in ["rays", "hits", "mrays_per_s", "records", "records_skipped", "block_uploads", "bytes_read", "bytes_uploaded", "peak_gpu_bytes", "backend", "seconds"] {
+    for key in [
+        "rays",
+        "hits",
+        "mrays_per_s",
+        "records",
+        "records_skipped",
+        "block_uploads",
+        "bytes_read",
+        "bytes_uploaded",
+        "peak_gpu_bytes",
+        "backend",
+        "seconds",
+    ] {
         assert!(j.get(key).is_some(), "trace JSON lacks {key}");
     }
     assert_eq!(j["rays"], 20_000);
@@ -136,16 +203,41 @@ fn trace_writes_a_hit_file_and_refuses_bad_ray_files() {
     assert_eq!(h.iter().filter(|x| x.is_hit()).count() as u64, j["hits"].as_u64().unwrap());
     // The same rays from a ray file give the same hits.
     let f = mlbvh::format::MlbvhFile::open(&file).unwrap();
-    let (lo, hi) = (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
+    let (lo, hi) =
+        (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
     let rays = mlbvh::trace::random_rays(20_000, lo, hi, 1);
     let rays_file = dir.join("r.bin");
     std::fs::write(&rays_file, bytemuck::cast_slice::<mlbvh::trace::Ray, u8>(&rays)).unwrap();
     let hits2 = dir.join("h2.bin");
-    assert!(cli().args(["trace", file.to_str().unwrap(), "--rays", rays_file.to_str().unwrap(), "-o", hits2.to_str().unwrap()]).output().unwrap().status.success());
+    assert!(
+        cli()
+            .args([
+                "trace",
+                file.to_str().unwrap(),
+                "--rays",
+                rays_file.to_str().unwrap(),
+                "-o",
+                hits2.to_str().unwrap()
+            ])
+            .output()
+            .unwrap()
+            .status
+            .success()
+    );
     assert!(std::fs::read(&hits2).unwrap() == bytes);
     // A ray file that is not a whole number of rays: one line, exit 1.
     std::fs::write(&rays_file, [0u8; 33]).unwrap();
-    let bad = cli().args(["trace", file.to_str().unwrap(), "--rays", rays_file.to_str().unwrap(), "-o", hits2.to_str().unwrap()]).output().unwrap();
+    let bad = cli()
+        .args([
+            "trace",
+            file.to_str().unwrap(),
+            "--rays",
+            rays_file.to_str().unwrap(),
+            "-o",
+            hits2.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
     assert!(!bad.status.success());
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("multiple of 32") && err.lines().count() == 1, "{err}");
@@ -158,16 +250,51 @@ fn render_writes_png_and_exr_and_refuses_other_extensions() {
     std::fs::create_dir_all(&dir).unwrap();
     let scene = common::data("good/dragon_vrip_res4.ply.gz");
     let png = dir.join("d.png");
-    let r = cli().args(["render", scene.to_str().unwrap(), "-o", png.to_str().unwrap(), "--width", "64", "--height", "48", "--ao-samples", "2", "--backend", "cpu"]).output().unwrap();
+    let r = cli()
+        .args([
+            "render",
+            scene.to_str().unwrap(),
+            "-o",
+            png.to_str().unwrap(),
+            "--width",
+            "64",
+            "--height",
+            "48",
+            "--ao-samples",
+            "2",
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let bytes = std::fs::read(&png).unwrap();
     assert!(bytes.starts_with(b"\x89PNG"), "not a PNG");
     assert!(dir.join("dragon_vrip_res4.mlbvh").exists(), "the scene is built beside the picture");
     let exr = dir.join("d.exr");
-    let r = cli().args(["render", dir.join("dragon_vrip_res4.mlbvh").to_str().unwrap(), "-o", exr.to_str().unwrap(), "--width", "32", "--height", "24", "--shade", "depth", "--backend", "cpu"]).output().unwrap();
+    let r = cli()
+        .args([
+            "render",
+            dir.join("dragon_vrip_res4.mlbvh").to_str().unwrap(),
+            "-o",
+            exr.to_str().unwrap(),
+            "--width",
+            "32",
+            "--height",
+            "24",
+            "--shade",
+            "depth",
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     assert!(std::fs::read(&exr).unwrap().starts_with(&[0x76, 0x2f, 0x31, 0x01]), "not an EXR");
-    let bad = cli().args(["render", scene.to_str().unwrap(), "-o", dir.join("d.jpg").to_str().unwrap()]).output().unwrap();
+    let bad = cli()
+        .args(["render", scene.to_str().unwrap(), "-o", dir.join("d.jpg").to_str().unwrap()])
+        .output()
+        .unwrap();
     assert!(!bad.status.success());
     assert_eq!(String::from_utf8_lossy(&bad.stderr).lines().filter(|l| l.starts_with("mlbvh:")).count(), 1);
     std::fs::remove_dir_all(&dir).ok();
@@ -185,9 +312,35 @@ fn trace_on_the_gpu_within_the_build_budget_and_refuses_one_too_small() {
     std::fs::create_dir_all(&dir).unwrap();
     let (file, hits) = (dir.join("d.mlbvh"), dir.join("h.bin"));
     let scene = common::data("good/dragon_vrip_res2.ply.gz");
-    let ok = cli().args(["build", scene.to_str().unwrap(), "-o", file.to_str().unwrap(), "--gpu-budget", "4MiB", "--backend", "cpu"]).output().unwrap();
+    let ok = cli()
+        .args([
+            "build",
+            scene.to_str().unwrap(),
+            "-o",
+            file.to_str().unwrap(),
+            "--gpu-budget",
+            "4MiB",
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
-    let args = ["trace", file.to_str().unwrap(), "--random", "300000", "-o", hits.to_str().unwrap(), "--gpu-budget", "4MiB", "--ram-budget", "4MiB", "--backend", "gpu", "--json"];
+    let args = [
+        "trace",
+        file.to_str().unwrap(),
+        "--random",
+        "300000",
+        "-o",
+        hits.to_str().unwrap(),
+        "--gpu-budget",
+        "4MiB",
+        "--ram-budget",
+        "4MiB",
+        "--backend",
+        "gpu",
+        "--json",
+    ];
     let out = cli().args(args).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let j = json_of(&out);
@@ -204,11 +357,44 @@ fn trace_on_the_gpu_within_the_build_budget_and_refuses_one_too_small() {
     // The bunny as one block needs more than 4 MiB.
     let bunny = common::data("good/bunny.obj");
     let one = dir.join("one.mlbvh");
-    assert!(cli().args(["build", bunny.to_str().unwrap(), "-o", one.to_str().unwrap(), "--gpu-budget", "64MiB", "--backend", "cpu"]).output().unwrap().status.success());
-    let bad = cli().args(["trace", one.to_str().unwrap(), "--random", "10", "-o", hits.to_str().unwrap(), "--gpu-budget", "4MiB", "--backend", "gpu"]).output().unwrap();
+    assert!(
+        cli()
+            .args([
+                "build",
+                bunny.to_str().unwrap(),
+                "-o",
+                one.to_str().unwrap(),
+                "--gpu-budget",
+                "64MiB",
+                "--backend",
+                "cpu"
+            ])
+            .output()
+            .unwrap()
+            .status
+            .success()
+    );
+    let bad = cli()
+        .args([
+            "trace",
+            one.to_str().unwrap(),
+            "--random",
+            "10",
+            "-o",
+            hits.to_str().unwrap(),
+            "--gpu-budget",
+            "4MiB",
+            "--backend",
+            "gpu",
+        ])
+        .output()
+        .unwrap();
     assert!(!bad.status.success());
     let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(err.contains("largest block") && err.contains("minimal ray batch") && err.lines().count() == 1, "{err}");
+    assert!(
+        err.contains("largest block") && err.contains("minimal ray batch") && err.lines().count() == 1,
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -221,7 +407,19 @@ fn every_command_refuses_a_truncated_file_with_one_line() {
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.join("d.mlbvh");
     let scene = common::data("good/dragon_vrip_res4.ply.gz");
-    let ok = cli().args(["build", scene.to_str().unwrap(), "-o", file.to_str().unwrap(), "--gpu-budget", "4MiB", "--backend", "cpu"]).output().unwrap();
+    let ok = cli()
+        .args([
+            "build",
+            scene.to_str().unwrap(),
+            "-o",
+            file.to_str().unwrap(),
+            "--gpu-budget",
+            "4MiB",
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     let f = mlbvh::format::MlbvhFile::open(&file).unwrap();
     let last = *f.blocks().last().unwrap();
@@ -238,7 +436,18 @@ fn every_command_refuses_a_truncated_file_with_one_line() {
             &["info", c, "--json"],
             &["verify", c],
             &["trace", c, "--random", "2000", "-o", hits.to_str().unwrap(), "--backend", "cpu"],
-            &["render", c, "-o", png.to_str().unwrap(), "--width", "16", "--height", "12", "--backend", "cpu"],
+            &[
+                "render",
+                c,
+                "-o",
+                png.to_str().unwrap(),
+                "--width",
+                "16",
+                "--height",
+                "12",
+                "--backend",
+                "cpu",
+            ],
         ];
         for args in runs {
             let out = cli().args(args).output().unwrap();
@@ -246,7 +455,10 @@ fn every_command_refuses_a_truncated_file_with_one_line() {
             assert!(!out.status.success(), "{args:?} cut to {len}: exit 0; {err}");
             let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("mlbvh:")).collect();
             assert_eq!(lines.len(), 1, "{args:?} cut to {len}: {err}");
-            assert!(lines[0].starts_with("mlbvh: error: ") && lines[0].contains("truncated"), "{args:?} cut to {len}: {err}");
+            assert!(
+                lines[0].starts_with("mlbvh: error: ") && lines[0].contains("truncated"),
+                "{args:?} cut to {len}: {err}"
+            );
             assert!(!err.contains("panicked"), "{err}");
         }
     }
@@ -275,7 +487,11 @@ fn assert_one_error_line(out: &std::process::Output, what: &str) -> String {
 /// Temporaries of outputs in `dir`: `.NAME.mlbvh-tmp-PID-N`, or the
 /// `NAME.tmp-...` form of older versions.
 fn temporaries(dir: &std::path::Path) -> Vec<String> {
-    std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().to_string()).filter(|n| n.contains(".tmp-") || n.contains(".mlbvh-tmp-")).collect()
+    std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .filter(|n| n.contains(".tmp-") || n.contains(".mlbvh-tmp-"))
+        .collect()
 }
 
 fn build_small(out: &std::path::Path, scene: &str) {
@@ -336,7 +552,11 @@ fn outputs_that_name_an_input_are_refused() {
         assert!(std::fs::read(&scene).unwrap() == scene_bytes, "{}: the scene was changed", args.join(" "));
         assert_eq!(std::fs::read(&rays).unwrap(), [0u8; 64], "{}: the ray file was changed", args.join(" "));
         assert!(std::fs::symlink_metadata(dir.join("soft.mlbvh")).unwrap().file_type().is_symlink());
-        assert!(std::fs::read(dir.join("ClearCoatTest.bin")).unwrap() == buffer, "{}: the glTF buffer was changed", args.join(" "));
+        assert!(
+            std::fs::read(dir.join("ClearCoatTest.bin")).unwrap() == buffer,
+            "{}: the glTF buffer was changed",
+            args.join(" ")
+        );
         assert_eq!(std::fs::read(&temp_named).unwrap(), [0u8; 32], "{}", args.join(" "));
         assert_eq!(temporaries(&dir), vec!["h.bin.tmp-77".to_string()], "{}", args.join(" "));
     }
@@ -359,8 +579,20 @@ fn outputs_that_are_not_regular_files_are_refused() {
     std::os::unix::fs::symlink(dir.join("target.mlbvh"), dir.join("link.mlbvh")).unwrap();
     // A device node can be made only as root; the null device is harmless.
     let dev = dir.join("null.mlbvh");
-    let have_dev = Command::new("mknod").arg(&dev).args(["c", "1", "3"]).stderr(std::process::Stdio::null()).status().is_ok_and(|s| s.success());
-    let mut outs = vec![format!("{d}/fifo.mlbvh"), format!("{d}/folder.mlbvh"), format!("{d}/folder.mlbvh/"), format!("{d}/link.mlbvh"), format!("{d}/new.mlbvh/"), format!("{d}/missing/x.mlbvh")];
+    let have_dev = Command::new("mknod")
+        .arg(&dev)
+        .args(["c", "1", "3"])
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    let mut outs = vec![
+        format!("{d}/fifo.mlbvh"),
+        format!("{d}/folder.mlbvh"),
+        format!("{d}/folder.mlbvh/"),
+        format!("{d}/link.mlbvh"),
+        format!("{d}/new.mlbvh/"),
+        format!("{d}/missing/x.mlbvh"),
+    ];
     if have_dev {
         outs.push(format!("{d}/null.mlbvh"));
     }
@@ -381,11 +613,28 @@ fn outputs_that_are_not_regular_files_are_refused() {
     let file = dir.join("d.mlbvh");
     build_small(&file, "synthetic:500");
     for o in [format!("{d}/fifo.mlbvh"), format!("{d}/folder.mlbvh"), format!("{d}/link.mlbvh")] {
-        let out = cli().args(["trace", file.to_str().unwrap(), "--random", "10", "-o", &o, "--backend", "cpu"]).output().unwrap();
+        let out = cli()
+            .args(["trace", file.to_str().unwrap(), "--random", "10", "-o", &o, "--backend", "cpu"])
+            .output()
+            .unwrap();
         assert_one_error_line(&out, &o);
     }
     std::fs::create_dir(dir.join("folder.png")).unwrap();
-    let out = cli().args(["render", file.to_str().unwrap(), "-o", &format!("{d}/folder.png"), "--width", "8", "--height", "8", "--backend", "cpu"]).output().unwrap();
+    let out = cli()
+        .args([
+            "render",
+            file.to_str().unwrap(),
+            "-o",
+            &format!("{d}/folder.png"),
+            "--width",
+            "8",
+            "--height",
+            "8",
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     assert_one_error_line(&out, "render -o folder.png");
     assert!(std::fs::symlink_metadata(&fifo).unwrap().file_type().is_fifo());
     assert!(dir.join("folder.png").is_dir());
@@ -405,7 +654,20 @@ fn render_does_not_replace_an_mlbvh_it_was_not_given() {
     std::fs::write(&beside, b"precious").unwrap();
     let png = dir.join("b.png");
     let args = |extra: &[&str]| {
-        let mut a = vec!["render", scene.to_str().unwrap(), "-o", png.to_str().unwrap(), "--width", "16", "--height", "12", "--ao-samples", "1", "--backend", "cpu"];
+        let mut a = vec![
+            "render",
+            scene.to_str().unwrap(),
+            "-o",
+            png.to_str().unwrap(),
+            "--width",
+            "16",
+            "--height",
+            "12",
+            "--ao-samples",
+            "1",
+            "--backend",
+            "cpu",
+        ];
         a.extend_from_slice(extra);
         cli().args(a).output().unwrap()
     };
@@ -439,8 +701,25 @@ fn hits_and_pictures_replace_the_old_file_by_rename() {
     build_small(&file, "synthetic:2000");
     for (name, args) in [
         ("h.bin", vec!["trace", file.to_str().unwrap(), "--random", "100", "--backend", "cpu"]),
-        ("p.png", vec!["render", file.to_str().unwrap(), "--width", "8", "--height", "8", "--backend", "cpu"]),
-        ("p.exr", vec!["render", file.to_str().unwrap(), "--width", "8", "--height", "8", "--shade", "depth", "--backend", "cpu"]),
+        (
+            "p.png",
+            vec!["render", file.to_str().unwrap(), "--width", "8", "--height", "8", "--backend", "cpu"],
+        ),
+        (
+            "p.exr",
+            vec![
+                "render",
+                file.to_str().unwrap(),
+                "--width",
+                "8",
+                "--height",
+                "8",
+                "--shade",
+                "depth",
+                "--backend",
+                "cpu",
+            ],
+        ),
     ] {
         let out = dir.join(name);
         std::fs::write(&out, b"old").unwrap();
@@ -475,7 +754,13 @@ fn wait_for_temporary(dir: &std::path::Path, child: &mut std::process::Child) {
 fn a_stopped_build_leaves_no_temporary_file() {
     let dir = scratch("signals");
     let out = dir.join("big.mlbvh");
-    let big = || cli().args(["build", "synthetic:2000000", "-o", out.to_str().unwrap(), "--backend", "cpu"]).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let big = || {
+        cli()
+            .args(["build", "synthetic:2000000", "-o", out.to_str().unwrap(), "--backend", "cpu"])
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    };
     for sig in [libc::SIGTERM, libc::SIGINT, libc::SIGHUP] {
         let mut child = big();
         wait_for_temporary(&dir, &mut child);
@@ -491,11 +776,17 @@ fn a_stopped_build_leaves_no_temporary_file() {
     child.wait().unwrap();
     let left = temporaries(&dir);
     assert_eq!(left.len(), 1, "SIGKILL leaves its temporary");
-    let next = cli().args(["build", "synthetic:1000", "-o", out.to_str().unwrap(), "--backend", "cpu"]).output().unwrap();
+    let next = cli()
+        .args(["build", "synthetic:1000", "-o", out.to_str().unwrap(), "--backend", "cpu"])
+        .output()
+        .unwrap();
     assert!(next.status.success(), "{}", String::from_utf8_lossy(&next.stderr));
     assert_eq!(temporaries(&dir), Vec::<String>::new(), "the next build removes it");
     let err = String::from_utf8_lossy(&next.stderr);
-    assert!(err.lines().any(|l| l == format!("notice: removed stale temporary {}", dir.join(&left[0]).display())), "{err}");
+    assert!(
+        err.lines().any(|l| l == format!("notice: removed stale temporary {}", dir.join(&left[0]).display())),
+        "{err}"
+    );
     assert!(mlbvh::format::MlbvhFile::open(&out).is_ok());
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -532,7 +823,20 @@ fn big_requests_run_in_bounded_memory() {
     let cap = 512 << 20;
     let hits = dir.join("h.bin");
     let n = 12_000_000u64;
-    let out = capped(cap, &["trace", file.to_str().unwrap(), "--random", &n.to_string(), "-o", hits.to_str().unwrap(), "--backend", "cpu", "--json"]);
+    let out = capped(
+        cap,
+        &[
+            "trace",
+            file.to_str().unwrap(),
+            "--random",
+            &n.to_string(),
+            "-o",
+            hits.to_str().unwrap(),
+            "--backend",
+            "cpu",
+            "--json",
+        ],
+    );
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(json_of(&out)["rays"], n);
     assert_eq!(std::fs::metadata(&hits).unwrap().len(), n * 16);
@@ -542,9 +846,30 @@ fn big_requests_run_in_bounded_memory() {
     // the most samples (4096).
     let dragon = dir.join("d.mlbvh");
     build_small(&dragon, common::data("good/dragon_vrip_res4.ply.gz").to_str().unwrap());
-    let out = capped(cap, &["render", dragon.to_str().unwrap(), "-o", png.to_str().unwrap(), "--width", "160", "--height", "120", "--ao-samples", "4096", "--backend", "cpu", "--json"]);
+    let out = capped(
+        cap,
+        &[
+            "render",
+            dragon.to_str().unwrap(),
+            "-o",
+            png.to_str().unwrap(),
+            "--width",
+            "160",
+            "--height",
+            "120",
+            "--ao-samples",
+            "4096",
+            "--backend",
+            "cpu",
+            "--json",
+        ],
+    );
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(json_of(&out)["ao_rays"].as_u64().unwrap() >= 12_000_000, "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(
+        json_of(&out)["ao_rays"].as_u64().unwrap() >= 12_000_000,
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -555,13 +880,48 @@ fn random_rays_in_batches_give_the_same_hits() {
     let file = dir.join("s.mlbvh");
     build_small(&file, "synthetic:5000");
     let f = mlbvh::format::MlbvhFile::open(&file).unwrap();
-    let (lo, hi) = (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
+    let (lo, hi) =
+        (glam::Vec3::from_array(f.header().scene_min), glam::Vec3::from_array(f.header().scene_max));
     let rays = dir.join("r.bin");
-    std::fs::write(&rays, bytemuck::cast_slice::<mlbvh::trace::Ray, u8>(&mlbvh::trace::random_rays(10_000, lo, hi, 7))).unwrap();
+    std::fs::write(
+        &rays,
+        bytemuck::cast_slice::<mlbvh::trace::Ray, u8>(&mlbvh::trace::random_rays(10_000, lo, hi, 7)),
+    )
+    .unwrap();
     let (a, b) = (dir.join("a.bin"), dir.join("b.bin"));
-    let ra = cli().args(["trace", file.to_str().unwrap(), "--random", "10000", "--seed", "7", "--batch", "999", "-o", a.to_str().unwrap(), "--backend", "cpu"]).output().unwrap();
+    let ra = cli()
+        .args([
+            "trace",
+            file.to_str().unwrap(),
+            "--random",
+            "10000",
+            "--seed",
+            "7",
+            "--batch",
+            "999",
+            "-o",
+            a.to_str().unwrap(),
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     assert!(ra.status.success(), "{}", String::from_utf8_lossy(&ra.stderr));
-    let rb = cli().args(["trace", file.to_str().unwrap(), "--rays", rays.to_str().unwrap(), "--batch", "4096", "-o", b.to_str().unwrap(), "--backend", "cpu"]).output().unwrap();
+    let rb = cli()
+        .args([
+            "trace",
+            file.to_str().unwrap(),
+            "--rays",
+            rays.to_str().unwrap(),
+            "--batch",
+            "4096",
+            "-o",
+            b.to_str().unwrap(),
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     assert!(rb.status.success(), "{}", String::from_utf8_lossy(&rb.stderr));
     let ha = std::fs::read(&a).unwrap();
     assert_eq!(ha.len(), 10_000 * 16);
@@ -597,7 +957,10 @@ fn out_of_range_numbers_are_refused_with_one_line() {
         (vec!["build", "synthetic:10:-1", "-o", m], "synthetic:10:-1"),
         (vec!["blocks", "synthetic:4294967296"], "synthetic:4294967296"),
         (vec!["build", "synthetic:1000", "-o", m, "--leaf-size", "0"], "--leaf-size"),
-        (vec!["build", "synthetic:1000", "-o", m, "--gpu-budget", "1MiB", "--backend", "cpu"], "--gpu-budget"),
+        (
+            vec!["build", "synthetic:1000", "-o", m, "--gpu-budget", "1MiB", "--backend", "cpu"],
+            "--gpu-budget",
+        ),
         // A ray "file" that never ends.
         (vec!["trace", f, "--rays", "/dev/zero", "-o", o, "--backend", "cpu"], "device"),
         // 160 TB of hits: refused before tracing, not at the disk's end.
@@ -607,7 +970,23 @@ fn out_of_range_numbers_are_refused_with_one_line() {
         (vec!["render", f, "-o", png, "--width", "100000000"], "width"),
         (vec!["render", f, "-o", png, "--width", "0"], "width"),
         (vec!["render", f, "-o", png, "--ao-samples", "0"], "ao-samples"),
-        (vec!["render", f, "-o", png, "--ao-samples", "4097", "--width", "8", "--height", "8", "--backend", "cpu"], "ao-samples"),
+        (
+            vec![
+                "render",
+                f,
+                "-o",
+                png,
+                "--ao-samples",
+                "4097",
+                "--width",
+                "8",
+                "--height",
+                "8",
+                "--backend",
+                "cpu",
+            ],
+            "ao-samples",
+        ),
         (vec!["render", f, "-o", png, "--camera", "eye=0,0,5,at=0,0,0,fov=nan"], "camera"),
         (vec!["render", f, "-o", png, "--camera", "eye=nan,0,5,at=0,0,0,fov=40"], "camera"),
         (vec!["render", f, "-o", png, "--camera", "eye=1e-30,0,0,at=0,0,0,fov=40"], "camera"),
@@ -619,7 +998,10 @@ fn out_of_range_numbers_are_refused_with_one_line() {
         let err = String::from_utf8_lossy(&out.stderr).to_string();
         assert_eq!(err.lines().count(), 1, "{what}: {err}");
         assert!(err.starts_with("mlbvh: error: ") && err.contains(names), "{what}: {err}");
-        assert!(!mlbvh_out.exists() && !std::path::Path::new(o).exists() && !std::path::Path::new(png).exists(), "{what} wrote a file");
+        assert!(
+            !mlbvh_out.exists() && !std::path::Path::new(o).exists() && !std::path::Path::new(png).exists(),
+            "{what} wrote a file"
+        );
     }
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -663,17 +1045,34 @@ fn usage_errors_are_one_line_and_help_is_whole() {
 /// second run replaces the two files it names and nothing else.
 #[test]
 fn the_readme_command_runs_twice() {
-    let readme = std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
-    let line = readme.lines().find(|l| l.starts_with("cargo run --release --example mlbvh -- render ")).expect("the README's render command");
+    let readme =
+        std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("README.md")).unwrap();
+    let line = readme
+        .lines()
+        .find(|l| l.starts_with("cargo run --release --example mlbvh -- render "))
+        .expect("the README's render command");
     let args: Vec<&str> = line.split_once(" -- ").unwrap().1.split_whitespace().collect();
     let dir = scratch("readme");
     let small = common::data("good/dragon_vrip_res4.ply.gz");
-    let args: Vec<String> = args.iter().map(|a| if a.starts_with("tests/data/") { small.to_str().unwrap().to_string() } else { a.to_string() }).collect();
+    let args: Vec<String> =
+        args.iter()
+            .map(|a| {
+                if a.starts_with("tests/data/") { small.to_str().unwrap().to_string() } else { a.to_string() }
+            })
+            .collect();
     for run in 0..2 {
-        let out = cli().current_dir(&dir).args(&args).args(["--backend", "cpu", "--width", "64", "--height", "48"]).output().unwrap();
+        let out = cli()
+            .current_dir(&dir)
+            .args(&args)
+            .args(["--backend", "cpu", "--width", "64", "--height", "48"])
+            .output()
+            .unwrap();
         assert!(out.status.success(), "run {run}: {}", String::from_utf8_lossy(&out.stderr));
     }
-    let mut made: Vec<String> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    let mut made: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
     made.sort();
     assert_eq!(made, ["dragon.mlbvh", "dragon.png"], "the command wrote other files");
     std::fs::remove_dir_all(&dir).ok();
@@ -684,7 +1083,9 @@ fn the_readme_command_runs_twice() {
 
 /// The ClearCoat glTF's JSON with its one buffer's `uri` set to `uri`.
 fn clearcoat_json(uri: &str) -> Vec<u8> {
-    let mut j: serde_json::Value = serde_json::from_slice(&std::fs::read(common::data("good/clearcoat/ClearCoatTest.gltf")).unwrap()).unwrap();
+    let mut j: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(common::data("good/clearcoat/ClearCoatTest.gltf")).unwrap())
+            .unwrap();
     j["buffers"][0]["uri"] = serde_json::Value::String(uri.into());
     serde_json::to_vec(&j).unwrap()
 }
@@ -738,11 +1139,13 @@ fn outputs_that_are_a_gltf_buffer_as_loaded_are_refused() {
         r.extend(small.iter().map(|s| s.to_string()));
         cases.push(r);
     }
-    let mut r = vec!["render".into(), p("png.glb"), "-o".into(), p("buf.png"), "--mlbvh".into(), p("x.mlbvh")];
+    let mut r =
+        vec!["render".into(), p("png.glb"), "-o".into(), p("buf.png"), "--mlbvh".into(), p("x.mlbvh")];
     r.extend(small.iter().map(|s| s.to_string()));
     cases.push(r);
     // The scenes do load: each buffer is read (and so refused as an output).
-    let ok = cli().args(["build", &p("scene.glb"), "-o", &p("ok.mlbvh"), "--backend", "cpu"]).output().unwrap();
+    let ok =
+        cli().args(["build", &p("scene.glb"), "-o", &p("ok.mlbvh"), "--backend", "cpu"]).output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     std::fs::remove_file(dir.join("ok.mlbvh")).unwrap();
     for args in &cases {
@@ -783,7 +1186,8 @@ fn a_gzip_bomb_gltf_fails_quickly_in_bounded_memory() {
     std::fs::write(&path, &bomb).unwrap();
     let out = dir.join("o.mlbvh");
     let t = std::time::Instant::now();
-    let r = capped(1 << 30, &["build", path.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "cpu"]);
+    let r =
+        capped(1 << 30, &["build", path.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "cpu"]);
     let secs = t.elapsed().as_secs_f64();
     let err = assert_one_error_line(&r, "build bomb.gltf.gz");
     assert!(err.contains("gzip"), "{err}");
@@ -804,12 +1208,24 @@ fn max_triangles_caps_every_scene_load() {
     let bunny = common::data("good/bunny.obj");
     let gltf = common::data("good/clearcoat/ClearCoatTest.gltf");
     let cases: Vec<(Vec<&str>, Vec<&str>)> = vec![
-        (vec!["build", "synthetic:1000", "-o", &m, "--max-triangles", "999"], vec!["1000", "999", "--max-triangles"]),
+        (
+            vec!["build", "synthetic:1000", "-o", &m, "--max-triangles", "999"],
+            vec!["1000", "999", "--max-triangles"],
+        ),
         (vec!["blocks", "synthetic:1000", "--max-triangles", "10"], vec!["1000", "10", "--max-triangles"]),
-        (vec!["render", "synthetic:1000", "-o", &png, "--max-triangles", "10"], vec!["1000", "10", "--max-triangles"]),
-        (vec!["build", bunny.to_str().unwrap(), "-o", &m, "--max-triangles", "100"], vec!["100", "--max-triangles"]),
+        (
+            vec!["render", "synthetic:1000", "-o", &png, "--max-triangles", "10"],
+            vec!["1000", "10", "--max-triangles"],
+        ),
+        (
+            vec!["build", bunny.to_str().unwrap(), "-o", &m, "--max-triangles", "100"],
+            vec!["100", "--max-triangles"],
+        ),
         (vec!["blocks", gltf.to_str().unwrap(), "--max-triangles", "10"], vec!["10", "--max-triangles"]),
-        (vec!["render", gltf.to_str().unwrap(), "-o", &png, "--max-triangles", "10"], vec!["10", "--max-triangles"]),
+        (
+            vec!["render", gltf.to_str().unwrap(), "-o", &png, "--max-triangles", "10"],
+            vec!["10", "--max-triangles"],
+        ),
         (vec!["build", "synthetic:10", "-o", &m, "--max-triangles", "0"], vec!["--max-triangles"]),
         (vec!["build", "synthetic:10", "-o", &m, "--max-triangles", "4294967296"], vec!["--max-triangles"]),
     ];
@@ -820,10 +1236,16 @@ fn max_triangles_caps_every_scene_load() {
         for n in names {
             assert!(err.contains(n), "{what}: {n:?} not in {err}");
         }
-        assert!(!std::path::Path::new(&m).exists() && !std::path::Path::new(&png).exists(), "{what} wrote a file");
+        assert!(
+            !std::path::Path::new(&m).exists() && !std::path::Path::new(&png).exists(),
+            "{what} wrote a file"
+        );
     }
     // Within the cap: loads.
-    let ok = cli().args(["build", "synthetic:1000", "-o", &m, "--max-triangles", "1000", "--backend", "cpu"]).output().unwrap();
+    let ok = cli()
+        .args(["build", "synthetic:1000", "-o", &m, "--max-triangles", "1000", "--backend", "cpu"])
+        .output()
+        .unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     std::fs::remove_file(&m).unwrap();
     // A few hundred bytes asking for 2^32 - 1 triangles (one primitive of
@@ -844,7 +1266,11 @@ fn max_triangles_caps_every_scene_load() {
     let path = dir.join("tiny.gltf");
     std::fs::write(&path, &tiny).unwrap();
     let meminfo = std::fs::read_to_string("/proc/meminfo").unwrap_or_default();
-    let mem_kib: u64 = meminfo.lines().find_map(|l| l.strip_prefix("MemTotal:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok()).unwrap_or(0);
+    let mem_kib: u64 = meminfo
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(0);
     if mem_kib > 0 && mem_kib < (256 << 20) {
         let out = capped(2 << 30, &["build", path.to_str().unwrap(), "-o", &m, "--backend", "cpu"]);
         let err = assert_one_error_line(&out, "build tiny.gltf");
@@ -862,7 +1288,23 @@ fn max_triangles_caps_every_scene_load() {
 fn render_takes_a_synthetic_scene() {
     let dir = scratch("render-synth");
     let png = dir.join("s.png");
-    let r = cli().args(["render", "synthetic:2000", "-o", png.to_str().unwrap(), "--width", "16", "--height", "12", "--ao-samples", "1", "--backend", "cpu"]).output().unwrap();
+    let r = cli()
+        .args([
+            "render",
+            "synthetic:2000",
+            "-o",
+            png.to_str().unwrap(),
+            "--width",
+            "16",
+            "--height",
+            "12",
+            "--ao-samples",
+            "1",
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     assert!(std::fs::read(&png).unwrap().starts_with(b"\x89PNG"));
     assert!(mlbvh::format::MlbvhFile::open(dir.join("synthetic-2000.mlbvh")).is_ok());
@@ -878,7 +1320,12 @@ fn a_file_system_of_unknown_size_is_not_full() {
     let dir = scratch("sizeless");
     let mnt = dir.join("mnt");
     std::fs::create_dir(&mnt).unwrap();
-    let mounted = Command::new("mount").args(["-t", "tmpfs", "-o", "size=0", "tmpfs"]).arg(&mnt).stderr(std::process::Stdio::null()).status().is_ok_and(|s| s.success());
+    let mounted = Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=0", "tmpfs"])
+        .arg(&mnt)
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
     if !mounted {
         eprintln!("SKIPPED a_file_system_of_unknown_size_is_not_full (cannot mount a tmpfs)");
         std::fs::remove_dir_all(&dir).ok();
@@ -887,7 +1334,19 @@ fn a_file_system_of_unknown_size_is_not_full() {
     let file = dir.join("s.mlbvh");
     build_small(&file, "synthetic:1000");
     let hits = mnt.join("h.bin");
-    let r = cli().args(["trace", file.to_str().unwrap(), "--random", "1000", "-o", hits.to_str().unwrap(), "--backend", "cpu"]).output().unwrap();
+    let r = cli()
+        .args([
+            "trace",
+            file.to_str().unwrap(),
+            "--random",
+            "1000",
+            "-o",
+            hits.to_str().unwrap(),
+            "--backend",
+            "cpu",
+        ])
+        .output()
+        .unwrap();
     let ok = r.status.success();
     let len = std::fs::metadata(&hits).map(|m| m.len()).ok();
     Command::new("umount").arg(&mnt).status().unwrap();
@@ -907,10 +1366,14 @@ fn removed_stale_temporaries_are_named() {
     std::fs::write(&legacy, vec![0u8; 8192]).unwrap();
     let user = dir.join("o.mlbvh.tmp-2024-06");
     std::fs::write(&user, b"my notes").unwrap();
-    let r = cli().args(["build", "synthetic:1000", "-o", out.to_str().unwrap(), "--backend", "cpu"]).output().unwrap();
+    let r = cli()
+        .args(["build", "synthetic:1000", "-o", out.to_str().unwrap(), "--backend", "cpu"])
+        .output()
+        .unwrap();
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let err = String::from_utf8_lossy(&r.stderr);
-    let notices: Vec<&str> = err.lines().filter(|l| l.starts_with("notice: removed stale temporary")).collect();
+    let notices: Vec<&str> =
+        err.lines().filter(|l| l.starts_with("notice: removed stale temporary")).collect();
     assert_eq!(notices, [format!("notice: removed stale temporary {}", legacy.display())], "{err}");
     assert!(!legacy.exists());
     assert_eq!(std::fs::read(&user).unwrap(), b"my notes");
@@ -922,7 +1385,11 @@ fn grid_ply(path: &std::path::Path, q: u32) {
     let mut v = format!("ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nelement face {}\nproperty list uchar int vertex_indices\nend_header\n", (q + 1) * (q + 1), 2 * q * q).into_bytes();
     for j in 0..=q {
         for i in 0..=q {
-            for c in [i as f32 / q as f32, j as f32 / q as f32, 0.05 * (i as f32 * 0.1).sin() * (j as f32 * 0.13).cos()] {
+            for c in [
+                i as f32 / q as f32,
+                j as f32 / q as f32,
+                0.05 * (i as f32 * 0.1).sin() * (j as f32 * 0.13).cos(),
+            ] {
                 v.extend_from_slice(&c.to_le_bytes());
             }
         }
@@ -965,7 +1432,20 @@ fn a_stopped_trace_or_render_leaves_no_temporary_file() {
     let file = dir.join("s.mlbvh");
     build_small(&file, "synthetic:1000");
     let hits = dir.join("h.bin");
-    let mut child = cli().args(["trace", file.to_str().unwrap(), "--random", "400000000", "-o", hits.to_str().unwrap(), "--backend", "cpu"]).stderr(Stdio::piped()).spawn().unwrap();
+    let mut child = cli()
+        .args([
+            "trace",
+            file.to_str().unwrap(),
+            "--random",
+            "400000000",
+            "-o",
+            hits.to_str().unwrap(),
+            "--backend",
+            "cpu",
+        ])
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     wait_for_temporary(&dir, &mut child);
     let line = stop(child, libc::SIGTERM);
     assert_eq!(temporaries(&dir), Vec::<String>::new(), "trace: {line}");
@@ -976,7 +1456,22 @@ fn a_stopped_trace_or_render_leaves_no_temporary_file() {
     grid_ply(&scene, 700);
     let png = dir.join("g.png");
     let built = dir.join("grid.mlbvh");
-    let render = |scene: &std::path::Path| cli().args(["render", scene.to_str().unwrap(), "-o", png.to_str().unwrap(), "--ao-samples", "4096", "--backend", "cpu"]).stderr(Stdio::piped()).spawn().unwrap();
+    let render = |scene: &std::path::Path| {
+        cli()
+            .args([
+                "render",
+                scene.to_str().unwrap(),
+                "-o",
+                png.to_str().unwrap(),
+                "--ao-samples",
+                "4096",
+                "--backend",
+                "cpu",
+            ])
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
     let mut child = render(&scene);
     let t = std::time::Instant::now();
     while temporaries(&dir).len() < 2 {

@@ -18,7 +18,10 @@ fn tmp(name: &str) -> PathBuf {
 
 fn small_build(name: &str) -> (PathBuf, Vec<u8>) {
     let soup = Soup::new(60_000, 4);
-    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    let options = BuildOptions {
+        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
+        ..Default::default()
+    };
     let out = tmp(name);
     let r = build_file(&Device::Cpu, &soup, &options, &out, &NoProgress).unwrap();
     assert!(r.blocks >= 4, "want several blocks, got {}", r.blocks);
@@ -107,7 +110,13 @@ fn a_flipped_byte_in_a_block_names_that_block() {
 #[test]
 fn bad_output_and_empty_scene_leave_no_file() {
     let soup = Soup::new(100, 1);
-    let r = build_file(&Device::Cpu, &soup, &BuildOptions::default(), std::path::Path::new("/nonexistent-dir/x.mlbvh"), &NoProgress);
+    let r = build_file(
+        &Device::Cpu,
+        &soup,
+        &BuildOptions::default(),
+        std::path::Path::new("/nonexistent-dir/x.mlbvh"),
+        &NoProgress,
+    );
     assert!(matches!(r, Err(Error::Io { .. })), "{r:?}");
     let empty = Soup::new(0, 1);
     // Its own folder: other tests write beside `tmp()` at the same time.
@@ -116,7 +125,10 @@ fn bad_output_and_empty_scene_leave_no_file() {
     let out = dir.join("empty.mlbvh");
     assert!(build_file(&Device::Cpu, &empty, &BuildOptions::default(), &out, &NoProgress).is_err());
     assert!(!out.exists());
-    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("tmp-")), "temporary file left behind");
+    assert!(
+        std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("tmp-")),
+        "temporary file left behind"
+    );
 }
 
 /// The MLBVH, read as one tree, against obvhs `medium_build()` over the
@@ -124,26 +136,35 @@ fn bad_output_and_empty_scene_leave_no_file() {
 #[test]
 fn mlbvh_sah_beats_obvhs_medium_on_the_dragon() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
-    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    let options = BuildOptions {
+        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
+        ..Default::default()
+    };
     let out = tmp("dragon.mlbvh");
     let r = build_file(&Device::Cpu, &scene, &options, &out, &NoProgress).unwrap();
     assert!(r.blocks >= 8, "{} blocks", r.blocks);
     let mut tris = Vec::new();
-    scene.for_each_chunk(&mut |c| {
-        tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
-            v0: glam::Vec3A::from_array(t.v[0]),
-            v1: glam::Vec3A::from_array(t.v[1]),
-            v2: glam::Vec3A::from_array(t.v[2]),
-        }));
-        Ok(())
-    })
-    .unwrap();
+    scene
+        .for_each_chunk(&mut |c| {
+            tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
+                v0: glam::Vec3A::from_array(t.v[0]),
+                v1: glam::Vec3A::from_array(t.v[1]),
+                v2: glam::Vec3A::from_array(t.v[2]),
+            }));
+            Ok(())
+        })
+        .unwrap();
     let mut d = std::time::Duration::ZERO;
     let b = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut d);
     let nodes: Vec<mlbvh::bvh::Node> = b
         .nodes
         .iter()
-        .map(|n| mlbvh::bvh::Node { min: n.aabb.min.to_array(), first: 0, max: n.aabb.max.to_array(), count: n.prim_count })
+        .map(|n| mlbvh::bvh::Node {
+            min: n.aabb.min.to_array(),
+            first: 0,
+            max: n.aabb.max.to_array(),
+            count: n.prim_count,
+        })
         .collect();
     let theirs = mlbvh::bvh::sah(&nodes);
     assert!(r.sah <= theirs, "MLBVH SAH {} vs obvhs medium {theirs}", r.sah);
@@ -158,9 +179,15 @@ fn mlbvh_sah_beats_obvhs_medium_on_the_dragon() {
 fn gpu_build_writes_the_cpu_file_within_budget() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     for budget in [16u64 << 20, 64 << 20, 512 << 20] {
-        let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: budget, ..Default::default() }) else { return };
+        let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: budget, ..Default::default() })
+        else {
+            return;
+        };
         let gpu = Device::Gpu(Box::new(ctx));
-        let options = BuildOptions { blocks: BlockOptions { gpu_budget: budget, ..Default::default() }, ..Default::default() };
+        let options = BuildOptions {
+            blocks: BlockOptions { gpu_budget: budget, ..Default::default() },
+            ..Default::default()
+        };
         let (a, b) = (tmp(&format!("gpu-{budget}.mlbvh")), tmp(&format!("cpu-{budget}.mlbvh")));
         let rg = build_file(&gpu, &scene, &options, &a, &NoProgress).unwrap();
         let first = std::fs::read(&a).unwrap();
@@ -265,7 +292,9 @@ fn read_block_refuses_trees_a_tracer_cannot_walk() {
     let mut run = |name: &str, bad: Vec<u8>| {
         let f = open_bytes("tree-bad.mlbvh", &bad).unwrap();
         match f.read_block(1) {
-            Err(Error::CorruptBlock { block: 1, what, .. }) => assert!(!what.contains('\n'), "{name}: {what}"),
+            Err(Error::CorruptBlock { block: 1, what, .. }) => {
+                assert!(!what.contains('\n'), "{name}: {what}")
+            }
             Err(e) => panic!("{name}: {e}"),
             Ok(_) => return accepted.push(name.to_string()),
         }
@@ -274,9 +303,15 @@ fn read_block_refuses_trees_a_tracer_cannot_walk() {
         let (lo, hi) = (glam::Vec3::from_array(e.min), glam::Vec3::from_array(e.max));
         let rays = common::camera_rays(16, 16, lo, hi);
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            mlbvh::trace::Tracer::new(&f, &Device::Cpu, Default::default()).unwrap().trace(&rays, mlbvh::trace::Query::Closest).map(|_| ())
+            mlbvh::trace::Tracer::new(&f, &Device::Cpu, Default::default())
+                .unwrap()
+                .trace(&rays, mlbvh::trace::Query::Closest)
+                .map(|_| ())
         }));
-        assert!(matches!(r, Ok(Err(Error::CorruptBlock { block: 1, .. }))), "{name}: the CPU tracer gave {r:?}");
+        assert!(
+            matches!(r, Ok(Err(Error::CorruptBlock { block: 1, .. }))),
+            "{name}: the CPU tracer gave {r:?}"
+        );
     };
     for (name, edit) in cases {
         let mut p = Parts::of(&bytes);
@@ -312,7 +347,10 @@ fn unique_slot(t: &[BlockTriangle]) -> usize {
 fn verify_checks_every_field_against_the_others() {
     // The dragon, for spatial splits (the soup has none), in two blocks.
     let scene = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
-    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    let options = BuildOptions {
+        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
+        ..Default::default()
+    };
     let out = tmp("fields.mlbvh");
     let r = build_file(&Device::Cpu, &scene, &options, &out, &NoProgress).unwrap();
     assert!(r.blocks >= 2, "{} blocks", r.blocks);
@@ -568,7 +606,10 @@ fn writer_refuses_folders_special_files_and_links() {
     assert!(std::fs::symlink_metadata(&fifo).unwrap().file_type().is_fifo());
     assert!(dir.join("folder.mlbvh").is_dir());
     assert_eq!(std::fs::read(dir.join("link.mlbvh")).unwrap(), b"precious");
-    assert!(std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("tmp-")), "temporary left");
+    assert!(
+        std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("tmp-")),
+        "temporary left"
+    );
     // A regular file is replaced.
     std::fs::write(dir.join("old.mlbvh"), b"old").unwrap();
     empty_commit(&dir.join("old.mlbvh")).unwrap();
@@ -597,12 +638,15 @@ fn stale_temporaries_of_the_same_output_are_removed() {
         std::fs::write(s, bytes).unwrap();
     }
     let live = [dir.join(".out.mlbvh.mlbvh-tmp-4343-0"), dir.join("out.mlbvh.tmp-4343")];
-    let held: Vec<std::fs::File> = live.iter().map(|l| {
-        std::fs::write(l, &magic).unwrap();
-        let f = std::fs::File::open(l).unwrap();
-        f.lock().unwrap();
-        f
-    }).collect();
+    let held: Vec<std::fs::File> = live
+        .iter()
+        .map(|l| {
+            std::fs::write(l, &magic).unwrap();
+            let f = std::fs::File::open(l).unwrap();
+            f.lock().unwrap();
+            f
+        })
+        .collect();
     let keep = [
         dir.join("out.mlbvh.tmp-notes"),
         dir.join("out.mlbvh.tmp-"),

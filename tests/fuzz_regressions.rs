@@ -13,7 +13,8 @@ fn replay(target: &str, run: fn(&[u8])) {
     let mut n = 0;
     for dir in [root.join("tests/data/fuzz").join(target), root.join("fuzz/corpus").join(target)] {
         let Ok(entries) = std::fs::read_dir(&dir) else { continue };
-        let mut files: Vec<_> = entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_file()).collect();
+        let mut files: Vec<_> =
+            entries.filter_map(|e| e.ok()).map(|e| e.path()).filter(|p| p.is_file()).collect();
         files.sort();
         for f in files {
             let bytes = std::fs::read(&f).unwrap();

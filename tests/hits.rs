@@ -65,21 +65,26 @@ fn trace(top: &[Node], blocks: &[BlockData], o: Vec3, d: Vec3) -> (f32, u32) {
 fn closest_hits_equal_obvhs_for_100k_random_rays() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     let out = std::env::temp_dir().join(format!("mlbvh-hits-{}.mlbvh", std::process::id()));
-    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    let options = BuildOptions {
+        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
+        ..Default::default()
+    };
     build_file(&Device::Cpu, &scene, &options, &out, &NoProgress).unwrap();
     let f = MlbvhFile::open(&out).unwrap();
     let blocks: Vec<BlockData> = (0..f.header().blocks).map(|i| f.read_block(i).unwrap()).collect();
     assert!(blocks.len() >= 8);
 
     let (mut tris, mut ids) = (Vec::new(), Vec::new());
-    scene.for_each_chunk(&mut |c| {
-        tris.extend(c.triangles.iter().map(|t| otri([t.vertex(0), t.vertex(1), t.vertex(2)])));
-        ids.extend_from_slice(c.ids);
-        Ok(())
-    })
-    .unwrap();
+    scene
+        .for_each_chunk(&mut |c| {
+            tris.extend(c.triangles.iter().map(|t| otri([t.vertex(0), t.vertex(1), t.vertex(2)])));
+            ids.extend_from_slice(c.ids);
+            Ok(())
+        })
+        .unwrap();
     let mut d = std::time::Duration::ZERO;
-    let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut d);
+    let bvh =
+        obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut d);
 
     let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
     let ext = hi - lo;
@@ -99,7 +104,11 @@ fn closest_hits_equal_obvhs_for_100k_random_rays() {
         let mut hit = obvhs::ray::RayHit::none();
         let ray = Ray::new(Vec3A::from(o), Vec3A::from(dir), 0.0, f32::INFINITY);
         bvh.ray_traverse(ray, &mut hit, |ray, i| tris[bvh.primitive_indices[i] as usize].intersect(ray));
-        let theirs = if hit.t < f32::INFINITY { (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize]) } else { (f32::INFINITY, u32::MAX) };
+        let theirs = if hit.t < f32::INFINITY {
+            (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize])
+        } else {
+            (f32::INFINITY, u32::MAX)
+        };
         assert_eq!(mine.0, theirs.0, "distance differs: ray from {o} along {dir}");
         if mine.1 != theirs.1 {
             ties += 1; // same t, another triangle: a shared edge or vertex

@@ -81,11 +81,15 @@ fn mlbvh_with_checksums_recomputed_never_panics_or_hangs() {
     std::fs::create_dir_all(&dir).unwrap();
     let src = dir.join("soup.mlbvh");
     let soup = mlbvh::scene::synthetic::Soup::new(30_000, 7);
-    let options = BuildOptions { blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() }, ..Default::default() };
+    let options = BuildOptions {
+        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
+        ..Default::default()
+    };
     build_file(&Device::Cpu, &soup, &options, &src, &NoProgress).unwrap();
     let bytes = std::fs::read(&src).unwrap();
     let whole = parts::Parts::of(&bytes);
-    let (lo, hi) = (glam::Vec3::from_array(whole.header.scene_min), glam::Vec3::from_array(whole.header.scene_max));
+    let (lo, hi) =
+        (glam::Vec3::from_array(whole.header.scene_min), glam::Vec3::from_array(whole.header.scene_max));
     let rays = common::camera_rays(40, 30, lo, hi);
     let table_end = 256 + 32 * whole.header.top_nodes as usize + 64 * whole.header.blocks as usize;
     let mut rng = XorShift(0x6d6c6276);
@@ -110,7 +114,9 @@ fn mlbvh_with_checksums_recomputed_never_panics_or_hangs() {
             let r = std::panic::catch_unwind(|| {
                 let f = mlbvh::format::MlbvhFile::open(&path)?;
                 let v = f.verify();
-                let t = mlbvh::trace::Tracer::new(&f, &Device::Cpu, Default::default())?.trace(&rays, mlbvh::trace::Query::Closest).map(|_| ());
+                let t = mlbvh::trace::Tracer::new(&f, &Device::Cpu, Default::default())?
+                    .trace(&rays, mlbvh::trace::Query::Closest)
+                    .map(|_| ());
                 v.and(t)
             });
             let _ = tx.send(r.map_err(|_| ()).map(|r| r.err().map(|e| e.to_string())));

@@ -10,7 +10,8 @@ use mlbvh::scene::synthetic::Soup;
 use mlbvh::{GpuOptions, Scene, SceneBuilder, TriangleSource};
 
 fn gpu_device(budget: u64) -> Option<Device> {
-    common::gpu_with(GpuOptions { budget_bytes: budget, max_binding_bytes: None, ..Default::default() }).map(|c| Device::Gpu(Box::new(c)))
+    common::gpu_with(GpuOptions { budget_bytes: budget, max_binding_bytes: None, ..Default::default() })
+        .map(|c| Device::Gpu(Box::new(c)))
 }
 
 /// Blocks are consecutive, cover every kept triangle exactly once and fit.
@@ -27,11 +28,12 @@ fn check_blocks(r: &Blocked, source: &dyn TriangleSource, options: &BlockOptions
     let mut ids = r.ids.clone();
     ids.sort_unstable();
     let mut want = Vec::new();
-    source.for_each_chunk(&mut |c| {
-        want.extend_from_slice(c.ids);
-        Ok(())
-    })
-    .unwrap();
+    source
+        .for_each_chunk(&mut |c| {
+            want.extend_from_slice(c.ids);
+            Ok(())
+        })
+        .unwrap();
     assert!(ids == want, "sorted ids are not a permutation of the scene's ids");
     assert!(r.keys.windows(2).all(|w| w[0] <= w[1]), "keys not sorted");
 }
@@ -109,12 +111,21 @@ fn pathological_inputs_gpu_equals_cpu() {
         // Every centroid equal: no prefix can cut them; blocks split by count.
         ("all equal", scene_of((0..n).map(|_| t(Vec3::splat(3.0), 1.0)))),
         ("on a line", scene_of((0..n).map(|i| t(Vec3::new(i as f32 * 0.01, 5.0, 5.0), 0.001)))),
-        ("huge", scene_of((0..n).map(|i| {
-            let s = if i % 2 == 0 { 1.0 } else { -1.0 };
-            t(Vec3::new(s * 3.0e38, (i as f32) * 1e33, -2.0e38), 1e37)
-        }))),
-        ("tiny", scene_of((0..n).map(|i| t(Vec3::new(i as f32 * 1e-30, 1e-38, (i % 7) as f32 * 3e-39), 1e-31)))),
-        ("mixed scales", scene_of((0..n).map(|i| t(Vec3::splat(if i % 3 == 0 { 1e30 } else { i as f32 * 1e-3 }), 1e-2)))),
+        (
+            "huge",
+            scene_of((0..n).map(|i| {
+                let s = if i % 2 == 0 { 1.0 } else { -1.0 };
+                t(Vec3::new(s * 3.0e38, (i as f32) * 1e33, -2.0e38), 1e37)
+            })),
+        ),
+        (
+            "tiny",
+            scene_of((0..n).map(|i| t(Vec3::new(i as f32 * 1e-30, 1e-38, (i % 7) as f32 * 3e-39), 1e-31))),
+        ),
+        (
+            "mixed scales",
+            scene_of((0..n).map(|i| t(Vec3::splat(if i % 3 == 0 { 1e30 } else { i as f32 * 1e-3 }), 1e-2))),
+        ),
     ];
     for (name, scene) in &cases {
         for budget in [4 << 20, 64 << 20] {
@@ -150,6 +161,7 @@ fn non_finite_and_degenerate_triangles_are_dropped_and_counted() {
 #[test]
 fn budget_below_minimum_is_an_error() {
     let soup = Soup::new(10, 1);
-    let e = block_scene(&Device::Cpu, &soup, &BlockOptions { gpu_budget: 1 << 20, ..Default::default() }).unwrap_err();
+    let e = block_scene(&Device::Cpu, &soup, &BlockOptions { gpu_budget: 1 << 20, ..Default::default() })
+        .unwrap_err();
     assert!(e.to_string().contains("gpu budget"), "{e}");
 }

@@ -25,14 +25,23 @@ fn load(file: &str) -> (Vec<Triangle>, Vec<u32>) {
 fn obvhs_sah(tris: &[Triangle]) -> f64 {
     let o: Vec<obvhs::triangle::Triangle> = tris
         .iter()
-        .map(|t| obvhs::triangle::Triangle { v0: Vec3A::from_array(t.v[0]), v1: Vec3A::from_array(t.v[1]), v2: Vec3A::from_array(t.v[2]) })
+        .map(|t| obvhs::triangle::Triangle {
+            v0: Vec3A::from_array(t.v[0]),
+            v1: Vec3A::from_array(t.v[1]),
+            v2: Vec3A::from_array(t.v[2]),
+        })
         .collect();
     let mut d = std::time::Duration::ZERO;
     let b = obvhs::bvh2::builder::build_bvh2_from_tris(&o, obvhs::BvhBuildParams::medium_build(), &mut d);
     let nodes: Vec<Node> = b
         .nodes
         .iter()
-        .map(|n| Node { min: n.aabb.min.to_array(), first: 0, max: n.aabb.max.to_array(), count: n.prim_count })
+        .map(|n| Node {
+            min: n.aabb.min.to_array(),
+            first: 0,
+            max: n.aabb.max.to_array(),
+            count: n.prim_count,
+        })
         .collect();
     bvh::sah(&nodes)
 }
@@ -44,10 +53,16 @@ fn sbvh_is_valid_deterministic_and_beats_obvhs_medium() {
         let opt = SbvhOptions::default();
         let a = build_cpu(&tris, &ids, &opt);
         let stats = bvh::validate(&a.nodes, &a.tris, Some(&ids)).unwrap_or_else(|e| panic!("{file}: {e}"));
-        assert!(stats.references as f64 <= tris.len() as f64 * opt.split_budget as f64 + 1.0, "{file}: split budget");
+        assert!(
+            stats.references as f64 <= tris.len() as f64 * opt.split_budget as f64 + 1.0,
+            "{file}: split budget"
+        );
         assert!(stats.max_leaf_size <= opt.max_leaf as usize);
         let b = build_cpu(&tris, &ids, &opt);
-        assert!(bytemuck::cast_slice::<Node, u8>(&a.nodes) == bytemuck::cast_slice::<Node, u8>(&b.nodes), "{file}: nodes differ between runs");
+        assert!(
+            bytemuck::cast_slice::<Node, u8>(&a.nodes) == bytemuck::cast_slice::<Node, u8>(&b.nodes),
+            "{file}: nodes differ between runs"
+        );
         assert!(a.tris == b.tris, "{file}: triangles differ between runs");
         let theirs = obvhs_sah(&tris);
         assert!(stats.sah <= theirs, "{file}: SAH {} worse than obvhs medium {theirs}", stats.sah);
@@ -76,7 +91,15 @@ fn pathological_blocks_build_valid_trees() {
         (0..5000).map(|i| tri(Vec3::new(i as f32, 0.0, 0.0), 0.5)).collect(),
         (0..3000).map(|i| tri(Vec3::new((i % 3) as f32 * 3e37, 1e-30 * i as f32, -2e38), 1e36)).collect(),
         // Long thin triangles across the whole block: spatial splits pay.
-        (0..2000).map(|i| Triangle::new(Vec3::new(0.0, i as f32, 0.0), Vec3::new(1000.0, i as f32 + 0.5, 0.0), Vec3::new(500.0, i as f32, 1.0))).collect(),
+        (0..2000)
+            .map(|i| {
+                Triangle::new(
+                    Vec3::new(0.0, i as f32, 0.0),
+                    Vec3::new(1000.0, i as f32 + 0.5, 0.0),
+                    Vec3::new(500.0, i as f32, 1.0),
+                )
+            })
+            .collect(),
     ];
     for (k, tris) in cases.iter().enumerate() {
         let ids: Vec<u32> = (0..tris.len() as u32).collect();
@@ -107,21 +130,33 @@ fn validate_finds_broken_trees() {
 /// (so SAH equal, well inside 1%), and byte-identical run to run.
 #[test]
 fn gpu_sbvh_equals_cpu_twin() {
-    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 512 << 20, ..Default::default() }) else { return };
+    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 512 << 20, ..Default::default() })
+    else {
+        return;
+    };
     let opt = SbvhOptions::default();
-    let mut cases: Vec<(String, Vec<Triangle>, Vec<u32>)> = ["good/dragon_vrip_res4.ply.gz", "good/clearcoat/ClearCoatTest.gltf"]
-        .iter()
-        .map(|f| {
-            let (t, i) = load(f);
-            (f.to_string(), t, i)
-        })
-        .collect();
+    let mut cases: Vec<(String, Vec<Triangle>, Vec<u32>)> =
+        ["good/dragon_vrip_res4.ply.gz", "good/clearcoat/ClearCoatTest.gltf"]
+            .iter()
+            .map(|f| {
+                let (t, i) = load(f);
+                (f.to_string(), t, i)
+            })
+            .collect();
     let synthetic: Vec<Vec<Triangle>> = vec![
         vec![tri(Vec3::ZERO, 1.0)],
         vec![tri(Vec3::ZERO, 1.0), tri(Vec3::ONE, 1.0)],
         vec![tri(Vec3::splat(2.0), 1.0); 300],
         (0..2000).map(|i| tri(Vec3::new(i as f32, 0.0, 0.0), 0.5)).collect(),
-        (0..2000).map(|i| Triangle::new(Vec3::new(0.0, i as f32, 0.0), Vec3::new(1000.0, i as f32 + 0.5, 0.0), Vec3::new(500.0, i as f32, 1.0))).collect(),
+        (0..2000)
+            .map(|i| {
+                Triangle::new(
+                    Vec3::new(0.0, i as f32, 0.0),
+                    Vec3::new(1000.0, i as f32 + 0.5, 0.0),
+                    Vec3::new(500.0, i as f32, 1.0),
+                )
+            })
+            .collect(),
         (0..3000).map(|i| tri(Vec3::new((i % 3) as f32 * 3e37, 1e-30 * i as f32, -2e38), 1e36)).collect(),
     ];
     for (k, t) in synthetic.into_iter().enumerate() {
@@ -136,7 +171,10 @@ fn gpu_sbvh_equals_cpu_twin() {
         assert!((s.sah - c.sah).abs() <= 0.01 * c.sah, "{name}: GPU SAH {} vs CPU {}", s.sah, c.sah);
         assert!(gpu == cpu, "{name}: GPU tree differs from the CPU twin");
         let again = mlbvh::build::sbvh::build_gpu(&ctx, tris, ids, &opt).unwrap();
-        assert!(bytemuck::cast_slice::<Node, u8>(&again.nodes) == bytemuck::cast_slice::<Node, u8>(&gpu.nodes), "{name}: rerun differs");
+        assert!(
+            bytemuck::cast_slice::<Node, u8>(&again.nodes) == bytemuck::cast_slice::<Node, u8>(&gpu.nodes),
+            "{name}: rerun differs"
+        );
         assert!(again.tris == gpu.tris);
     }
     assert!(ctx.budget().peak() <= 512 << 20);
@@ -146,10 +184,16 @@ fn gpu_sbvh_equals_cpu_twin() {
 /// wgpu validation failure.
 #[test]
 fn gpu_sbvh_refuses_a_block_beyond_one_binding() {
-    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { max_binding_bytes: Some(1 << 20), ..Default::default() }) else { return };
+    let Some(ctx) =
+        common::gpu_with(mlbvh::GpuOptions { max_binding_bytes: Some(1 << 20), ..Default::default() })
+    else {
+        return;
+    };
     let (tris, ids) = load("good/dragon_vrip_res4.ply.gz");
     match mlbvh::build::sbvh::build_gpu(&ctx, &tris, &ids, &SbvhOptions::default()) {
-        Err(mlbvh::Error::InvalidOption { name: "block size", what }) => assert!(what.contains("binding"), "{what}"),
+        Err(mlbvh::Error::InvalidOption { name: "block size", what }) => {
+            assert!(what.contains("binding"), "{what}")
+        }
         other => panic!("expected a block-size error, got {:?}", other.map(|t| t.nodes.len())),
     }
 }

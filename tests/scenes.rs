@@ -70,14 +70,23 @@ const FACES: [&[u32]; 4] = [&[0, 1, 2, 3], &[4, 5, 6, 2, 1], &[0, 1, 1], &[7, 1,
 
 fn ply(format: &str) -> Vec<u8> {
     let mut out = Vec::new();
-    writeln!(out, "ply\nformat {format} 1.0\ncomment made by a test\nelement vertex {}", VERTS.len()).unwrap();
-    writeln!(out, "property float x\nproperty uchar red\nproperty float y\nproperty float z\nproperty double extra").unwrap();
+    writeln!(out, "ply\nformat {format} 1.0\ncomment made by a test\nelement vertex {}", VERTS.len())
+        .unwrap();
+    writeln!(
+        out,
+        "property float x\nproperty uchar red\nproperty float y\nproperty float z\nproperty double extra"
+    )
+    .unwrap();
     writeln!(out, "element face {}\nproperty uchar flags\nproperty list uchar int vertex_indices\nproperty list ushort float texcoord", FACES.len()).unwrap();
     writeln!(out, "element edge 1\nproperty int vertex1\nproperty int vertex2\nend_header").unwrap();
     let be = format == "binary_big_endian";
     macro_rules! put {
         ($v:expr) => {
-            if be { out.extend_from_slice(&$v.to_be_bytes()) } else { out.extend_from_slice(&$v.to_le_bytes()) }
+            if be {
+                out.extend_from_slice(&$v.to_be_bytes())
+            } else {
+                out.extend_from_slice(&$v.to_le_bytes())
+            }
         };
     }
     for v in VERTS {
@@ -224,12 +233,21 @@ fn base64(b: &[u8]) -> String {
 #[test]
 fn gltf_with_dangling_references_is_an_error_not_a_panic() {
     for (json, what) in [
-        (r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":3}],"meshes":[{"primitives":[{"attributes":{"POSITION":9}}]}]}"#, "node 0 mesh"),
-        (r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],"meshes":[{"primitives":[{"attributes":{"POSITION":9}}]}]}"#, "accessor"),
+        (
+            r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":3}],"meshes":[{"primitives":[{"attributes":{"POSITION":9}}]}]}"#,
+            "node 0 mesh",
+        ),
+        (
+            r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],"meshes":[{"primitives":[{"attributes":{"POSITION":9}}]}]}"#,
+            "accessor",
+        ),
         (r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[4]}]}"#, "scene 0"),
-        (r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],"meshes":[{"primitives":[{"attributes":{"POSITION":0}}]}],
+        (
+            r#"{"asset":{"version":"2.0"},"scenes":[{"nodes":[0]}],"nodes":[{"mesh":0}],"meshes":[{"primitives":[{"attributes":{"POSITION":0}}]}],
             "accessors":[{"bufferView":0,"componentType":5126,"count":300,"type":"VEC3"}],"bufferViews":[{"buffer":0,"byteLength":36}],
-            "buffers":[{"byteLength":36,"uri":"data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAACAPwAAAAAAAAAAAAAAAAAAgD8AAAAA"}]}"#, "runs past"),
+            "buffers":[{"byteLength":36,"uri":"data:application/octet-stream;base64,AAAAAAAAAAAAAAAAAACAPwAAAAAAAAAAAAAAAAAAgD8AAAAA"}]}"#,
+            "runs past",
+        ),
     ] {
         let e = load_bytes("d.gltf", json.as_bytes()).unwrap_err().to_string();
         assert!(e.contains(what), "{e}");
@@ -363,7 +381,14 @@ fn data_uri(b: &[u8]) -> String {
 
 /// A glTF of one mesh (one primitive: POSITION accessor 0, optional
 /// `indices`) with the given nodes, roots, accessors, views and buffers.
-fn gltf_doc(nodes: &str, roots: &str, primitive_extra: &str, accessors: &str, views: &str, buffers: &str) -> String {
+fn gltf_doc(
+    nodes: &str,
+    roots: &str,
+    primitive_extra: &str,
+    accessors: &str,
+    views: &str,
+    buffers: &str,
+) -> String {
     format!(
         r#"{{"asset":{{"version":"2.0"}},"scene":0,"scenes":[{{"nodes":[{roots}]}}],"nodes":[{nodes}],
         "meshes":[{{"primitives":[{{"attributes":{{"POSITION":0}}{primitive_extra}}}]}}],
@@ -420,11 +445,21 @@ fn gltf_buffer_uris_resolve_inside_the_scene_folder_only() {
             Ok(s) => panic!("uri {uri:?} was followed: {:?}", all_triangles(&s)),
             Err(e) => {
                 let e = e.to_string();
-                assert!(e.contains("buffer 0") && e.contains("inside the scene's folder"), "uri {uri:?}: {e}");
+                assert!(
+                    e.contains("buffer 0") && e.contains("inside the scene's folder"),
+                    "uri {uri:?}: {e}"
+                );
             }
         }
     }
-    for uri in ["inside.bin", "./inside.bin", "sub/../inside.bin", "sub/deeper.bin", "in%20side.bin", &data_uri(&f32_bytes(&TRI))] {
+    for uri in [
+        "inside.bin",
+        "./inside.bin",
+        "sub/../inside.bin",
+        "sub/deeper.bin",
+        "in%20side.bin",
+        &data_uri(&f32_bytes(&TRI)),
+    ] {
         let p = d.write("scene/ok.gltf", one_triangle_gltf(uri).as_bytes());
         let s = Scene::load(&p).unwrap_or_else(|e| panic!("uri {uri:?}: {e}"));
         assert_eq!(all_triangles(&s)[0].1[1], [1.0, 0.0, 0.0], "{uri}");
@@ -439,15 +474,24 @@ fn gltf_buffer_uris_resolve_inside_the_scene_folder_only() {
 
 /// A glTF whose POSITION accessor (3 vertices) reads through a view with
 /// `view_extra` fields, from 256 bytes of vertex data.
-fn strided_gltf(accessor_extra: &str, view_extra: &str, primitive_extra: &str, more_accessors: &str) -> String {
+fn strided_gltf(
+    accessor_extra: &str,
+    view_extra: &str,
+    primitive_extra: &str,
+    more_accessors: &str,
+) -> String {
     let mut data = f32_bytes(&TRI);
     data.resize(256, 0);
     gltf_doc(
         r#"{"mesh":0}"#,
         "0",
         primitive_extra,
-        &format!(r#"{{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3"{accessor_extra}}}{more_accessors}"#),
-        &format!(r#"{{"buffer":0,"byteLength":256{view_extra}}},{{"buffer":0,"byteOffset":0,"byteLength":256}}"#),
+        &format!(
+            r#"{{"bufferView":0,"componentType":5126,"count":3,"type":"VEC3"{accessor_extra}}}{more_accessors}"#
+        ),
+        &format!(
+            r#"{{"buffer":0,"byteLength":256{view_extra}}},{{"buffer":0,"byteOffset":0,"byteLength":256}}"#
+        ),
         &format!(r#"{{"byteLength":256,"uri":"{}"}}"#, data_uri(&data)),
     )
 }
@@ -466,42 +510,95 @@ fn gltf_bad_strides_and_sparse_accessors_are_errors_not_panics() {
         ("", r#","byteStride":256"#, "", "", "byteStride"),
         // u16 indices through a view with a stride of 1 (the second view
         // gets the stride here).
-        ("", "", r#","indices":1"#, r#",{"bufferView":2,"componentType":5123,"count":3,"type":"SCALAR"}"#, "byteStride"),
+        (
+            "",
+            "",
+            r#","indices":1"#,
+            r#",{"bufferView":2,"componentType":5123,"count":3,"type":"SCALAR"}"#,
+            "byteStride",
+        ),
         // No bufferView: all zeros by the spec; refused.
         ("NOVIEW", "", "", "", "bufferView"),
         // Sparse: count 0, an index past the count, indices not increasing,
         // a view too short, a strided sparse view.
-        (r#","sparse":{"count":0,"indices":{"bufferView":1,"componentType":5121},"values":{"bufferView":1}}"#, "", "", "", "sparse"),
-        (r#","sparse":{"count":1,"indices":{"bufferView":1,"byteOffset":200,"componentType":5121},"values":{"bufferView":1}}"#, "", "", "", "sparse"),
-        (r#","sparse":{"count":2,"indices":{"bufferView":1,"byteOffset":40,"componentType":5121},"values":{"bufferView":1}}"#, "", "", "", "sparse"),
-        (r#","sparse":{"count":1,"indices":{"bufferView":1,"byteOffset":255,"componentType":5125},"values":{"bufferView":1}}"#, "", "", "", "sparse"),
-        (r#","sparse":{"count":1,"indices":{"bufferView":0,"componentType":5121},"values":{"bufferView":1}}"#, r#","byteStride":12"#, "", "", "sparse"),
+        (
+            r#","sparse":{"count":0,"indices":{"bufferView":1,"componentType":5121},"values":{"bufferView":1}}"#,
+            "",
+            "",
+            "",
+            "sparse",
+        ),
+        (
+            r#","sparse":{"count":1,"indices":{"bufferView":1,"byteOffset":200,"componentType":5121},"values":{"bufferView":1}}"#,
+            "",
+            "",
+            "",
+            "sparse",
+        ),
+        (
+            r#","sparse":{"count":2,"indices":{"bufferView":1,"byteOffset":40,"componentType":5121},"values":{"bufferView":1}}"#,
+            "",
+            "",
+            "",
+            "sparse",
+        ),
+        (
+            r#","sparse":{"count":1,"indices":{"bufferView":1,"byteOffset":255,"componentType":5125},"values":{"bufferView":1}}"#,
+            "",
+            "",
+            "",
+            "sparse",
+        ),
+        (
+            r#","sparse":{"count":1,"indices":{"bufferView":0,"componentType":5121},"values":{"bufferView":1}}"#,
+            r#","byteStride":12"#,
+            "",
+            "",
+            "sparse",
+        ),
     ] {
         let mut json = strided_gltf(if acc == "NOVIEW" { "" } else { acc }, view, prim, more);
         if acc == "NOVIEW" {
             json = json.replacen(r#""bufferView":0,"componentType":5126"#, r#""componentType":5126"#, 1);
         }
         if prim.contains("indices") {
-            json = json.replace(r#"{"buffer":0,"byteOffset":0,"byteLength":256}"#, r#"{"buffer":0,"byteOffset":0,"byteLength":256},{"buffer":0,"byteLength":16,"byteStride":1}"#);
+            json = json.replace(
+                r#"{"buffer":0,"byteOffset":0,"byteLength":256}"#,
+                r#"{"buffer":0,"byteOffset":0,"byteLength":256},{"buffer":0,"byteLength":16,"byteStride":1}"#,
+            );
         }
         if acc.contains(r#""byteOffset":200"#) {
             // Sparse index 200: past the 3 vertices.
-            json = json.replace(&data_uri(&{ let mut d = f32_bytes(&TRI); d.resize(256, 0); d }), &data_uri(&{
-                let mut d = f32_bytes(&TRI);
-                d.resize(256, 0);
-                d[200] = 200;
-                d
-            }));
+            json = json.replace(
+                &data_uri(&{
+                    let mut d = f32_bytes(&TRI);
+                    d.resize(256, 0);
+                    d
+                }),
+                &data_uri(&{
+                    let mut d = f32_bytes(&TRI);
+                    d.resize(256, 0);
+                    d[200] = 200;
+                    d
+                }),
+            );
         }
         if acc.contains(r#""byteOffset":40"#) {
             // Sparse indices 2 then 1: not increasing.
-            json = json.replace(&data_uri(&{ let mut d = f32_bytes(&TRI); d.resize(256, 0); d }), &data_uri(&{
-                let mut d = f32_bytes(&TRI);
-                d.resize(256, 0);
-                d[40] = 2;
-                d[41] = 1;
-                d
-            }));
+            json = json.replace(
+                &data_uri(&{
+                    let mut d = f32_bytes(&TRI);
+                    d.resize(256, 0);
+                    d
+                }),
+                &data_uri(&{
+                    let mut d = f32_bytes(&TRI);
+                    d.resize(256, 0);
+                    d[40] = 2;
+                    d[41] = 1;
+                    d
+                }),
+            );
         }
         let r = std::panic::catch_unwind(|| load_bytes("s.gltf", json.as_bytes()));
         let e = match r {
@@ -532,7 +629,8 @@ fn deep_gltf_node_chains_and_json_nesting_do_not_overflow_the_stack() {
     // 100k nodes, each the child of the one before; the last has the mesh
     // and every node moves it by +1 x.
     let n = 100_000;
-    let mut nodes: Vec<String> = (0..n - 1).map(|k| format!(r#"{{"translation":[1,0,0],"children":[{}]}}"#, k + 1)).collect();
+    let mut nodes: Vec<String> =
+        (0..n - 1).map(|k| format!(r#"{{"translation":[1,0,0],"children":[{}]}}"#, k + 1)).collect();
     nodes.push(r#"{"mesh":0,"translation":[1,0,0]}"#.into());
     let json = gltf_doc(
         &nodes.join(","),
@@ -553,7 +651,9 @@ fn deep_gltf_node_chains_and_json_nesting_do_not_overflow_the_stack() {
     for json in [
         format!(r#"{{"asset":{{"version":"2.0"}},"extras":{deep}}}"#),
         format!(r#"{{"asset":{{"version":"2.0"}},"unknown":{deep}}}"#),
-        format!(r#"{{"asset":{{"version":"2.0"}},"accessors":[{{"componentType":5126,"count":1,"type":"VEC3","min":{deep}}}]}}"#),
+        format!(
+            r#"{{"asset":{{"version":"2.0"}},"accessors":[{{"componentType":5126,"count":1,"type":"VEC3","min":{deep}}}]}}"#
+        ),
     ] {
         // An error either way (there is no scene); what matters is that
         // the process is still here.
@@ -565,7 +665,8 @@ fn deep_gltf_node_chains_and_json_nesting_do_not_overflow_the_stack() {
 /// Nodes 0..levels each with children [k+1, k+1]: 2^levels paths to the
 /// last node, which has `last`.
 fn doubling_nodes(levels: usize, last: &str) -> String {
-    let mut nodes: Vec<String> = (0..levels).map(|k| format!(r#"{{"children":[{},{}]}}"#, k + 1, k + 1)).collect();
+    let mut nodes: Vec<String> =
+        (0..levels).map(|k| format!(r#"{{"children":[{},{}]}}"#, k + 1, k + 1)).collect();
     nodes.push(last.into());
     nodes.join(",")
 }
@@ -595,7 +696,8 @@ fn gltf_instancing_is_counted_and_refused_up_front() {
     assert!(matches!(e, Error::EmptyScene { .. }), "{e}");
     // 2^20 paths into a chain of 5000 nodes: 1 Mi triangles, but 5 G node
     // instances to walk.
-    let mut nodes: Vec<String> = (0..20).map(|k| format!(r#"{{"children":[{},{}]}}"#, k + 1, k + 1)).collect();
+    let mut nodes: Vec<String> =
+        (0..20).map(|k| format!(r#"{{"children":[{},{}]}}"#, k + 1, k + 1)).collect();
     nodes.extend((20..5020).map(|k| format!(r#"{{"children":[{}]}}"#, k + 1)));
     nodes.push(r#"{"mesh":0}"#.into());
     let json = one_mesh_gltf(&nodes.join(","), "0");
@@ -610,7 +712,9 @@ fn gltf_instancing_is_counted_and_refused_up_front() {
     let e = Scene::load_with(&p, &small).unwrap_err().to_string();
     assert!(e.contains('8') && e.contains("max_triangles"), "{e}");
     let p = d.write("x.ply", &ply("ascii"));
-    let e = Scene::load_with(&p, &LoadOptions { max_triangles: 3, ..Default::default() }).unwrap_err().to_string();
+    let e = Scene::load_with(&p, &LoadOptions { max_triangles: 3, ..Default::default() })
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("max_triangles"), "{e}");
     assert!(Scene::load_with(&p, &LoadOptions { max_triangles: 7, ..Default::default() }).is_ok());
     assert!(matches!(
@@ -631,9 +735,12 @@ fn gltf_instances_cost_their_triangles_not_their_accessors() {
     data.extend([0u8, 0]);
     d.write("v.bin", &data);
     let n = 4000;
-    let nodes: Vec<String> = (0..2 * n).map(|k| format!(r#"{{"mesh":{}}}"#, if k < n { 0 } else { k - n + 1 })).collect();
+    let nodes: Vec<String> =
+        (0..2 * n).map(|k| format!(r#"{{"mesh":{}}}"#, if k < n { 0 } else { k - n + 1 })).collect();
     let roots: Vec<String> = (0..2 * n).map(|k| k.to_string()).collect();
-    let meshes: Vec<String> = (0..=n).map(|_| r#"{"primitives":[{"attributes":{"POSITION":0},"indices":1}]}"#.to_string()).collect();
+    let meshes: Vec<String> = (0..=n)
+        .map(|_| r#"{"primitives":[{"attributes":{"POSITION":0},"indices":1}]}"#.to_string())
+        .collect();
     let json = format!(
         r#"{{"asset":{{"version":"2.0"}},"scene":0,"scenes":[{{"nodes":[{}]}}],"nodes":[{}],"meshes":[{}],
         "accessors":[{{"bufferView":0,"componentType":5126,"count":{},"type":"VEC3"}},{{"bufferView":1,"componentType":5123,"count":3,"type":"SCALAR"}}],
@@ -660,7 +767,9 @@ fn unbounded_lines_are_refused_with_their_line_number() {
     let obj = format!("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n# {long}\nf 1 2 3\n");
     let e = load_bytes("long.obj", obj.as_bytes()).unwrap_err().to_string();
     assert!(e.contains("line 5") && e.contains("longer than"), "{e}");
-    let header = format!("ply\nformat ascii 1.0\ncomment {long}\nelement vertex 0\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n");
+    let header = format!(
+        "ply\nformat ascii 1.0\ncomment {long}\nelement vertex 0\nelement face 0\nproperty list uchar int vertex_indices\nend_header\n"
+    );
     let e = load_bytes("long.ply", header.as_bytes()).unwrap_err().to_string();
     assert!(e.contains("line 3") && e.contains("longer than"), "{e}");
     let text = String::from_utf8(ply("ascii")).unwrap();
@@ -683,7 +792,9 @@ fn unbounded_lines_are_refused_with_their_line_number() {
 
 #[test]
 fn ply_huge_element_counts_do_not_preallocate_and_short_bodies_say_truncated() {
-    for (fmt, body) in [("binary_little_endian", f32_bytes(&TRI)), ("ascii", b"0 0 0\n1 0 0\n0 1 0\n".to_vec())] {
+    for (fmt, body) in
+        [("binary_little_endian", f32_bytes(&TRI)), ("ascii", b"0 0 0\n1 0 0\n0 1 0\n".to_vec())]
+    {
         let mut f = format!(
             "ply\nformat {fmt} 1.0\nelement vertex 1152921504606846976\nproperty float x\nproperty float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
         )
@@ -813,7 +924,8 @@ fn ascii_ply_is_parsed_one_element_per_line() {
 fn obj_indices_are_checked_and_errors_name_the_line() {
     let v = "v 0 0 0\nv 1 0 0\nv 0 1 0\n";
     // Relative indices count back from the last vertex so far.
-    let s = load_bytes("r.obj", format!("{v}f -3 -2 -1\nv 0 0 1\nf -4 -3 -1\nf 1/1/1 2//2 3/3\n").as_bytes()).unwrap();
+    let s = load_bytes("r.obj", format!("{v}f -3 -2 -1\nv 0 0 1\nf -4 -3 -1\nf 1/1/1 2//2 3/3\n").as_bytes())
+        .unwrap();
     let t = all_triangles(&s);
     assert_eq!(t.len(), 3);
     assert_eq!(t[1].1[2], [0.0, 0.0, 1.0]);
@@ -867,7 +979,13 @@ fn ply_elements_without_properties_and_glb_headers_are_bounded() {
     };
     let good = (12 + 8 + json.len()) as u32;
     assert_eq!(load_bytes("g.glb", &glb(good, json.len() as u32)).unwrap().input_triangles(), 1);
-    for (total, json_len) in [(0, json.len() as u32), (11, 5), (good + 100, json.len() as u32), (good, json.len() as u32 + 1), (good, u32::MAX)] {
+    for (total, json_len) in [
+        (0, json.len() as u32),
+        (11, 5),
+        (good + 100, json.len() as u32),
+        (good, json.len() as u32 + 1),
+        (good, u32::MAX),
+    ] {
         let e = load_bytes("g.glb", &glb(total, json_len));
         assert!(e.is_err(), "{total} {json_len}");
     }
@@ -921,10 +1039,15 @@ fn aliased_accessors_gltf(d: &Dir, accessors: usize, placed: usize) -> PathBuf {
     data.extend([0u16, 1, 2].iter().flat_map(|i| i.to_le_bytes()));
     data.extend([0u8, 0]);
     d.write("v.bin", &data);
-    let nodes: Vec<String> = (0..accessors * placed).map(|k| format!(r#"{{"mesh":{}}}"#, k / placed)).collect();
+    let nodes: Vec<String> =
+        (0..accessors * placed).map(|k| format!(r#"{{"mesh":{}}}"#, k / placed)).collect();
     let roots: Vec<String> = (0..accessors * placed).map(|k| k.to_string()).collect();
-    let meshes: Vec<String> = (0..accessors).map(|k| format!(r#"{{"primitives":[{{"attributes":{{"POSITION":{k}}},"indices":{accessors}}}]}}"#)).collect();
-    let mut acc: Vec<String> = (0..accessors).map(|_| format!(r#"{{"bufferView":0,"componentType":5126,"count":{},"type":"VEC3"}}"#, 1 << 20)).collect();
+    let meshes: Vec<String> = (0..accessors)
+        .map(|k| format!(r#"{{"primitives":[{{"attributes":{{"POSITION":{k}}},"indices":{accessors}}}]}}"#))
+        .collect();
+    let mut acc: Vec<String> = (0..accessors)
+        .map(|_| format!(r#"{{"bufferView":0,"componentType":5126,"count":{},"type":"VEC3"}}"#, 1 << 20))
+        .collect();
     acc.push(r#"{"bufferView":1,"componentType":5123,"count":3,"type":"SCALAR"}"#.into());
     let json = format!(
         r#"{{"asset":{{"version":"2.0"}},"scene":0,"scenes":[{{"nodes":[{}]}}],"nodes":[{}],"meshes":[{}],"accessors":[{}],
@@ -983,14 +1106,19 @@ fn gltf_sparse_accessors_substitute_by_index() {
             r#"{{"bufferView":0,"componentType":5126,"count":8,"type":"VEC3","sparse":{{"count":3,"indices":{{"bufferView":1,"componentType":5123}},"values":{{"bufferView":1,"byteOffset":8}}}}}},
             {{"bufferView":2,"componentType":5123,"count":9,"type":"SCALAR"}}"#
         ),
-        &format!(r#"{{"buffer":0,"byteLength":96}},{{"buffer":0,"byteOffset":96,"byteLength":44}},{{"buffer":0,"byteOffset":{idx_at},"byteLength":18}}"#),
+        &format!(
+            r#"{{"buffer":0,"byteLength":96}},{{"buffer":0,"byteOffset":96,"byteLength":44}},{{"buffer":0,"byteOffset":{idx_at},"byteLength":18}}"#
+        ),
         &format!(r#"{{"byteLength":{},"uri":"{}"}}"#, data.len(), data_uri(&data)),
     );
     let s = load_bytes("sparse.gltf", json.as_bytes()).unwrap();
     let y = |k: usize| if [1, 4, 6].contains(&k) { 10.0 * k as f32 } else { 0.0 };
     let v = |k: usize| [k as f32, y(k), 0.0];
     let t = all_triangles(&s);
-    assert_eq!(t.iter().map(|t| t.1).collect::<Vec<_>>(), [[v(0), v(1), v(2)], [v(3), v(4), v(5)], [v(5), v(6), v(7)]]);
+    assert_eq!(
+        t.iter().map(|t| t.1).collect::<Vec<_>>(),
+        [[v(0), v(1), v(2)], [v(3), v(4), v(5)], [v(5), v(6), v(7)]]
+    );
 }
 
 /// Runs `f` on a thread of its own and waits at most `secs` for it: a
@@ -1000,14 +1128,16 @@ fn within<T: Send + 'static>(secs: u64, f: impl FnOnce() -> T + Send + 'static) 
     std::thread::spawn(move || {
         let _ = tx.send(f());
     });
-    rx.recv_timeout(std::time::Duration::from_secs(secs)).unwrap_or_else(|_| panic!("still running after {secs} s"))
+    rx.recv_timeout(std::time::Duration::from_secs(secs))
+        .unwrap_or_else(|_| panic!("still running after {secs} s"))
 }
 
 /// A doubling DAG of `levels` over mesh 0 (one primitive of `vertices`
 /// vertices, fewer than 3: no triangle, one skipped face), beside root
 /// node `levels + 1` holding mesh 1 (one triangle).
 fn skipped_dag_gltf(levels: usize, vertices: usize, component: u32) -> String {
-    let mut nodes: Vec<String> = (0..levels).map(|k| format!(r#"{{"children":[{},{}]}}"#, k + 1, k + 1)).collect();
+    let mut nodes: Vec<String> =
+        (0..levels).map(|k| format!(r#"{{"children":[{},{}]}}"#, k + 1, k + 1)).collect();
     nodes.push(r#"{"mesh":0}"#.into());
     nodes.push(r#"{"mesh":1}"#.into());
     format!(
@@ -1032,15 +1162,19 @@ fn gltf_instanced_skipped_faces_are_counted_not_walked() {
     let s = within(20, || load_bytes("skip64.gltf", skipped_dag_gltf(64, 2, 5126).as_bytes())).unwrap();
     assert_eq!(s.dropped().skipped_faces, u64::MAX);
     // A primitive that is never walked is still checked.
-    let e = within(20, || load_bytes("skipbad.gltf", skipped_dag_gltf(29, 1, 5123).as_bytes())).unwrap_err().to_string();
+    let e = within(20, || load_bytes("skipbad.gltf", skipped_dag_gltf(29, 1, 5123).as_bytes()))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("mesh 0 primitive 0") && e.contains("POSITION"), "{e}");
     // The walk is bounded by the triangles it places: 2^10 paths into a
     // chain of 20 nodes over one triangle is 1024 triangles and over 40
     // steps each.
-    let mut nodes: Vec<String> = (0..10).map(|k| format!(r#"{{"children":[{},{}]}}"#, k + 1, k + 1)).collect();
+    let mut nodes: Vec<String> =
+        (0..10).map(|k| format!(r#"{{"children":[{},{}]}}"#, k + 1, k + 1)).collect();
     nodes.extend((10..30).map(|k| format!(r#"{{"children":[{}]}}"#, k + 1)));
     nodes.push(r#"{"mesh":0}"#.into());
-    let e = load_bytes("chain20.gltf", one_mesh_gltf(&nodes.join(","), "0").as_bytes()).unwrap_err().to_string();
+    let e =
+        load_bytes("chain20.gltf", one_mesh_gltf(&nodes.join(","), "0").as_bytes()).unwrap_err().to_string();
     assert!(e.contains("node instances") && e.contains("1024 triangles"), "{e}");
 }
 
@@ -1054,7 +1188,10 @@ fn gltf_json_is_counted_before_it_is_parsed() {
     let e = r.unwrap_err().to_string();
     assert!(peak < 64 * MIB, "{peak} bytes: {e}");
     let cap = mlbvh::scene::GLTF_MAX_JSON_ITEMS.to_string();
-    assert!(e.contains("JSON has 10000005 objects") && e.contains(&cap) && e.contains("max_gltf_json_items"), "{e}");
+    assert!(
+        e.contains("JSON has 10000005 objects") && e.contains(&cap) && e.contains("max_gltf_json_items"),
+        "{e}"
+    );
     // The same JSON in a GLB.
     let mut glb = b"glTF".to_vec();
     glb.extend(2u32.to_le_bytes());
@@ -1074,7 +1211,11 @@ fn gltf_json_is_counted_before_it_is_parsed() {
         "extensionsUsed":["x,{","y"]}"#;
     let d = Dir::new("items");
     let p = d.write("items.gltf", json.as_bytes());
-    let at = |cap: u64| Scene::load_with(&p, &LoadOptions { max_gltf_json_items: cap, ..Default::default() }).unwrap_err().to_string();
+    let at = |cap: u64| {
+        Scene::load_with(&p, &LoadOptions { max_gltf_json_items: cap, ..Default::default() })
+            .unwrap_err()
+            .to_string()
+    };
     assert!(at(17).contains("no valid triangles"), "{}", at(17));
     assert!(at(16).contains("JSON has 17 objects, members and array elements, more than 16"), "{}", at(16));
     // A .gltf of more than 256 MiB is not read past that.
@@ -1104,7 +1245,9 @@ fn gltf_sparse_index_checks_cost_at_most_the_buffers() {
     let idx = k;
     let nodes: Vec<String> = (0..k).map(|m| format!(r#"{{"mesh":{m}}}"#)).collect();
     let roots: Vec<String> = (0..k).map(|m| m.to_string()).collect();
-    let meshes: Vec<String> = (0..k).map(|m| format!(r#"{{"primitives":[{{"attributes":{{"POSITION":{m}}},"indices":{idx}}}]}}"#)).collect();
+    let meshes: Vec<String> = (0..k)
+        .map(|m| format!(r#"{{"primitives":[{{"attributes":{{"POSITION":{m}}},"indices":{idx}}}]}}"#))
+        .collect();
     let mut acc: Vec<String> = (0..k)
         .map(|m| {
             format!(
@@ -1151,14 +1294,17 @@ fn gltf_buffers_naming_one_file_read_it_once() {
     let mut data = f32_bytes(&TRI);
     data.resize(12 << 20, 0);
     let bin = d.write("scene/v.bin", &data);
-    let mut uris: Vec<String> = (0..100).map(|k| if k % 2 == 0 { "v.bin".into() } else { "./v.bin".into() }).collect();
+    let mut uris: Vec<String> =
+        (0..100).map(|k| if k % 2 == 0 { "v.bin".into() } else { "./v.bin".into() }).collect();
     #[cfg(unix)]
     for k in 0..20 {
         std::fs::hard_link(&bin, d.0.join(format!("scene/h{k}.bin"))).unwrap();
         uris.push(format!("h{k}.bin"));
     }
-    let buffers: Vec<String> = uris.iter().map(|u| format!(r#"{{"byteLength":{},"uri":"{u}"}}"#, data.len())).collect();
-    let views: Vec<String> = (0..uris.len()).map(|k| format!(r#"{{"buffer":{k},"byteLength":36}}"#)).collect();
+    let buffers: Vec<String> =
+        uris.iter().map(|u| format!(r#"{{"byteLength":{},"uri":"{u}"}}"#, data.len())).collect();
+    let views: Vec<String> =
+        (0..uris.len()).map(|k| format!(r#"{{"buffer":{k},"byteLength":36}}"#)).collect();
     let json = gltf_doc(
         r#"{"mesh":0}"#,
         "0",

@@ -6,9 +6,11 @@ fn every_shader_validates_with_naga() {
         let src = mlbvh::gpu::shaders::source(spec.name);
         let module = naga::front::wgsl::parse_str(&src)
             .unwrap_or_else(|e| panic!("{}: {}", spec.name, e.emit_to_string(&src)));
-        let mut v = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty());
-        v.validate(&module)
-            .unwrap_or_else(|e| panic!("{}: {}", spec.name, e.emit_to_string(&src)));
+        let mut v = naga::valid::Validator::new(
+            naga::valid::ValidationFlags::all(),
+            naga::valid::Capabilities::empty(),
+        );
+        v.validate(&module).unwrap_or_else(|e| panic!("{}: {}", spec.name, e.emit_to_string(&src)));
         let entries: Vec<&str> = module.entry_points.iter().map(|e| e.name.as_str()).collect();
         for e in spec.entries {
             let e = e.split_once('@').map_or(*e, |(n, _)| n);

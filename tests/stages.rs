@@ -94,7 +94,10 @@ fn blocking_passes_match_cpu() {
         let mut gpu = GpuBoundaries { ctx: &ctx, keys: &keys };
         assert_eq!(gpu.histogram().unwrap(), cpu.histogram().unwrap(), "histogram, n = {n}");
         for level in [0, 5, 20, 63] {
-            assert!(gpu.boundaries(level).unwrap() == cpu.boundaries(level).unwrap(), "boundaries at {level}, n = {n}");
+            assert!(
+                gpu.boundaries(level).unwrap() == cpu.boundaries(level).unwrap(),
+                "boundaries at {level}, n = {n}"
+            );
         }
         let cap = (n / 7).max(1);
         assert_eq!(
@@ -108,7 +111,13 @@ fn blocking_passes_match_cpu() {
 /// Small bindings force every pass to chunk and the sort to segment.
 #[test]
 fn chunked_beyond_one_binding_matches_cpu() {
-    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 8 << 20, max_binding_bytes: Some(256 << 10), ..Default::default() }) else { return };
+    let Some(ctx) = common::gpu_with(GpuOptions {
+        budget_bytes: 8 << 20,
+        max_binding_bytes: Some(256 << 10),
+        ..Default::default()
+    }) else {
+        return;
+    };
     let soup = Soup::new(200_000, 3);
     let b_cpu = bounds::cpu(&soup).unwrap();
     assert_eq!(bounds::gpu(&ctx, &soup).unwrap().to_bits(), b_cpu.to_bits());
@@ -128,7 +137,13 @@ fn chunked_beyond_one_binding_matches_cpu() {
 /// 17M keys (136 MB) for the sort, in segments merged on the host.
 #[test]
 fn beyond_a_real_128_mib_binding_matches_cpu() {
-    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 512 << 20, max_binding_bytes: None, ..Default::default() }) else { return };
+    let Some(ctx) = common::gpu_with(GpuOptions {
+        budget_bytes: 512 << 20,
+        max_binding_bytes: None,
+        ..Default::default()
+    }) else {
+        return;
+    };
     assert!(ctx.max_binding_bytes() <= 1 << 30);
     let n = ctx.max_binding_bytes() / 36 + 100_000;
     let mut b = mlbvh::SceneBuilder::new();
@@ -160,9 +175,16 @@ fn runs_on_a_callers_device() {
         return;
     }
     let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
-    let adapter = pollster::block_on(wgpu::util::initialize_adapter_from_env_or_default(&instance, None)).unwrap();
-    let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor::default())).unwrap();
-    let ctx = mlbvh::GpuContext::from_device(device, queue, GpuOptions { budget_bytes: 16 << 20, ..Default::default() }).unwrap();
+    let adapter =
+        pollster::block_on(wgpu::util::initialize_adapter_from_env_or_default(&instance, None)).unwrap();
+    let (device, queue) =
+        pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor::default())).unwrap();
+    let ctx = mlbvh::GpuContext::from_device(
+        device,
+        queue,
+        GpuOptions { budget_bytes: 16 << 20, ..Default::default() },
+    )
+    .unwrap();
     let soup = Soup::new(50_000, 8);
     let options = mlbvh::build::BlockOptions { gpu_budget: 16 << 20, ..Default::default() };
     let gpu = mlbvh::build::block_scene(&mlbvh::build::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
@@ -172,7 +194,9 @@ fn runs_on_a_callers_device() {
 
 #[test]
 fn over_budget_is_a_typed_error() {
-    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 4 << 20, ..Default::default() }) else { return };
+    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 4 << 20, ..Default::default() }) else {
+        return;
+    };
     let keys = vec![1u64; 1 << 20];
     let vals = vec![0u32; 1 << 20];
     match sort::gpu(&ctx, &keys, &vals) {

@@ -23,7 +23,8 @@ fn scene_box(f: &MlbvhFile) -> (Vec3, Vec3) {
 }
 
 fn gpu_device(budget: u64) -> Option<Device> {
-    common::gpu_with(GpuOptions { budget_bytes: budget, ..Default::default() }).map(|c| Device::Gpu(Box::new(c)))
+    common::gpu_with(GpuOptions { budget_bytes: budget, ..Default::default() })
+        .map(|c| Device::Gpu(Box::new(c)))
 }
 
 #[test]
@@ -33,9 +34,14 @@ fn cpu_tracer_agrees_with_obvhs_in_core_and_paging() {
     let (lo, hi) = scene_box(&f);
     let blocks = f.header().blocks as u64;
     assert!(blocks >= 8);
-    for (kind, rays) in [("random", random_rays(200_000, lo, hi, 5)), ("camera", camera_rays(400, 400, lo, hi))] {
+    for (kind, rays) in
+        [("random", random_rays(200_000, lo, hi, 5)), ("camera", camera_rays(400, 400, lo, hi))]
+    {
         let theirs = obvhs_hits(&scene, &rays);
-        let (hits, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+        let (hits, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default())
+            .unwrap()
+            .trace(&rays, Query::Closest)
+            .unwrap();
         let a = agreement(&hits, &theirs);
         assert!(a >= 0.9999, "{kind}: agreement {a}");
         assert!(stats.hits > 1000, "{kind}: {} hits", stats.hits);
@@ -48,8 +54,12 @@ fn cpu_tracer_agrees_with_obvhs_in_core_and_paging() {
         assert!(s2.block_reads > blocks, "{kind}: {} reads of {blocks} blocks", s2.block_reads);
         assert!(s2.peak_ram_bytes <= file_bytes / 4, "{kind}: {} bytes in RAM", s2.peak_ram_bytes);
         // Any hit: occluded exactly when the closest-hit query hits.
-        let (any, _) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Any).unwrap();
-        assert!(any.iter().zip(&hits).all(|(a, c)| a.is_hit() == c.is_hit()), "{kind}: any-hit occlusion differs");
+        let (any, _) =
+            Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Any).unwrap();
+        assert!(
+            any.iter().zip(&hits).all(|(a, c)| a.is_hit() == c.is_hit()),
+            "{kind}: any-hit occlusion differs"
+        );
         eprintln!(
             "{kind}: {} rays, {} hits, agreement {a:.6}, {} records ({} skipped), paging: {} block reads of {blocks}, {} bytes",
             stats.rays, stats.hits, stats.records, stats.records_skipped, s2.block_reads, s2.bytes_read
@@ -62,15 +72,22 @@ fn invalid_rays_are_counted_misses_and_budgets_are_checked() {
     let scene = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
     let f = build(&scene, "small");
     let good = Ray::new(Vec3::new(0.0, 0.1, 1.0), Vec3::NEG_Z, 0.0, f32::INFINITY);
-    let bad = [Ray::new(Vec3::NAN, Vec3::Z, 0.0, 1.0), Ray::new(Vec3::ZERO, Vec3::ZERO, 0.0, 1.0), Ray::new(Vec3::ZERO, Vec3::X, 2.0, 1.0)];
+    let bad = [
+        Ray::new(Vec3::NAN, Vec3::Z, 0.0, 1.0),
+        Ray::new(Vec3::ZERO, Vec3::ZERO, 0.0, 1.0),
+        Ray::new(Vec3::ZERO, Vec3::X, 2.0, 1.0),
+    ];
     let rays = [good, bad[0], bad[1], bad[2]];
-    let (hits, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (hits, stats) =
+        Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     assert_eq!(stats.invalid_rays, 3);
     assert!(hits[1..].iter().all(|h| *h == Hit::MISS));
-    let e = Tracer::new(&f, &Device::Cpu, TraceOptions { ram_budget: 10, ..Default::default() }).err().unwrap();
+    let e =
+        Tracer::new(&f, &Device::Cpu, TraceOptions { ram_budget: 10, ..Default::default() }).err().unwrap();
     assert!(e.to_string().contains("RAM budget"), "{e}");
     let Some(gpu) = gpu_device(64 << 20) else { return };
-    let (ghits, gs) = Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (ghits, gs) =
+        Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     assert_eq!(gs.invalid_rays, 3, "counted on the GPU");
     assert_eq!(ghits, hits);
 }
@@ -98,7 +115,8 @@ fn subnormal_and_huge_directions_trace_alike_on_both_backends() {
         rays.push(Ray::new(r.origin(), d * 1e25, 0.0, f32::INFINITY)); // big but fine
         rays.push(Ray::new(r.origin(), d * 1e-35, 0.0, f32::INFINITY)); // small, normal: fine
     }
-    let (hits, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (hits, stats) =
+        Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     assert!(hits.iter().all(|h| !h.is_hit() || h.t.is_finite()), "a hit at a non-finite t");
     assert_eq!(stats.invalid_rays, 2 * base.len() as u64);
     for (k, g) in hits.chunks(6).enumerate() {
@@ -108,7 +126,8 @@ fn subnormal_and_huge_directions_trace_alike_on_both_backends() {
     }
     assert!(hits.chunks(6).filter(|g| g[4].is_hit() && g[5].is_hit()).count() > 100);
     let Some(gpu) = gpu_device(64 << 20) else { return };
-    let (ghits, gs) = Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (ghits, gs) =
+        Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     assert_eq!(gs.invalid_rays, stats.invalid_rays);
     assert!(ghits == hits, "the GPU differs from the CPU");
 }
@@ -132,7 +151,12 @@ fn batches_are_cut_where_their_records_pass_the_ram_budget() {
     let (hits, s2) = Tracer::new(&f, &Device::Cpu, tight).unwrap().trace(&rays, Query::Closest).unwrap();
     assert!(hits == want, "cutting batches changed the hits");
     assert!(s2.records > cap + cap / 2, "too few records to test: {}", s2.records);
-    assert!(s2.batches >= s2.records / (2 * cap), "{} batches for {} records at a cap of {cap}", s2.batches, s2.records);
+    assert!(
+        s2.batches >= s2.records / (2 * cap),
+        "{} batches for {} records at a cap of {cap}",
+        s2.batches,
+        s2.records
+    );
     assert!(s2.batches > 1, "{} batches for {} records at a cap of {cap}", s2.batches, s2.records);
     // On a small GPU budget, batches are clustered on the host, and cut
     // the same way; a second call finds blocks resident from the first.
@@ -142,7 +166,10 @@ fn batches_are_cut_where_their_records_pass_the_ram_budget() {
         let (ghits, gs) = tracer.trace(&rays, Query::Closest).unwrap();
         assert!(ghits == want, "the GPU's cut batches changed the hits");
         assert!(gs.batches > 1, "GPU: {} batches", gs.batches);
-        eprintln!("{} records at a cap of {cap}: CPU {} batches, GPU {} batches", s2.records, s2.batches, gs.batches);
+        eprintln!(
+            "{} records at a cap of {cap}: CPU {} batches, GPU {} batches",
+            s2.records, s2.batches, gs.batches
+        );
     }
 }
 
@@ -164,7 +191,9 @@ fn a_corrupt_block_is_an_error_naming_it_not_wrong_hits() {
     for device in &devices {
         match Tracer::new(&f, device, TraceOptions::default()).unwrap().trace(&rays, Query::Closest) {
             Err(mlbvh::Error::CorruptBlock { block, .. }) => assert_eq!(block, 2, "{}", device.name()),
-            other => panic!("{}: expected a corrupt-block error, got {:?}", device.name(), other.map(|(_, s)| s)),
+            other => {
+                panic!("{}: expected a corrupt-block error, got {:?}", device.name(), other.map(|(_, s)| s))
+            }
         }
     }
 }
@@ -178,7 +207,9 @@ fn gpu_tracer_agrees_with_cpu_and_obvhs() {
     let f = build(&scene, "gpu");
     let (lo, hi) = scene_box(&f);
     let blocks = f.header().blocks as u64;
-    for (kind, rays) in [("random", random_rays(100_000, lo, hi, 17)), ("camera", camera_rays(256, 256, lo, hi))] {
+    for (kind, rays) in
+        [("random", random_rays(100_000, lo, hi, 17)), ("camera", camera_rays(256, 256, lo, hi))]
+    {
         let theirs = obvhs_hits(&scene, &rays);
         let opts = TraceOptions { ram_budget: f.header().file_len / 4, batch: 40_000, gpu_cache: 0 };
         let (cpu, _) = Tracer::new(&f, &Device::Cpu, opts).unwrap().trace(&rays, Query::Closest).unwrap();
@@ -190,10 +221,20 @@ fn gpu_tracer_agrees_with_cpu_and_obvhs() {
         assert!(same >= 0.9999, "{kind}: GPU vs CPU {same}");
         assert!(gs.block_uploads > blocks, "{kind}: {} uploads of {blocks} blocks", gs.block_uploads);
         assert!(gs.peak_gpu_bytes <= 256 << 20);
-        assert_eq!(gs.hits, cpu.iter().filter(|h| h.is_hit()).count() as u64, "{kind}: hits counted on the GPU");
+        assert_eq!(
+            gs.hits,
+            cpu.iter().filter(|h| h.is_hit()).count() as u64,
+            "{kind}: hits counted on the GPU"
+        );
         let (any, _) = tracer.trace(&rays, Query::Any).unwrap();
-        assert!(any.iter().zip(&cpu).all(|(a, c)| a.is_hit() == c.is_hit()), "{kind}: GPU any-hit occlusion differs");
-        eprintln!("{kind}: GPU agreement with obvhs {a:.6}, with CPU {same:.6}; {} records, {} skipped, {} uploads", gs.records, gs.records_skipped, gs.block_uploads);
+        assert!(
+            any.iter().zip(&cpu).all(|(a, c)| a.is_hit() == c.is_hit()),
+            "{kind}: GPU any-hit occlusion differs"
+        );
+        eprintln!(
+            "{kind}: GPU agreement with obvhs {a:.6}, with CPU {same:.6}; {} records, {} skipped, {} uploads",
+            gs.records, gs.records_skipped, gs.block_uploads
+        );
     }
 }
 
@@ -233,13 +274,23 @@ fn gpu_tracer_pages_each_block_once_a_batch_within_a_small_budget() {
     let (lo, hi) = scene_box(&f);
     let blocks = f.header().blocks as u64;
     let rays = random_rays(200_000, lo, hi, 23);
-    let (cpu, _) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (cpu, _) =
+        Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     let Some(gpu) = gpu_device(6 << 20) else { return };
-    let mut tracer = Tracer::new(&f, &gpu, TraceOptions { ram_budget: f.header().file_len / 4, ..Default::default() }).unwrap();
+    let mut tracer =
+        Tracer::new(&f, &gpu, TraceOptions { ram_budget: f.header().file_len / 4, ..Default::default() })
+            .unwrap();
     let (hits, s) = tracer.trace(&rays, Query::Closest).unwrap();
     assert_eq!(s.batches, 1, "one batch, clustered on the host");
-    assert_eq!((s.beams, s.block_uploads, s.block_reads), (blocks, blocks, blocks), "each block paged in once");
-    assert!(s.gpu_evictions > 0 && tracer.resident_blocks() < blocks as usize, "the blocks cannot all stay on the GPU");
+    assert_eq!(
+        (s.beams, s.block_uploads, s.block_reads),
+        (blocks, blocks, blocks),
+        "each block paged in once"
+    );
+    assert!(
+        s.gpu_evictions > 0 && tracer.resident_blocks() < blocks as usize,
+        "the blocks cannot all stay on the GPU"
+    );
     assert!(s.peak_gpu_bytes <= 6 << 20, "peak {}", s.peak_gpu_bytes);
     assert!(s.peak_ram_bytes <= f.header().file_len / 4, "RAM peak {}", s.peak_ram_bytes);
     assert_eq!(hits, cpu, "clustering on the host changed the hits");
@@ -256,8 +307,12 @@ fn gpu_tracer_pages_each_block_once_a_batch_within_a_small_budget() {
     assert_eq!(again, cpu);
     // The bunny as one 5.9 MB block cannot trace within 4 MiB.
     let out = std::env::temp_dir().join(format!("mlbvh-trace-{}-oneblock.mlbvh", std::process::id()));
-    let one = BuildOptions { blocks: BlockOptions { gpu_budget: 64 << 20, ..Default::default() }, ..Default::default() };
-    build_file(&Device::Cpu, &Scene::load(common::data("good/bunny.obj")).unwrap(), &one, &out, &NoProgress).unwrap();
+    let one = BuildOptions {
+        blocks: BlockOptions { gpu_budget: 64 << 20, ..Default::default() },
+        ..Default::default()
+    };
+    build_file(&Device::Cpu, &Scene::load(common::data("good/bunny.obj")).unwrap(), &one, &out, &NoProgress)
+        .unwrap();
     let big = MlbvhFile::open(&out).unwrap();
     assert!(big.blocks()[0].length > 4 << 20);
     let tiny = gpu_device(4 << 20).unwrap();
@@ -274,16 +329,30 @@ fn gpu_tracer_traces_caller_buffers_without_a_host_round_trip() {
     let Some(ctx) = common::gpu_with(GpuOptions::default()) else { return };
     // The caller's device and queue, wrapped the way a renderer would.
     let (dev, queue) = (ctx.device().clone(), ctx.queue().clone());
-    let theirs = mlbvh::GpuContext::from_device(dev.clone(), queue.clone(), GpuOptions { budget_bytes: 32 << 20, ..Default::default() }).unwrap();
+    let theirs = mlbvh::GpuContext::from_device(
+        dev.clone(),
+        queue.clone(),
+        GpuOptions { budget_bytes: 32 << 20, ..Default::default() },
+    )
+    .unwrap();
     let gpu = Device::Gpu(Box::new(theirs));
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     let f = build(&scene, "buffers");
     let (lo, hi) = scene_box(&f);
     let mut rays = random_rays(30_001, lo, hi, 31);
     rays[7].origin[0] = f32::NAN;
-    let rays_buf = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor { label: Some("rays"), contents: bytemuck::cast_slice(&rays), usage: wgpu::BufferUsages::STORAGE });
+    let rays_buf = dev.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+        label: Some("rays"),
+        contents: bytemuck::cast_slice(&rays),
+        usage: wgpu::BufferUsages::STORAGE,
+    });
     let size = 16 * rays.len() as u64 + 64;
-    let hits_buf = dev.create_buffer(&wgpu::BufferDescriptor { label: Some("hits"), size, usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC, mapped_at_creation: false });
+    let hits_buf = dev.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("hits"),
+        size,
+        usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
+        mapped_at_creation: false,
+    });
     let opts = TraceOptions { batch: 4_000, ..Default::default() };
     let mut tracer = Tracer::new(&f, &gpu, opts).unwrap();
     let stats = tracer.trace_buffers(&rays_buf, &hits_buf, rays.len() as u64, Query::Closest).unwrap();
@@ -291,35 +360,55 @@ fn gpu_tracer_traces_caller_buffers_without_a_host_round_trip() {
     assert!(stats.beams > f.header().blocks as u64, "several batches: {} beams", stats.beams);
     assert_eq!((stats.rays, stats.hits, stats.invalid_rays), (hs.rays, hs.hits, 1));
     // Read the caller's hit buffer back (the test's own round trip).
-    let read = dev.create_buffer(&wgpu::BufferDescriptor { label: None, size, usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST, mapped_at_creation: false });
+    let read = dev.create_buffer(&wgpu::BufferDescriptor {
+        label: None,
+        size,
+        usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    });
     let mut enc = dev.create_command_encoder(&Default::default());
     enc.copy_buffer_to_buffer(&hits_buf, 0, &read, 0, size);
     queue.submit([enc.finish()]);
     read.slice(..).map_async(wgpu::MapMode::Read, |r| r.unwrap());
     dev.poll(wgpu::PollType::Wait { submission_index: None, timeout: None }).unwrap();
-    let got: Vec<Hit> = bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap()[..16 * rays.len()]);
+    let got: Vec<Hit> =
+        bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap()[..16 * rays.len()]);
     assert_eq!(got, host);
     // On the smallest budget, in several batches, device rays stay on the
     // GPU (never clustered on the host), with the same hits.
-    let tight = mlbvh::GpuContext::from_device(dev.clone(), queue.clone(), GpuOptions { budget_bytes: 4 << 20, ..Default::default() }).unwrap();
+    let tight = mlbvh::GpuContext::from_device(
+        dev.clone(),
+        queue.clone(),
+        GpuOptions { budget_bytes: 4 << 20, ..Default::default() },
+    )
+    .unwrap();
     let tight = Device::Gpu(Box::new(tight));
     let mut t2 = Tracer::new(&f, &tight, TraceOptions { batch: 8_000, ..Default::default() }).unwrap();
     let s2 = t2.trace_buffers(&rays_buf, &hits_buf, rays.len() as u64, Query::Closest).unwrap();
-    assert!(s2.batches > 1 && s2.peak_gpu_bytes <= 4 << 20, "{} batches, peak {}", s2.batches, s2.peak_gpu_bytes);
+    assert!(
+        s2.batches > 1 && s2.peak_gpu_bytes <= 4 << 20,
+        "{} batches, peak {}",
+        s2.batches,
+        s2.peak_gpu_bytes
+    );
     let mut enc = dev.create_command_encoder(&Default::default());
     read.unmap();
     enc.copy_buffer_to_buffer(&hits_buf, 0, &read, 0, size);
     queue.submit([enc.finish()]);
     read.slice(..).map_async(wgpu::MapMode::Read, |r| r.unwrap());
     dev.poll(wgpu::PollType::Wait { submission_index: None, timeout: None }).unwrap();
-    let got2: Vec<Hit> = bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap()[..16 * rays.len()]);
+    let got2: Vec<Hit> =
+        bytemuck::pod_collect_to_vec(&read.slice(..).get_mapped_range().unwrap()[..16 * rays.len()]);
     assert_eq!(got2, host);
     // Misuse is refused with a line naming the problem.
     let e = tracer.trace_buffers(&rays_buf, &hits_buf, rays.len() as u64 + 100, Query::Closest).unwrap_err();
     assert!(e.to_string().contains("ray buffer holds"), "{e}");
     let e = tracer.trace_buffers(&rays_buf, &read, 10, Query::Closest).unwrap_err();
     assert!(e.to_string().contains("STORAGE"), "{e}");
-    let e = Tracer::new(&f, &Device::Cpu, opts).unwrap().trace_buffers(&rays_buf, &hits_buf, 10, Query::Closest).unwrap_err();
+    let e = Tracer::new(&f, &Device::Cpu, opts)
+        .unwrap()
+        .trace_buffers(&rays_buf, &hits_buf, 10, Query::Closest)
+        .unwrap_err();
     assert!(e.to_string().contains("needs a GPU"), "{e}");
 }
 
@@ -329,7 +418,16 @@ fn stack_walk(top: &[mlbvh::bvh::Node], r: &Ray) -> Vec<(u32, u32)> {
     let mut stack = if top.is_empty() { vec![] } else { vec![0usize] };
     while let Some(n) = stack.pop() {
         let node = &top[n];
-        let Some(te) = mlbvh::trace::ray_box(r.origin(), r.dir().recip(), r.tmin, r.tmax, Vec3::from_array(node.min), Vec3::from_array(node.max)) else { continue };
+        let Some(te) = mlbvh::trace::ray_box(
+            r.origin(),
+            r.dir().recip(),
+            r.tmin,
+            r.tmax,
+            Vec3::from_array(node.min),
+            Vec3::from_array(node.max),
+        ) else {
+            continue;
+        };
         if node.is_leaf() {
             out.push((node.first, te.to_bits()));
         } else {
@@ -345,7 +443,14 @@ fn threaded_walk(top: &[mlbvh::trace::TopThread], r: &Ray) -> Vec<(u32, u32)> {
     let mut out = Vec::new();
     let mut k = 0;
     while let Some(node) = top.get(k) {
-        match mlbvh::trace::ray_box(r.origin(), r.dir().recip(), r.tmin, r.tmax, Vec3::from_array(node.min), Vec3::from_array(node.max)) {
+        match mlbvh::trace::ray_box(
+            r.origin(),
+            r.dir().recip(),
+            r.tmin,
+            r.tmax,
+            Vec3::from_array(node.min),
+            Vec3::from_array(node.max),
+        ) {
             None => k = node.escape as usize,
             Some(te) if node.block != u32::MAX => {
                 out.push((node.block, te.to_bits()));
@@ -375,7 +480,10 @@ fn the_threaded_top_tree_matches_a_stack_walk_at_any_depth() {
     }
     chain.push(Node { min: [0.0; 3], first: 200, max: [0.5; 3], count: 1 });
     // Children of inner node 2k are 2k+1 (a leaf) and 2k+2 (the next inner node).
-    for (top, rays) in [(f.top().to_vec(), random_rays(20_000, lo, hi, 37)), (chain, random_rays(2_000, Vec3::splat(-0.5), Vec3::splat(1.5), 39))] {
+    for (top, rays) in [
+        (f.top().to_vec(), random_rays(20_000, lo, hi, 37)),
+        (chain, random_rays(2_000, Vec3::splat(-0.5), Vec3::splat(1.5), 39)),
+    ] {
         let threaded = mlbvh::trace::thread_top(&top);
         assert_eq!(threaded.len(), top.len());
         // Depth-first order, escapes just past each subtree.
@@ -425,7 +533,11 @@ fn tracing_reports_progress_up_to_every_ray() {
         Tracer::new(&f, device, opts).unwrap().with_progress(&seen).trace(&rays, Query::Closest).unwrap();
         let v = seen.0.borrow();
         assert!(v.len() >= 3, "{}: {} reports", device.name(), v.len());
-        assert!(v.windows(2).all(|w| w[0].0 <= w[1].0) && v.iter().all(|&(_, t)| t == 30_000), "{}: {v:?}", device.name());
+        assert!(
+            v.windows(2).all(|w| w[0].0 <= w[1].0) && v.iter().all(|&(_, t)| t == 30_000),
+            "{}: {v:?}",
+            device.name()
+        );
         assert_eq!(v.last().unwrap().0, 30_000, "{}", device.name());
     }
 }
@@ -434,13 +546,21 @@ fn tracing_reports_progress_up_to_every_ray() {
 /// 100k rays (3.2 MB of rays) go in batches, and the hits stay the same.
 #[test]
 fn gpu_batches_fit_one_binding() {
-    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 256 << 20, max_binding_bytes: Some(1 << 20), ..Default::default() }) else { return };
+    let Some(ctx) = common::gpu_with(GpuOptions {
+        budget_bytes: 256 << 20,
+        max_binding_bytes: Some(1 << 20),
+        ..Default::default()
+    }) else {
+        return;
+    };
     let gpu = Device::Gpu(Box::new(ctx));
     let f = build(&Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap(), "binding");
     let (lo, hi) = scene_box(&f);
     let rays = random_rays(100_000, lo, hi, 47);
-    let (cpu, _) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
-    let (hits, s) = Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (cpu, _) =
+        Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (hits, s) =
+        Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     assert!(s.batches >= 4, "{} batches", s.batches);
     assert!(s.peak_gpu_bytes <= 256 << 20);
     assert_eq!(hits, cpu);

@@ -148,7 +148,9 @@ fn cube_around_sphere() -> Mesh {
 /// the vertices on them and at random points; and random directions.
 fn inside_rays(mesh: &Mesh, centre: Vec3, inner: f32, seed: u64) -> Vec<Ray> {
     let mut rng = Rng(seed | 1);
-    let point = |rng: &mut Rng| centre + inner * Vec3::new(2.0 * rng.f() - 1.0, 2.0 * rng.f() - 1.0, 2.0 * rng.f() - 1.0);
+    let point = |rng: &mut Rng| {
+        centre + inner * Vec3::new(2.0 * rng.f() - 1.0, 2.0 * rng.f() - 1.0, 2.0 * rng.f() - 1.0)
+    };
     let mut origins = vec![centre];
     for _ in 0..7 {
         origins.push(point(&mut rng));
@@ -163,7 +165,12 @@ fn inside_rays(mesh: &Mesh, centre: Vec3, inner: f32, seed: u64) -> Vec<Ray> {
     // In a plane `axis = c` through vertices: the origin and the target
     // share that coordinate exactly, so the direction's component is 0.
     for axis in 0..3 {
-        let mut planes: Vec<u32> = mesh.verts.iter().filter(|v| (v[axis] - centre[axis]).abs() < inner).map(|v| v[axis].to_bits()).collect();
+        let mut planes: Vec<u32> = mesh
+            .verts
+            .iter()
+            .filter(|v| (v[axis] - centre[axis]).abs() < inner)
+            .map(|v| v[axis].to_bits())
+            .collect();
         planes.sort_unstable();
         planes.dedup();
         let step = planes.len().div_ceil(8).max(1);
@@ -199,7 +206,8 @@ fn brute_force(mesh: &Mesh, r: &Ray) -> Hit {
 }
 
 fn device(budget: u64) -> Option<Device> {
-    common::gpu_with(GpuOptions { budget_bytes: budget, ..Default::default() }).map(|c| Device::Gpu(Box::new(c)))
+    common::gpu_with(GpuOptions { budget_bytes: budget, ..Default::default() })
+        .map(|c| Device::Gpu(Box::new(c)))
 }
 
 fn scene_of(mesh: &Mesh) -> mlbvh::Scene {
@@ -212,8 +220,15 @@ fn scene_of(mesh: &Mesh) -> mlbvh::Scene {
 
 fn build(mesh: &Mesh, name: &str, budget: u64, on: &Device) -> MlbvhFile {
     let scene = scene_of(mesh);
-    let out = std::env::temp_dir().join(format!("mlbvh-watertight-{}-{name}-{}.mlbvh", std::process::id(), on.name()));
-    let options = BuildOptions { blocks: BlockOptions { gpu_budget: budget, ..Default::default() }, ..Default::default() };
+    let out = std::env::temp_dir().join(format!(
+        "mlbvh-watertight-{}-{name}-{}.mlbvh",
+        std::process::id(),
+        on.name()
+    ));
+    let options = BuildOptions {
+        blocks: BlockOptions { gpu_budget: budget, ..Default::default() },
+        ..Default::default()
+    };
     build_file(on, &scene, &options, &out, &NoProgress).unwrap();
     let f = MlbvhFile::open(&out).unwrap();
     std::fs::remove_file(&out).ok();
@@ -228,12 +243,22 @@ fn check(mesh: &Mesh, rays: &[Ray], name: &str, budget: u64) {
     builders.extend(device(budget));
     for on in &builders {
         let f = build(mesh, name, budget, on);
-        let (cpu, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(rays, Query::Closest).unwrap();
+        let (cpu, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default())
+            .unwrap()
+            .trace(rays, Query::Closest)
+            .unwrap();
         let escaped: Vec<usize> = (0..rays.len()).filter(|&i| !cpu[i].is_hit()).collect();
         // Whether the intersection alone would have caught each escape.
-        let caught = escaped.iter().filter(|&&i| mesh.tris.iter().any(|t| ray_triangle(&rays[i], *t).is_some())).count();
+        let caught = escaped
+            .iter()
+            .filter(|&&i| mesh.tris.iter().any(|t| ray_triangle(&rays[i], *t).is_some()))
+            .count();
         // The outside yardstick, for the record: obvhs on the same rays.
-        let theirs = if on.name() == "cpu" { common::obvhs_hits(&scene_of(mesh), rays).iter().filter(|h| h.1 == u32::MAX).count() } else { 0 };
+        let theirs = if on.name() == "cpu" {
+            common::obvhs_hits(&scene_of(mesh), rays).iter().filter(|h| h.1 == u32::MAX).count()
+        } else {
+            0
+        };
         eprintln!(
             "{name} (built on {}): {} triangles, {} references, {} blocks, {} rays, {} escaped on the CPU ({caught} of them hit by ray_triangle on some triangle; obvhs: {theirs} escaped)",
             on.name(),
@@ -243,7 +268,13 @@ fn check(mesh: &Mesh, rays: &[Ray], name: &str, budget: u64) {
             rays.len(),
             escaped.len()
         );
-        assert!(escaped.is_empty(), "{name}: {} of {} rays escaped, e.g. {:?}", escaped.len(), rays.len(), &rays[escaped[0]]);
+        assert!(
+            escaped.is_empty(),
+            "{name}: {} of {} rays escaped, e.g. {:?}",
+            escaped.len(),
+            rays.len(),
+            &rays[escaped[0]]
+        );
         assert_eq!(stats.invalid_rays, 0);
         // The traversal drops no nearer hit either: the closest hit is the
         // brute force's, the nearest t and on equal t the smaller id.
@@ -251,13 +282,16 @@ fn check(mesh: &Mesh, rays: &[Ray], name: &str, budget: u64) {
             let wrong = (0..rays.len()).filter(|&i| cpu[i] != brute_force(mesh, &rays[i])).count();
             assert_eq!(wrong, 0, "{name}: {wrong} closest hits differ from the brute force's");
         }
-        let (any, _) = Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(rays, Query::Any).unwrap();
+        let (any, _) =
+            Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(rays, Query::Any).unwrap();
         assert!(any.iter().all(Hit::is_hit), "{name}: an any-hit ray escaped");
         if let Some(g) = &gpu {
-            let (hits, _) = Tracer::new(&f, g, TraceOptions::default()).unwrap().trace(rays, Query::Closest).unwrap();
+            let (hits, _) =
+                Tracer::new(&f, g, TraceOptions::default()).unwrap().trace(rays, Query::Closest).unwrap();
             let differ = (0..rays.len()).filter(|&i| hits[i] != cpu[i]).count();
             assert_eq!(differ, 0, "{name}: {differ} GPU hits differ from the CPU's");
-            let (gany, _) = Tracer::new(&f, g, TraceOptions::default()).unwrap().trace(rays, Query::Any).unwrap();
+            let (gany, _) =
+                Tracer::new(&f, g, TraceOptions::default()).unwrap().trace(rays, Query::Any).unwrap();
             assert!(gany.iter().all(Hit::is_hit), "{name}: a GPU any-hit ray escaped");
         }
     }
@@ -267,7 +301,14 @@ fn check(mesh: &Mesh, rays: &[Ray], name: &str, budget: u64) {
 fn no_ray_escapes_a_jittered_sphere() {
     let sphere = jittered_sphere(16, 16, 12111);
     assert_eq!(sphere.tris.len(), 480);
-    for (scale, offset) in [(1.0, Vec3::ZERO), (1e-24, Vec3::ZERO), (1e-9, Vec3::ZERO), (1e9, Vec3::ZERO), (1e18, Vec3::ZERO), (1.0, Vec3::new(1e3, -2e3, 5e2))] {
+    for (scale, offset) in [
+        (1.0, Vec3::ZERO),
+        (1e-24, Vec3::ZERO),
+        (1e-9, Vec3::ZERO),
+        (1e9, Vec3::ZERO),
+        (1e18, Vec3::ZERO),
+        (1.0, Vec3::new(1e3, -2e3, 5e2)),
+    ] {
         let m = sphere.transformed(scale, offset);
         let rays = inside_rays(&m, offset, 0.4 * scale, 7);
         check(&m, &rays, &format!("sphere x{scale:e} at {offset}"), 64 << 20);
@@ -278,7 +319,14 @@ fn no_ray_escapes_a_jittered_sphere() {
 fn no_ray_escapes_a_grid_cube() {
     let cube = grid_cube(8);
     assert_eq!(cube.tris.len(), 768);
-    for (scale, offset) in [(1.0, Vec3::ZERO), (1e-24, Vec3::ZERO), (1e-9, Vec3::ZERO), (1e9, Vec3::ZERO), (1e18, Vec3::ZERO), (1.0, Vec3::new(1e3, -2e3, 5e2))] {
+    for (scale, offset) in [
+        (1.0, Vec3::ZERO),
+        (1e-24, Vec3::ZERO),
+        (1e-9, Vec3::ZERO),
+        (1e9, Vec3::ZERO),
+        (1e18, Vec3::ZERO),
+        (1.0, Vec3::new(1e3, -2e3, 5e2)),
+    ] {
         let m = cube.transformed(scale, offset);
         let rays = inside_rays(&m, offset, 0.6 * scale, 9);
         check(&m, &rays, &format!("cube x{scale:e} at {offset}"), 64 << 20);
@@ -309,7 +357,9 @@ fn check_clipped_boxes(f: &MlbvhFile) -> usize {
             checked += 1;
             let v = t.vertices().map(|p| p.as_dvec3());
             let inside = |x: glam::DVec3| {
-                leaves.iter().any(|(lo, hi)| (0..3).all(|k| x[k] >= lo[k] - 1e-12 * lo[k].abs() && x[k] <= hi[k] + 1e-12 * hi[k].abs()))
+                leaves.iter().any(|(lo, hi)| {
+                    (0..3).all(|k| x[k] >= lo[k] - 1e-12 * lo[k].abs() && x[k] <= hi[k] + 1e-12 * hi[k].abs())
+                })
             };
             for (lo, hi) in leaves {
                 for (k, c) in (0..3).flat_map(|k| [(k, lo[k]), (k, hi[k])]) {
@@ -317,7 +367,12 @@ fn check_clipped_boxes(f: &MlbvhFile) -> usize {
                         let (p, q) = (v[e], v[(e + 1) % 3]);
                         if (p[k] - c) * (q[k] - c) < 0.0 {
                             let x = p + (q - p) * ((c - p[k]) / (q[k] - p[k]));
-                            assert!(inside(x), "block {b}: triangle {} crosses its leaf plane {k} = {c} at {x}, outside all {} of its leaf boxes", t.id, leaves.len());
+                            assert!(
+                                inside(x),
+                                "block {b}: triangle {} crosses its leaf plane {k} = {c} at {x}, outside all {} of its leaf boxes",
+                                t.id,
+                                leaves.len()
+                            );
                         }
                     }
                 }
@@ -335,7 +390,11 @@ fn clipped_reference_boxes_cover_their_triangles() {
         let f = build(&cube_around_sphere(), "clip", 64 << 20, on);
         let n = check_clipped_boxes(&f);
         let dragon = mlbvh::Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
-        let out = std::env::temp_dir().join(format!("mlbvh-watertight-{}-dragon-{}.mlbvh", std::process::id(), on.name()));
+        let out = std::env::temp_dir().join(format!(
+            "mlbvh-watertight-{}-dragon-{}.mlbvh",
+            std::process::id(),
+            on.name()
+        ));
         build_file(on, &dragon, &BuildOptions::default(), &out, &NoProgress).unwrap();
         let d = MlbvhFile::open(&out).unwrap();
         std::fs::remove_file(&out).ok();

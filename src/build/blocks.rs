@@ -72,7 +72,8 @@ impl Default for WorkingSet {
 impl WorkingSet {
     /// Estimated bytes of building a block of `triangles` under `budget`.
     pub fn bytes(&self, triangles: u64, budget: u64) -> u64 {
-        (self.fixed_bytes + crate::gpu::staging_bytes_for(budget)).saturating_add(self.bytes_per_triangle.saturating_mul(triangles))
+        (self.fixed_bytes + crate::gpu::staging_bytes_for(budget))
+            .saturating_add(self.bytes_per_triangle.saturating_mul(triangles))
     }
     /// Most triangles a block may hold within `budget` bytes (at least 1).
     pub fn capacity(&self, budget: u64) -> u64 {
@@ -183,7 +184,8 @@ impl GpuBoundaries<'_> {
         let mut base = 0u64;
         while base < pairs {
             let n = per.min(pairs - base);
-            let keys = ctx.upload("blocks", bytemuck::cast_slice(&self.keys[base as usize..(base + n + 1) as usize]))?;
+            let keys = ctx
+                .upload("blocks", bytemuck::cast_slice(&self.keys[base as usize..(base + n + 1) as usize]))?;
             let split = ctx.buffer("blocks", n * 4)?;
             let hist = ctx.buffer("blocks", 64 * 4)?;
             ctx.write("blocking", &hist, 0, &[0u8; 256])?;
@@ -238,7 +240,8 @@ impl BoundarySource for GpuBoundaries<'_> {
             }
             let offsets = ctx.buffer("blocking", n * 4)?;
             let found = ctx.buffer("blocking", count * 8)?;
-            let params = ctx.uniform("blocking", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
+            let params =
+                ctx.uniform("blocking", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
             let unused = ctx.buffer("blocking", 256)?;
             let mut keep = Vec::new();
             let mut enc = ctx.encoder();
@@ -348,10 +351,12 @@ fn merge_small(blocks: Vec<Block>, cap: u64) -> Vec<Block> {
     let mut out: Vec<Block> = Vec::with_capacity(blocks.len());
     for b in blocks {
         if let Some(last) = out.last_mut()
-            && last.len + b.len <= cap && (last.len < small || b.len < small) {
-                last.len += b.len;
-                continue;
-            }
+            && last.len + b.len <= cap
+            && (last.len < small || b.len < small)
+        {
+            last.len += b.len;
+            continue;
+        }
         out.push(b);
     }
     out
@@ -424,7 +429,10 @@ mod tests {
         assert!(w.bytes(30_122, 16 << 20) > 16 << 20);
         // The estimate covers what the SBVH really allocates.
         let o = crate::build::sbvh::SbvhOptions::default();
-        assert!(crate::build::sbvh::gpu_bytes(30_121, &o) + crate::gpu::staging_bytes_for(16 << 20) <= w.bytes(30_121, 16 << 20));
+        assert!(
+            crate::build::sbvh::gpu_bytes(30_121, &o) + crate::gpu::staging_bytes_for(16 << 20)
+                <= w.bytes(30_121, 16 << 20)
+        );
         // Large budgets: blocks stop where the SBVH's buffers reach one binding.
         let big = w.capacity(4 << 30);
         assert_eq!(big, w.max_triangles);

@@ -15,10 +15,7 @@ pub struct Bounds {
 }
 
 impl Bounds {
-    pub const EMPTY: Bounds = Bounds {
-        min: Vec3::splat(f32::MAX),
-        max: Vec3::splat(-f32::MAX),
-    };
+    pub const EMPTY: Bounds = Bounds { min: Vec3::splat(f32::MAX), max: Vec3::splat(-f32::MAX) };
     pub fn is_empty(&self) -> bool {
         self.min.cmpgt(self.max).any()
     }
@@ -27,10 +24,7 @@ impl Bounds {
         self.max = self.max.max(p);
     }
     pub fn union(&self, o: &Bounds) -> Bounds {
-        Bounds {
-            min: self.min.min(o.min),
-            max: self.max.max(o.max),
-        }
+        Bounds { min: self.min.min(o.min), max: self.max.max(o.max) }
     }
     /// The six floats as bits, for exact comparison.
     pub fn to_bits(&self) -> [u32; 6] {
@@ -109,10 +103,7 @@ impl GpuBounds {
 
     pub(crate) fn finish(self, ctx: &GpuContext) -> Result<Bounds> {
         let r: Vec<f32> = ctx.read_pod("bounds", &self.result, 8)?;
-        Ok(Bounds {
-            min: Vec3::new(r[0], r[1], r[2]),
-            max: Vec3::new(r[4], r[5], r[6]),
-        })
+        Ok(Bounds { min: Vec3::new(r[0], r[1], r[2]), max: Vec3::new(r[4], r[5], r[6]) })
     }
 }
 

@@ -72,13 +72,24 @@ pub fn build_file(
     let t0 = Instant::now();
     let o = &options.sbvh;
     if !(1..=255).contains(&o.max_leaf) {
-        return Err(Error::InvalidOption { name: "leaf size", what: format!("{} is not in 1..=255", o.max_leaf) });
+        return Err(Error::InvalidOption {
+            name: "leaf size",
+            what: format!("{} is not in 1..=255", o.max_leaf),
+        });
     }
     if !(o.split_budget >= 1.0 && o.split_budget <= 4.0) {
-        return Err(Error::InvalidOption { name: "split budget", what: format!("{} is not in 1..=4", o.split_budget) });
+        return Err(Error::InvalidOption {
+            name: "split budget",
+            what: format!("{} is not in 1..=4", o.split_budget),
+        });
     }
     if source.is_empty() {
-        return Err(Error::EmptyScene { name: out.display().to_string(), input: 0, non_finite: 0, degenerate: 0 });
+        return Err(Error::EmptyScene {
+            name: out.display().to_string(),
+            input: 0,
+            non_finite: 0,
+            degenerate: 0,
+        });
     }
     // Open the output first: an unwritable path fails before any work.
     let mut writer = Writer::create(out)?;
@@ -102,8 +113,10 @@ pub fn build_file(
             block_of[id as usize] = b as u32;
         }
     }
-    let mut tris: Vec<Vec<Triangle>> = blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
-    let mut ids: Vec<Vec<u32>> = blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
+    let mut tris: Vec<Vec<Triangle>> =
+        blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
+    let mut ids: Vec<Vec<u32>> =
+        blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
     source.for_each_chunk(&mut |c| {
         for (t, &id) in c.triangles.iter().zip(c.ids) {
             let b = block_of[id as usize] as usize;

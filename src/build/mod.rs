@@ -8,8 +8,8 @@
 //! segments on the GPU and merged on the host.
 
 pub mod blocks;
-pub mod file;
 pub mod bounds;
+pub mod file;
 pub mod morton;
 pub mod sbvh;
 pub mod top;
@@ -21,7 +21,6 @@ use blocks::{Block, Blocking, CpuBoundaries, GpuBoundaries, WorkingSet};
 use bounds::Bounds;
 use morton::Quantizer;
 use std::time::Instant;
-
 
 /// Smallest GPU budget mlbvh accepts.
 pub const MIN_BUDGET_BYTES: u64 = 4 << 20;
@@ -46,7 +45,9 @@ impl std::str::FromStr for Backend {
             "auto" => Ok(Backend::Auto),
             "gpu" => Ok(Backend::Gpu),
             "cpu" => Ok(Backend::Cpu),
-            _ => Err(Error::InvalidOption { name: "backend", what: format!("{s:?} is not auto, gpu or cpu") }),
+            _ => {
+                Err(Error::InvalidOption { name: "backend", what: format!("{s:?} is not auto, gpu or cpu") })
+            }
         }
     }
 }
@@ -265,13 +266,20 @@ impl GpuPlan {
         let budget = ctx.budget().limit();
         let fixed = ctx.staging_bytes() + bounds::GpuBounds::BYTES + (64 << 10);
         // Triangles (36 B) and ids (4 B) of one upload: an eighth of the budget.
-        let upload = (budget / 8 / 40).min(ctx.max_binding_bytes() / 36).clamp(1, crate::scene::CHUNK_TRIANGLES as u64);
+        let upload = (budget / 8 / 40)
+            .min(ctx.max_binding_bytes() / 36)
+            .clamp(1, crate::scene::CHUNK_TRIANGLES as u64);
         let room = budget.saturating_sub(fixed + upload * 40);
         GpuPlan { upload, segment: sort::segment_capacity(room, ctx.max_binding_bytes()) }
     }
 }
 
-fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64, progress: &dyn Progress) -> Result<Blocked> {
+fn block_gpu(
+    ctx: &GpuContext,
+    source: &dyn TriangleSource,
+    cap: u64,
+    progress: &dyn Progress,
+) -> Result<Blocked> {
     let budget = ctx.budget();
     budget.reset_peak();
     let plan = GpuPlan::new(ctx);
@@ -298,7 +306,9 @@ fn block_gpu(ctx: &GpuContext, source: &dyn TriangleSource, cap: u64, progress: 
     // into the segment's key buffers, are sorted there and read back.
     let mut segments: Vec<(Vec<u64>, Vec<u32>)> = Vec::new();
     let mut seg: Option<(crate::gpu::GpuBuffer, crate::gpu::GpuBuffer, u64)> = None;
-    let mut flush = |seg: &mut Option<(crate::gpu::GpuBuffer, crate::gpu::GpuBuffer, u64)>, s: &mut StageSeconds| -> Result<()> {
+    let mut flush = |seg: &mut Option<(crate::gpu::GpuBuffer, crate::gpu::GpuBuffer, u64)>,
+                     s: &mut StageSeconds|
+     -> Result<()> {
         if let Some((kb, vb, n)) = seg.take() {
             let t = Instant::now();
             let (kb, vb) = sort::record_sort(ctx, kb, vb, n)?;

@@ -112,7 +112,8 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
         return BlockTree::default();
     }
     let verts: Vec<[Vec3; 3]> = tris.iter().map(|t| [t.vertex(0), t.vertex(1), t.vertex(2)]).collect();
-    let mut refs: Vec<Ref> = verts.iter().enumerate().map(|(i, v)| Ref { b: Aabb::of_points(v), tri: i as u32 }).collect();
+    let mut refs: Vec<Ref> =
+        verts.iter().enumerate().map(|(i, v)| Ref { b: Aabb::of_points(v), tri: i as u32 }).collect();
     let root_bounds = refs.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
     let area = Area::of_block(&root_bounds);
     let min_overlap = opt.alpha * area.of(&root_bounds);
@@ -133,8 +134,9 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
                 Some(o) if spatial_allowed && area.of(&o.left.intersection(o.right)) > min_overlap => {
                     // A side holding every ref would not make progress; the
                     // binned counts bound the partition's sides from above.
-                    spatial_split(r, &verts, t.bounds, opt.spatial_bins, area)
-                        .filter(|s| s.cost < o.cost && (s.n_left as usize) < t.count && (s.n_right as usize) < t.count)
+                    spatial_split(r, &verts, t.bounds, opt.spatial_bins, area).filter(|s| {
+                        s.cost < o.cost && (s.n_left as usize) < t.count && (s.n_right as usize) < t.count
+                    })
                 }
                 _ => None,
             };
@@ -208,7 +210,12 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
             nodes.push(Node::default());
             for (k, side) in [left, right].into_iter().enumerate() {
                 let bounds = side.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
-                next_tasks.push(Task { node: c + k as u32, start: next_refs.len(), count: side.len(), bounds });
+                next_tasks.push(Task {
+                    node: c + k as u32,
+                    start: next_refs.len(),
+                    count: side.len(),
+                    bounds,
+                });
                 next_refs.extend(side);
             }
         }
@@ -216,7 +223,8 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
         tasks = next_tasks;
         level += 1;
     }
-    let tris_out = leaf_refs.iter().map(|r| BlockTriangle::new(&tris[r.tri as usize], ids[r.tri as usize])).collect();
+    let tris_out =
+        leaf_refs.iter().map(|r| BlockTriangle::new(&tris[r.tri as usize], ids[r.tri as usize])).collect();
     BlockTree { nodes, tris: tris_out }
 }
 
@@ -229,7 +237,8 @@ fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> 
     }
     let per = items.len().div_ceil(threads);
     std::thread::scope(|s| {
-        let handles: Vec<_> = items.chunks(per).map(|c| s.spawn(|| c.iter().map(&f).collect::<Vec<R>>())).collect();
+        let handles: Vec<_> =
+            items.chunks(per).map(|c| s.spawn(|| c.iter().map(&f).collect::<Vec<R>>())).collect();
         handles.into_iter().flat_map(|h| h.join().expect("SBVH worker panicked")).collect()
     })
 }
@@ -241,7 +250,8 @@ fn object_split(r: &[Ref], bins: u32, area: Area) -> Option<Split> {
     let bins = bins.clamp(2, 256) as usize;
     // One pass bins all three axes; an axis without extent (or NaN) is skipped.
     let ext = cb.max - cb.min;
-    let live: [bool; 3] = std::array::from_fn(|a| ext[a].partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater));
+    let live: [bool; 3] =
+        std::array::from_fn(|a| ext[a].partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater));
     let scale: [f32; 3] = std::array::from_fn(|a| if live[a] { bins as f32 / ext[a] } else { 0.0 });
     let mut bb = [vec![Aabb::EMPTY; bins], vec![Aabb::EMPTY; bins], vec![Aabb::EMPTY; bins]];
     let mut bc = [vec![0u32; bins], vec![0u32; bins], vec![0u32; bins]];
@@ -257,7 +267,18 @@ fn object_split(r: &[Ref], bins: u32, area: Area) -> Option<Split> {
     for axis in (0..3).filter(|&a| live[a]) {
         sweep(&bb[axis], &bc[axis], &bc[axis], area, |i, left, right, nl, nr, cost| {
             if best.is_none_or(|b| cost < b.cost) {
-                best = Some(Split { axis, bins: bins as u32, plane: 0.0, bin: i as u32, cost, left, right, n_left: nl, n_right: nr, spatial: false });
+                best = Some(Split {
+                    axis,
+                    bins: bins as u32,
+                    plane: 0.0,
+                    bin: i as u32,
+                    cost,
+                    left,
+                    right,
+                    n_left: nl,
+                    n_right: nr,
+                    spatial: false,
+                });
             }
         });
     }
@@ -267,7 +288,13 @@ fn object_split(r: &[Ref], bins: u32, area: Area) -> Option<Split> {
 /// Sweeps bin bounds and counts; calls `f(last left bin, L, R, NL, NR, cost)`
 /// for each plane with both sides non-empty. `enter` counts refs starting
 /// in a bin, `exit` refs ending in it (equal for object bins).
-fn sweep(bb: &[Aabb], enter: &[u32], exit: &[u32], area: Area, mut f: impl FnMut(usize, Aabb, Aabb, u32, u32, f32)) {
+fn sweep(
+    bb: &[Aabb],
+    enter: &[u32],
+    exit: &[u32],
+    area: Area,
+    mut f: impl FnMut(usize, Aabb, Aabb, u32, u32, f32),
+) {
     let k = bb.len();
     let mut right_b = vec![Aabb::EMPTY; k];
     let mut right_n = vec![0u32; k];
@@ -370,7 +397,18 @@ fn spatial_split(r: &[Ref], verts: &[[Vec3; 3]], nb: Aabb, bins: u32, area: Area
         }
         sweep(&bb, &enter, &exit, area, |i, left, right, nl, nr, cost| {
             if best.is_none_or(|b| cost < b.cost) {
-                best = Some(Split { axis, bins: bins as u32, plane: p[i], bin: i as u32, cost, left, right, n_left: nl, n_right: nr, spatial: true });
+                best = Some(Split {
+                    axis,
+                    bins: bins as u32,
+                    plane: p[i],
+                    bin: i as u32,
+                    cost,
+                    left,
+                    right,
+                    n_left: nl,
+                    n_right: nr,
+                    spatial: true,
+                });
             }
         });
     }
@@ -485,14 +523,22 @@ const _: () = assert!(std::mem::size_of::<GpuRef>() == 32);
 /// Builds the SBVH of one block with the `sbvh.wgsl` passes: one round of
 /// passes per tree level, the host only sizing and dispatching them.
 /// Same algorithm as [`build_cpu`]; deterministic run to run.
-pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> crate::Result<BlockTree> {
+pub fn build_gpu(
+    ctx: &crate::gpu::GpuContext,
+    tris: &[Triangle],
+    ids: &[u32],
+    opt: &SbvhOptions,
+) -> crate::Result<BlockTree> {
     use crate::gpu::{GpuContext, scan};
     let n = tris.len();
     if n == 0 {
         return Ok(BlockTree::default());
     }
     if !(2..=32).contains(&opt.bins) || !(2..=32).contains(&opt.spatial_bins) {
-        return Err(crate::Error::InvalidOption { name: "bins", what: "the GPU SBVH supports 2..=32 object and spatial bins".into() });
+        return Err(crate::Error::InvalidOption {
+            name: "bins",
+            what: "the GPU SBVH supports 2..=32 object and spatial bins".into(),
+        });
     }
     let r = max_refs(n, opt) as u64;
     let stage = "sbvh";
@@ -510,7 +556,9 @@ pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], o
     let rows: Vec<BlockTriangle> = tris.iter().zip(ids).map(|(t, &id)| BlockTriangle::new(t, id)).collect();
     let tri_buf = ctx.upload(stage, bytemuck::cast_slice(&rows))?;
     let refs = ctx.buffer(stage, 2 * r * 32)?;
-    let root_bounds = tris.iter().fold(Aabb::EMPTY, |a, t| a.union(Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)])));
+    let root_bounds = tris
+        .iter()
+        .fold(Aabb::EMPTY, |a, t| a.union(Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)])));
     let tasks = ctx.buffer(stage, 2 * r * 16)?;
     ctx.write(stage, &tasks, 0, bytemuck::cast_slice(&[0u32, n as u32, 0, 0]))?;
     let decisions = ctx.buffer(stage, r * DECISION_BYTES)?;
@@ -571,7 +619,8 @@ pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], o
         ctx.dispatch(&mut enc, &k, "emit", &b, per_task)?;
         ctx.dispatch(&mut enc, &k, "scatter", &b, per_ref)?;
         ctx.run(stage, enc)?;
-        let totals: Vec<u32> = bytemuck::pod_collect_to_vec(&ctx.read(stage, &tcount, 16 * (n_tasks + 1), 12)?);
+        let totals: Vec<u32> =
+            bytemuck::pod_collect_to_vec(&ctx.read(stage, &tcount, 16 * (n_tasks + 1), 12)?);
         let (out, leaves, splits) = (totals[0] as u64, totals[1] as u64, totals[2] as u64);
         leaf_total += leaves;
         node_total += 2 * splits;
@@ -580,7 +629,10 @@ pub fn build_gpu(ctx: &crate::gpu::GpuContext, tris: &[Triangle], ids: &[u32], o
         flip = !flip;
         level += 1;
         if leaf_total + n_refs > r || node_total > 2 * r {
-            return Err(crate::Error::Gpu { stage, what: format!("level {level}: {} references over the budget of {r}", leaf_total + n_refs) });
+            return Err(crate::Error::Gpu {
+                stage,
+                what: format!("level {level}: {} references over the budget of {r}", leaf_total + n_refs),
+            });
         }
     }
     let node_vec: Vec<Node> = ctx.read_pod(stage, &nodes, node_total as usize)?;

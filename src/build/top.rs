@@ -90,7 +90,8 @@ pub fn build_cpu(boxes: &[Aabb]) -> Vec<Node> {
         return vec![leaf(0)];
     }
     let q = quantizer(boxes);
-    let mut keys: Vec<(u64, u32)> = boxes.iter().enumerate().map(|(i, b)| (q.code(b.centroid()), i as u32)).collect();
+    let mut keys: Vec<(u64, u32)> =
+        boxes.iter().enumerate().map(|(i, b)| (q.code(b.centroid()), i as u32)).collect();
     keys.sort_unstable();
     let mut nodes = vec![Node::default(); 2 * n - 1];
     // slot_of[i]: where internal node i's own record lives.
@@ -151,9 +152,17 @@ pub fn build_gpu(ctx: &GpuContext, boxes: &[Aabb]) -> Result<Vec<Node>> {
     let k = ctx.kernel("top")?;
     let params = ctx.uniform(
         "top",
-        &Params { n: n as u32, _pad: [0; 3], lo: q.lo.extend(0.0).to_array(), scale: q.scale.extend(0.0).to_array(), pre: q.pre, _pad2: [0; 3] },
+        &Params {
+            n: n as u32,
+            _pad: [0; 3],
+            lo: q.lo.extend(0.0).to_array(),
+            scale: q.scale.extend(0.0).to_array(),
+            pre: q.pre,
+            _pad2: [0; 3],
+        },
     )?;
-    let flat: Vec<[f32; 8]> = boxes.iter().map(|b| [b.min.x, b.min.y, b.min.z, 0.0, b.max.x, b.max.y, b.max.z, 0.0]).collect();
+    let flat: Vec<[f32; 8]> =
+        boxes.iter().map(|b| [b.min.x, b.min.y, b.min.z, 0.0, b.max.x, b.max.y, b.max.z, 0.0]).collect();
     let boxes_buf = ctx.upload("top", bytemuck::cast_slice(&flat))?;
     let keys = ctx.buffer("top", n as u64 * 8)?;
     let vals = ctx.buffer("top", n as u64 * 4)?;

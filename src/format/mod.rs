@@ -12,7 +12,10 @@ mod verify;
 mod writer;
 
 pub use reader::{BlockData, MlbvhFile, check_block};
-pub use writer::{AtomicFile, Writer, blocks_start, check_output, is_temporary_of, remove_stale_temporaries, remove_temporaries, same_file, top_nodes};
+pub use writer::{
+    AtomicFile, Writer, blocks_start, check_output, is_temporary_of, remove_stale_temporaries,
+    remove_temporaries, same_file, top_nodes,
+};
 
 use crate::bvh::Node;
 
@@ -121,7 +124,8 @@ pub fn checksum(bytes: &[u8]) -> u64 {
 pub fn mlbvh_sah(top: &[Node], blocks: &[(f64, f64)]) -> f64 {
     let Some(root) = top.first() else { return 0.0 };
     let a = crate::bvh::half_area_f64(&root.aabb());
-    let top_inner: f64 = top.iter().filter(|n| !n.is_leaf()).map(|n| crate::bvh::half_area_f64(&n.aabb())).sum();
+    let top_inner: f64 =
+        top.iter().filter(|n| !n.is_leaf()).map(|n| crate::bvh::half_area_f64(&n.aabb())).sum();
     let (inner, leaf) = blocks.iter().fold((0.0, 0.0), |(i, l), b| (i + b.0, l + b.1));
     if a > 0.0 { (top_inner + inner + leaf) / a } else { 0.0 }
 }

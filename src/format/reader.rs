@@ -42,7 +42,12 @@ pub struct MlbvhFile {
 
 impl std::fmt::Debug for MlbvhFile {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("MlbvhFile").field("path", &self.path).field("header", &self.header).field("blocks", &self.table.len()).field("len", &self.len).finish()
+        f.debug_struct("MlbvhFile")
+            .field("path", &self.path)
+            .field("header", &self.header)
+            .field("blocks", &self.table.len())
+            .field("len", &self.len)
+            .finish()
     }
 }
 
@@ -51,7 +56,10 @@ impl MlbvhFile {
     /// open and a device has no length.
     pub fn open(path: impl AsRef<Path>) -> Result<MlbvhFile> {
         let path = path.as_ref().to_path_buf();
-        let not_file = |m: &std::fs::Metadata| Error::Format { path: path.clone(), what: format!("not a regular file ({})", super::file_kind(m)) };
+        let not_file = |m: &std::fs::Metadata| Error::Format {
+            path: path.clone(),
+            what: format!("not a regular file ({})", super::file_kind(m)),
+        };
         let meta = std::fs::metadata(&path).map_err(|e| Error::io(&path, e))?;
         if !meta.is_file() {
             return Err(not_file(&meta));
@@ -74,7 +82,10 @@ impl MlbvhFile {
 
     /// Opens a `.mlbvh` from anything that reads and seeks; its length is
     /// where it seeks to at its end. `name` stands for its path in errors.
-    pub fn from_reader(name: impl Into<PathBuf>, reader: impl Read + Seek + Send + 'static) -> Result<MlbvhFile> {
+    pub fn from_reader(
+        name: impl Into<PathBuf>,
+        reader: impl Read + Seek + Send + 'static,
+    ) -> Result<MlbvhFile> {
         Self::from_source(name.into(), Box::new(reader))
     }
 
@@ -93,13 +104,19 @@ impl MlbvhFile {
             return Err(bad("not an .mlbvh file (bad magic)".into()));
         }
         if header.version != VERSION {
-            return Err(bad(format!("format version {} is not supported (this reader knows {VERSION})", header.version)));
+            return Err(bad(format!(
+                "format version {} is not supported (this reader knows {VERSION})",
+                header.version
+            )));
         }
         if header.compute_checksum() != header.checksum {
             return Err(bad("header checksum mismatch".into()));
         }
         if len > header.file_len {
-            return Err(bad(format!("file is {len} bytes but its header says {} (extended)", header.file_len)));
+            return Err(bad(format!(
+                "file is {len} bytes but its header says {} (extended)",
+                header.file_len
+            )));
         }
         // A file always has a block: the builder refuses empty scenes, and
         // `2 × blocks − 1` top-level nodes needs one.
@@ -120,7 +137,10 @@ impl MlbvhFile {
         }
         let first_block = super::blocks_start(header.blocks);
         if header.file_len < first_block {
-            return Err(bad(format!("header: file_len {} ends before the first block at {first_block}", header.file_len)));
+            return Err(bad(format!(
+                "header: file_len {} ends before the first block at {first_block}",
+                header.file_len
+            )));
         }
         // Before reading (and allocating) the top tree and table: they must
         // lie within the bytes there are.
@@ -146,7 +166,10 @@ impl MlbvhFile {
         for (i, e) in table.iter().enumerate() {
             let want = e.nodes as u64 * 32 + e.references as u64 * 48;
             let what = if e.offset % ALIGN != 0 || e.offset < first_block {
-                format!("offset {} is not a 4 KiB boundary at or after the first block's {first_block}", e.offset)
+                format!(
+                    "offset {} is not a 4 KiB boundary at or after the first block's {first_block}",
+                    e.offset
+                )
             } else if e.length != want {
                 format!("length {} is not nodes × 32 + references × 48 = {want}", e.length)
             } else if e.nodes == 0 {
@@ -155,7 +178,10 @@ impl MlbvhFile {
                 // Tools read the depth without reading the block.
                 format!("depth {} is not below its {} nodes", e.depth, e.nodes)
             } else if e.offset.checked_add(e.length).is_none_or(|end| end > header.file_len) {
-                format!("section {}+{} ends past the header's file_len {}", e.offset, e.length, header.file_len)
+                format!(
+                    "section {}+{} ends past the header's file_len {}",
+                    e.offset, e.length, header.file_len
+                )
             } else {
                 continue;
             };
@@ -165,7 +191,10 @@ impl MlbvhFile {
         // Tools aim rays and cameras at the scene box without reading a
         // block: it must be the top root's box, and a box.
         let root = &top[0];
-        if header.scene_min != root.min || header.scene_max != root.max || !crate::bvh::is_sound_box(&root.min, &root.max) {
+        if header.scene_min != root.min
+            || header.scene_max != root.max
+            || !crate::bvh::is_sound_box(&root.min, &root.max)
+        {
             return Err(bad(format!(
                 "header: scene box {:?}..{:?} is not the top-level root's box {:?}..{:?}, finite with min <= max",
                 header.scene_min, header.scene_max, root.min, root.max
@@ -205,7 +234,10 @@ impl MlbvhFile {
             Some(b) => format!("blocks {b} to {} (of {n}) are cut or missing", n - 1),
             None => "the last block's padding is cut".into(),
         };
-        Err(Error::Format { path: self.path.clone(), what: format!("truncated to {} of its {} bytes: {lost}", self.len, self.header.file_len) })
+        Err(Error::Format {
+            path: self.path.clone(),
+            what: format!("truncated to {} of its {} bytes: {lost}", self.len, self.header.file_len),
+        })
     }
 
     /// Reads `n` bytes at `off` (within the file's actual length).
@@ -230,12 +262,18 @@ impl MlbvhFile {
         // open() checked offset + length against the header's file_len.
         let end = e.offset + e.length;
         if end > self.len {
-            return Err(corrupt(format!("truncated: its section ends at byte {end} but the file has {}", self.len)));
+            return Err(corrupt(format!(
+                "truncated: its section ends at byte {end} but the file has {}",
+                self.len
+            )));
         }
         // Straight into the two typed buffers (one seek, one contiguous
         // range): no copy after the read. open() checked
         // length = nodes × 32 + references × 48, within the file.
-        let mut b = BlockData { nodes: bytemuck::zeroed_vec(e.nodes as usize), tris: bytemuck::zeroed_vec(e.references as usize) };
+        let mut b = BlockData {
+            nodes: bytemuck::zeroed_vec(e.nodes as usize),
+            tris: bytemuck::zeroed_vec(e.references as usize),
+        };
         {
             let mut f = self.src.lock().unwrap_or_else(|p| p.into_inner());
             f.seek(SeekFrom::Start(e.offset))
@@ -276,7 +314,13 @@ impl MlbvhFile {
 pub fn check_block(b: &BlockData, e: &BlockEntry, input_triangles: u64) -> std::result::Result<(), String> {
     let (nodes, tris) = (&b.nodes, &b.tris);
     if nodes.len() as u64 != e.nodes as u64 || tris.len() as u64 != e.references as u64 {
-        return Err(format!("{} nodes and {} references, but its table entry says {} and {}", nodes.len(), tris.len(), e.nodes, e.references));
+        return Err(format!(
+            "{} nodes and {} references, but its table entry says {} and {}",
+            nodes.len(),
+            tris.len(),
+            e.nodes,
+            e.references
+        ));
     }
     if nodes.is_empty() {
         return Err("has no nodes".into());
@@ -302,12 +346,20 @@ pub fn check_block(b: &BlockData, e: &BlockEntry, input_triangles: u64) -> std::
         if n.is_leaf() {
             let end = n.first as u64 + n.count as u64;
             if end > tris.len() as u64 {
-                return Err(format!("node {i}: leaf triangles {}..{end} are past the block's {}", n.first, tris.len()));
+                return Err(format!(
+                    "node {i}: leaf triangles {}..{end} are past the block's {}",
+                    n.first,
+                    tris.len()
+                ));
             }
         } else {
             let c = n.first as usize;
             if c == 0 || c + 1 >= nodes.len() {
-                return Err(format!("node {i}: children {c}, {} are not in 1..{}", c as u64 + 1, nodes.len()));
+                return Err(format!(
+                    "node {i}: children {c}, {} are not in 1..{}",
+                    c as u64 + 1,
+                    nodes.len()
+                ));
             }
             for k in [c, c + 1] {
                 if std::mem::replace(&mut seen[k], true) {
@@ -320,7 +372,11 @@ pub fn check_block(b: &BlockData, e: &BlockEntry, input_triangles: u64) -> std::
     }
     if reached != nodes.len() {
         let k = seen.iter().position(|s| !s).unwrap_or(0);
-        return Err(format!("node {k} is unreachable from the root ({} of {} nodes are)", reached, nodes.len()));
+        return Err(format!(
+            "node {k} is unreachable from the root ({} of {} nodes are)",
+            reached,
+            nodes.len()
+        ));
     }
     if depth != e.depth {
         return Err(format!("its tree is {depth} levels deep but its table entry says depth {}", e.depth));
@@ -330,7 +386,10 @@ pub fn check_block(b: &BlockData, e: &BlockEntry, input_triangles: u64) -> std::
     if tris.iter().fold(false, |bad, t| bad | (t.id >= limit))
         && let Some((k, t)) = tris.iter().enumerate().find(|(_, t)| t.id >= limit)
     {
-        return Err(format!("triangle slot {k}: id {} is not below the header's input_triangles {input_triangles} (u32::MAX marks a miss)", t.id));
+        return Err(format!(
+            "triangle slot {k}: id {} is not below the header's input_triangles {input_triangles} (u32::MAX marks a miss)",
+            t.id
+        ));
     }
     Ok(())
 }
@@ -350,7 +409,8 @@ fn check_top(top: &[Node], blocks: u32) -> std::result::Result<(), String> {
         }
         let n = &top[i];
         if n.is_leaf() {
-            if n.count != 1 || n.first >= blocks || std::mem::replace(&mut block_seen[n.first as usize], true) {
+            if n.count != 1 || n.first >= blocks || std::mem::replace(&mut block_seen[n.first as usize], true)
+            {
                 return Err(format!("top-level leaf {i} has a bad block link"));
             }
         } else {

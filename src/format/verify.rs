@@ -83,7 +83,11 @@ fn check_header(h: &Header) -> std::result::Result<(), String> {
         return Err(format!("split_budget {} is not in 1..=4", h.split_budget));
     }
     if h.gpu_budget < crate::build::MIN_BUDGET_BYTES {
-        return Err(format!("gpu_budget {} is below the minimum of {} bytes", h.gpu_budget, crate::build::MIN_BUDGET_BYTES));
+        return Err(format!(
+            "gpu_budget {} is below the minimum of {} bytes",
+            h.gpu_budget,
+            crate::build::MIN_BUDGET_BYTES
+        ));
     }
     if !bvh::is_sound_box(&h.scene_min, &h.scene_max) {
         return Err(format!("scene box {:?}..{:?} is not finite with min <= max", h.scene_min, h.scene_max));
@@ -108,16 +112,27 @@ fn check_table(h: &Header, table: &[BlockEntry]) -> std::result::Result<(), Stri
             return Err(bad(format!("offset {} but the previous section ends (padded) at {next}", e.offset)));
         }
         // open() checked offset + length <= file_len.
-        next = (e.offset + e.length).checked_next_multiple_of(ALIGN).ok_or_else(|| bad("section ends past u64".into()))?;
+        next = (e.offset + e.length)
+            .checked_next_multiple_of(ALIGN)
+            .ok_or_else(|| bad("section ends past u64".into()))?;
         if e.triangles == 0 || e.references < e.triangles {
-            return Err(bad(format!("triangles {} and references {}: a block has at least one triangle, each referenced", e.triangles, e.references)));
+            return Err(bad(format!(
+                "triangles {} and references {}: a block has at least one triangle, each referenced",
+                e.triangles, e.references
+            )));
         }
         let most = max_refs(e.triangles, h.split_budget);
         if e.references as u64 > most {
-            return Err(bad(format!("references {} for {} triangles, more than split_budget {} allows ({most})", e.references, e.triangles, h.split_budget)));
+            return Err(bad(format!(
+                "references {} for {} triangles, more than split_budget {} allows ({most})",
+                e.references, e.triangles, h.split_budget
+            )));
         }
         if e.length > h.gpu_budget {
-            return Err(bad(format!("a section of {} bytes cannot fit the header's gpu_budget {}", e.length, h.gpu_budget)));
+            return Err(bad(format!(
+                "a section of {} bytes cannot fit the header's gpu_budget {}",
+                e.length, h.gpu_budget
+            )));
         }
         if !bvh::is_sound_box(&e.min, &e.max) {
             return Err(bad(format!("box {:?}..{:?} is not finite with min <= max", e.min, e.max)));
@@ -127,16 +142,28 @@ fn check_table(h: &Header, table: &[BlockEntry]) -> std::result::Result<(), Stri
         union = union.union(Aabb { min: e.min.into(), max: e.max.into() });
     }
     if next != h.file_len {
-        return Err(format!("header: file_len {} but the last block's section ends (padded) at {next}", h.file_len));
+        return Err(format!(
+            "header: file_len {} but the last block's section ends (padded) at {next}",
+            h.file_len
+        ));
     }
     if tris != h.triangles {
         return Err(format!("header: triangles {} but the block table's entries sum to {tris}", h.triangles));
     }
     if refs != h.references {
-        return Err(format!("header: references {} but the block table's entries sum to {refs}", h.references));
+        return Err(format!(
+            "header: references {} but the block table's entries sum to {refs}",
+            h.references
+        ));
     }
     if union.min.to_array() != h.scene_min || union.max.to_array() != h.scene_max {
-        return Err(format!("header: scene box {:?}..{:?} is not the union of the blocks' boxes {:?}..{:?}", h.scene_min, h.scene_max, union.min.to_array(), union.max.to_array()));
+        return Err(format!(
+            "header: scene box {:?}..{:?} is not the union of the blocks' boxes {:?}..{:?}",
+            h.scene_min,
+            h.scene_max,
+            union.min.to_array(),
+            union.max.to_array()
+        ));
     }
     Ok(())
 }
@@ -147,17 +174,26 @@ fn check_table(h: &Header, table: &[BlockEntry]) -> std::result::Result<(), Stri
 fn check_top(h: &Header, top: &[Node], table: &[BlockEntry]) -> std::result::Result<(), String> {
     for (i, n) in top.iter().enumerate() {
         if !bvh::is_sound_box(&n.min, &n.max) {
-            return Err(format!("top-level node {i}: box {:?}..{:?} is not finite with min <= max", n.min, n.max));
+            return Err(format!(
+                "top-level node {i}: box {:?}..{:?} is not finite with min <= max",
+                n.min, n.max
+            ));
         }
         if n.is_leaf() {
             let e = &table[n.first as usize];
             if n.min != e.min || n.max != e.max {
-                return Err(format!("top-level leaf {i}: box {:?}..{:?} is not block {}'s box {:?}..{:?}", n.min, n.max, n.first, e.min, e.max));
+                return Err(format!(
+                    "top-level leaf {i}: box {:?}..{:?} is not block {}'s box {:?}..{:?}",
+                    n.min, n.max, n.first, e.min, e.max
+                ));
             }
         } else {
             for c in [n.first as usize, n.first as usize + 1] {
                 if !n.aabb().contains(&top[c].aabb()) {
-                    return Err(format!("top-level node {i}: child {c}'s box {:?}..{:?} is not inside {:?}..{:?}", top[c].min, top[c].max, n.min, n.max));
+                    return Err(format!(
+                        "top-level node {i}: child {c}'s box {:?}..{:?} is not inside {:?}..{:?}",
+                        top[c].min, top[c].max, n.min, n.max
+                    ));
                 }
             }
         }
@@ -165,7 +201,10 @@ fn check_top(h: &Header, top: &[Node], table: &[BlockEntry]) -> std::result::Res
     if let Some(r) = top.first()
         && (r.min != h.scene_min || r.max != h.scene_max)
     {
-        return Err(format!("header: scene box {:?}..{:?} is not the top-level root's box {:?}..{:?}", h.scene_min, h.scene_max, r.min, r.max));
+        return Err(format!(
+            "header: scene box {:?}..{:?} is not the top-level root's box {:?}..{:?}",
+            h.scene_min, h.scene_max, r.min, r.max
+        ));
     }
     Ok(())
 }
@@ -181,22 +220,35 @@ fn check_block_deep(h: &Header, e: &BlockEntry, b: &BlockData) -> std::result::R
             return Err(format!("triangle slot {k} (id {}): vertex {v:?} is not finite", t.id));
         }
         if t._pad1 != 0 || t._pad2 != 0 {
-            return Err(format!("triangle slot {k} (id {}): padding words {} and {} are not zero", t.id, t._pad1, t._pad2));
+            return Err(format!(
+                "triangle slot {k} (id {}): padding words {} and {} are not zero",
+                t.id, t._pad1, t._pad2
+            ));
         }
     }
     bvh::validate(&b.nodes, &b.tris, None)?;
     let root = &b.nodes[0];
     if root.min != e.min || root.max != e.max {
-        return Err(format!("root box {:?}..{:?} is not its table entry's box {:?}..{:?}", root.min, root.max, e.min, e.max));
+        return Err(format!(
+            "root box {:?}..{:?} is not its table entry's box {:?}..{:?}",
+            root.min, root.max, e.min, e.max
+        ));
     }
     if let Some((k, n)) = b.nodes.iter().enumerate().find(|(_, n)| n.count > h.leaf_size) {
-        return Err(format!("node {k}: a leaf of {} references, more than the header's leaf_size {}", n.count, h.leaf_size));
+        return Err(format!(
+            "node {k}: a leaf of {} references, more than the header's leaf_size {}",
+            n.count, h.leaf_size
+        ));
     }
     let mut ids: Vec<u32> = b.tris.iter().map(|t| t.id).collect();
     ids.sort_unstable();
     ids.dedup();
     if ids.len() != e.triangles as usize {
-        return Err(format!("its table entry says {} triangles but it holds {} distinct ids", e.triangles, ids.len()));
+        return Err(format!(
+            "its table entry says {} triangles but it holds {} distinct ids",
+            e.triangles,
+            ids.len()
+        ));
     }
     Ok(ids)
 }
@@ -211,7 +263,9 @@ fn check_padding(f: &MlbvhFile, e: &BlockEntry) -> std::result::Result<(), Strin
     }
     let pad = f.read_at(end, pad_end - end).map_err(|x| format!("cannot read its section padding: {x}"))?;
     match pad.iter().position(|&b| b != 0) {
-        Some(k) => Err(format!("section padding byte {k} (file offset {}) is {}, not zero", end + k as u64, pad[k])),
+        Some(k) => {
+            Err(format!("section padding byte {k} (file offset {}) is {}, not zero", end + k as u64, pad[k]))
+        }
         None => Ok(()),
     }
 }

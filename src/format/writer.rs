@@ -96,7 +96,10 @@ fn check_target(path: &Path) -> Result<()> {
             if m.file_type().is_symlink() {
                 bad(&format!("is {kind}; mlbvh replaces only regular files (name the file it points to)"))
             } else if m.is_dir() {
-                bad(&format!("is an existing {}; an output must be a new or a regular file", kind.trim_start_matches("a ")))
+                bad(&format!(
+                    "is an existing {}; an output must be a new or a regular file",
+                    kind.trim_start_matches("a ")
+                ))
             } else {
                 bad(&format!("is a special file ({kind}); an output must be a new or a regular file"))
             }
@@ -117,7 +120,9 @@ pub fn check_output(path: &Path) -> Result<()> {
     let (kind, what) = match std::fs::metadata(dir) {
         Ok(m) if m.is_dir() => return Ok(()),
         Ok(_) => (std::io::ErrorKind::NotADirectory, format!("{} is not a folder", dir.display())),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => (e.kind(), format!("its folder {} does not exist", dir.display())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            (e.kind(), format!("its folder {} does not exist", dir.display()))
+        }
         Err(e) => return Err(Error::io(path, e)),
     };
     Err(Error::io(path, std::io::Error::new(kind, what)))
@@ -147,9 +152,7 @@ pub fn same_file(a: &Path, b: &Path) -> bool {
         return same_inode(&x, &y);
     }
     let resolve = |p: &Path| -> Option<PathBuf> {
-        p.canonicalize().ok().or_else(|| {
-            Some(super::folder_of(p).canonicalize().ok()?.join(p.file_name()?))
-        })
+        p.canonicalize().ok().or_else(|| Some(super::folder_of(p).canonicalize().ok()?.join(p.file_name()?)))
     };
     matches!((resolve(a), resolve(b)), (Some(x), Some(y)) if x == y)
 }
@@ -176,9 +179,14 @@ enum TempForm {
 /// Which temporary of `target` `name` is, if any.
 fn temp_form(name: &[u8], target: &[u8]) -> Option<TempForm> {
     let digits = |p: &[u8]| !p.is_empty() && p.iter().all(u8::is_ascii_digit);
-    if let Some(rest) = name.strip_prefix(b".").and_then(|r| r.strip_prefix(target)).and_then(|r| r.strip_prefix(b".mlbvh-tmp-")) {
+    if let Some(rest) = name
+        .strip_prefix(b".")
+        .and_then(|r| r.strip_prefix(target))
+        .and_then(|r| r.strip_prefix(b".mlbvh-tmp-"))
+    {
         let mut parts = rest.splitn(2, |&b| b == b'-');
-        return (parts.next().is_some_and(digits) && parts.next().is_some_and(digits)).then_some(TempForm::Current);
+        return (parts.next().is_some_and(digits) && parts.next().is_some_and(digits))
+            .then_some(TempForm::Current);
     }
     let rest = name.strip_prefix(target)?.strip_prefix(b".tmp-")?;
     let mut parts = rest.splitn(2, |&b| b == b'-');
@@ -193,7 +201,8 @@ fn temp_form(name: &[u8], target: &[u8]) -> Option<TempForm> {
 pub fn is_temporary_of(path: &Path, target: &Path) -> bool {
     let (Some(n), Some(t)) = (path.file_name(), target.file_name()) else { return false };
     let dir = |p: &Path| super::folder_of(p).canonicalize().ok();
-    temp_form(n.as_encoded_bytes(), t.as_encoded_bytes()).is_some() && dir(path).is_some_and(|d| Some(d) == dir(target))
+    temp_form(n.as_encoded_bytes(), t.as_encoded_bytes()).is_some()
+        && dir(path).is_some_and(|d| Some(d) == dir(target))
 }
 
 /// Whether an older mlbvh's temporary holds what only mlbvh writes there:
@@ -261,7 +270,10 @@ fn remove_stale(dir: &Path, target: &std::ffi::OsStr, mine: Option<&Path>) -> Ve
             continue;
         }
         // Still the file that was locked (not replaced since the look)?
-        if f.metadata().is_ok_and(|m| same_inode(&m, &before)) && std::fs::symlink_metadata(&p).is_ok_and(|m| same_inode(&m, &before)) && std::fs::remove_file(&p).is_ok() {
+        if f.metadata().is_ok_and(|m| same_inode(&m, &before))
+            && std::fs::symlink_metadata(&p).is_ok_and(|m| same_inode(&m, &before))
+            && std::fs::remove_file(&p).is_ok()
+        {
             removed.push(p);
         }
     }
@@ -321,7 +333,10 @@ impl AtomicFile {
     pub fn create(path: impl AsRef<Path>) -> Result<AtomicFile> {
         let path = path.as_ref().to_path_buf();
         check_output(&path)?;
-        let name = path.file_name().ok_or_else(|| Error::Output { path: path.clone(), what: "names a folder, not a file".into() })?.to_os_string();
+        let name = path
+            .file_name()
+            .ok_or_else(|| Error::Output { path: path.clone(), what: "names a folder, not a file".into() })?
+            .to_os_string();
         let dir = super::folder_of(&path).to_path_buf();
         // A few tries: a name may be taken, or a clean-up may take ours.
         for attempt in 0..100 {
@@ -347,7 +362,13 @@ impl AtomicFile {
                     Err(e) => return Err(Error::io(&path, e)),
                 }
             };
-            let mut a = AtomicFile { path: path.clone(), tmp, file: Some(file), committed: false, removed: Vec::new() };
+            let mut a = AtomicFile {
+                path: path.clone(),
+                tmp,
+                file: Some(file),
+                committed: false,
+                removed: Vec::new(),
+            };
             let Some(f) = a.file.as_ref() else { continue };
             match f.try_lock() {
                 Ok(()) => {}
@@ -358,7 +379,11 @@ impl AtomicFile {
                 Err(std::fs::TryLockError::Error(_)) => {}
             }
             // A clean-up may have removed the name between create and lock.
-            let ours = f.metadata().ok().zip(std::fs::symlink_metadata(&a.tmp).ok()).is_some_and(|(m, p)| same_inode(&m, &p));
+            let ours = f
+                .metadata()
+                .ok()
+                .zip(std::fs::symlink_metadata(&a.tmp).ok())
+                .is_some_and(|(m, p)| same_inode(&m, &p));
             if !ours {
                 continue;
             }
@@ -407,7 +432,12 @@ impl AtomicFile {
             }
             // Best effort: where it fails the file stays 0600, never wider.
             #[cfg(unix)]
-            if let Some(p) = self.tmp.parent().zip(self.path.file_name()).and_then(|(d, n)| permissions_for(&self.path, d, n)) {
+            if let Some(p) = self
+                .tmp
+                .parent()
+                .zip(self.path.file_name())
+                .and_then(|(d, n)| permissions_for(&self.path, d, n))
+            {
                 let _ = file.set_permissions(p);
             }
             std::fs::rename(&self.tmp, &self.path).map_err(|e| Error::io(&self.path, e))?;
@@ -417,7 +447,9 @@ impl AtomicFile {
         #[cfg(unix)]
         drop(file);
         // The rename itself is durable once the folder is synced.
-        if let Some(d) = self.path.parent().filter(|d| !d.as_os_str().is_empty()).and_then(|d| File::open(d).ok()) {
+        if let Some(d) =
+            self.path.parent().filter(|d| !d.as_os_str().is_empty()).and_then(|d| File::open(d).ok())
+        {
             let _ = d.sync_all();
         }
         Ok(())
@@ -489,7 +521,14 @@ impl Writer {
     pub fn create(path: impl AsRef<Path>) -> Result<Writer> {
         let file = AtomicFile::create(path)?;
         let path = file.path().to_path_buf();
-        Ok(Writer { path, out: Some(BufWriter::with_capacity(4 << 20, file)), pos: 0, blocks: None, entries: Vec::new(), references: 0 })
+        Ok(Writer {
+            path,
+            out: Some(BufWriter::with_capacity(4 << 20, file)),
+            pos: 0,
+            blocks: None,
+            entries: Vec::new(),
+            references: 0,
+        })
     }
 
     /// The stale temporaries of the same target that the create removed.

@@ -20,10 +20,7 @@ pub struct Budget {
 
 impl Budget {
     pub fn new(limit: u64) -> Self {
-        Budget {
-            limit,
-            state: Arc::default(),
-        }
+        Budget { limit, state: Arc::default() }
     }
     /// The budget in bytes.
     pub fn limit(&self) -> u64 {
@@ -53,19 +50,11 @@ impl Budget {
     pub(crate) fn charge(&self, stage: &'static str, bytes: u64) -> Result<Charge> {
         let mut s = self.lock();
         if s.in_use + bytes > self.limit {
-            return Err(Error::Budget {
-                stage,
-                requested: bytes,
-                in_use: s.in_use,
-                budget: self.limit,
-            });
+            return Err(Error::Budget { stage, requested: bytes, in_use: s.in_use, budget: self.limit });
         }
         s.in_use += bytes;
         s.peak = s.peak.max(s.in_use);
-        Ok(Charge {
-            budget: self.clone(),
-            bytes,
-        })
+        Ok(Charge { budget: self.clone(), bytes })
     }
 }
 
@@ -94,21 +83,11 @@ pub struct GpuBuffer {
 
 impl GpuBuffer {
     pub(crate) fn new(buffer: wgpu::Buffer, charge: Charge) -> Self {
-        GpuBuffer {
-            size: buffer.size(),
-            buffer,
-            offset: 0,
-            charge: Some(charge),
-        }
+        GpuBuffer { size: buffer.size(), buffer, offset: 0, charge: Some(charge) }
     }
     /// `size` bytes of the caller's `buffer` from `offset`.
     pub(crate) fn view(buffer: &wgpu::Buffer, offset: u64, size: u64) -> Self {
-        GpuBuffer {
-            buffer: buffer.clone(),
-            offset,
-            size,
-            charge: None,
-        }
+        GpuBuffer { buffer: buffer.clone(), offset, size, charge: None }
     }
     pub fn size(&self) -> u64 {
         self.size

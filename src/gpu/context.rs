@@ -24,11 +24,7 @@ pub struct GpuOptions {
 
 impl Default for GpuOptions {
     fn default() -> Self {
-        GpuOptions {
-            budget_bytes: 256 << 20,
-            max_binding_bytes: None,
-            subgroups: true,
-        }
+        GpuOptions { budget_bytes: 256 << 20, max_binding_bytes: None, subgroups: true }
     }
 }
 
@@ -94,9 +90,8 @@ impl GpuContext {
         }))
         .map_err(|e| Error::Device(e.to_string()))?;
         let name = format!("{} ({:?})", info.name, info.backend);
-        let subgroup = features
-            .contains(wgpu::Features::SUBGROUP)
-            .then(|| adapter.get_info().subgroup_min_size.max(1));
+        let subgroup =
+            features.contains(wgpu::Features::SUBGROUP).then(|| adapter.get_info().subgroup_min_size.max(1));
         let errors: Arc<Mutex<Vec<String>>> = Arc::default();
         let sink = errors.clone();
         // A backstop: every call mlbvh makes is in an error scope, but wgpu's
@@ -205,7 +200,9 @@ impl GpuContext {
         }
         let spec = super::shaders::spec(name);
         let src = super::shaders::source(name);
-        let kernel = Arc::new(self.scoped(name, || Kernel::new(&self.device, name, &src, spec.bindings, spec.entries))?);
+        let kernel = Arc::new(
+            self.scoped(name, || Kernel::new(&self.device, name, &src, spec.bindings, spec.entries))?,
+        );
         k.insert(name, kernel.clone());
         Ok(kernel)
     }
@@ -216,7 +213,10 @@ impl GpuContext {
         if size > self.max_buffer {
             return Err(Error::Gpu {
                 stage,
-                what: format!("buffer of {size} bytes exceeds the adapter's max_buffer_size {}", self.max_buffer),
+                what: format!(
+                    "buffer of {size} bytes exceeds the adapter's max_buffer_size {}",
+                    self.max_buffer
+                ),
             });
         }
         let charge = self.budget.charge(stage, size)?;
@@ -224,7 +224,9 @@ impl GpuContext {
             self.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(stage),
                 size,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                usage: wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_SRC
+                    | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             })
         })?;
@@ -233,7 +235,11 @@ impl GpuContext {
 
     /// A storage buffer holding `data`, charged to the budget.
     pub(crate) fn upload(&self, stage: &'static str, data: &[u8]) -> Result<GpuBuffer> {
-        self.upload_with(stage, data, wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST)
+        self.upload_with(
+            stage,
+            data,
+            wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+        )
     }
 
     /// A uniform buffer holding `params`.
@@ -253,10 +259,10 @@ impl GpuContext {
             })
         })?;
         {
-            let mut view = buffer.slice(..).get_mapped_range_mut().map_err(|e| Error::Gpu {
-                stage,
-                what: format!("upload mapping: {e}"),
-            })?;
+            let mut view = buffer
+                .slice(..)
+                .get_mapped_range_mut()
+                .map_err(|e| Error::Gpu { stage, what: format!("upload mapping: {e}") })?;
             view.slice(..data.len()).copy_from_slice(data);
         }
         buffer.unmap();
@@ -286,10 +292,7 @@ impl GpuContext {
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry {
-                binding: i as u32,
-                resource: b.binding(),
-            })
+            .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.binding() })
             .collect();
         let bg = self.scoped(kernel.name, || {
             self.device.create_bind_group(&wgpu::BindGroupDescriptor {
@@ -300,10 +303,8 @@ impl GpuContext {
         })?;
         let x = groups.min(self.max_workgroups);
         let y = groups.div_ceil(x);
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some(entry),
-            timestamp_writes: None,
-        });
+        let mut pass = encoder
+            .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(entry), timestamp_writes: None });
         pass.set_pipeline(&kernel.pipelines[entry]);
         pass.set_bind_group(0, &bg, &[]);
         pass.dispatch_workgroups(x, y, 1);
@@ -311,8 +312,7 @@ impl GpuContext {
     }
 
     pub(crate) fn encoder(&self) -> wgpu::CommandEncoder {
-        self.device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
+        self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
     }
 
     /// Submits `encoder` and waits for the GPU to finish it.
@@ -330,14 +330,8 @@ impl GpuContext {
     /// Waits until the GPU has finished everything submitted.
     pub(crate) fn wait(&self, stage: &'static str) -> Result<()> {
         self.device
-            .poll(wgpu::PollType::Wait {
-                submission_index: None,
-                timeout: None,
-            })
-            .map_err(|e| Error::Gpu {
-                stage,
-                what: e.to_string(),
-            })?;
+            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .map_err(|e| Error::Gpu { stage, what: e.to_string() })?;
         self.check(stage)
     }
 
@@ -360,7 +354,13 @@ impl GpuContext {
 
     /// Reads `len` bytes of `src` from `offset` back to the host, through a
     /// staging buffer of [`Self::staging_bytes`].
-    pub(crate) fn read(&self, stage: &'static str, src: &GpuBuffer, offset: u64, len: u64) -> Result<Vec<u8>> {
+    pub(crate) fn read(
+        &self,
+        stage: &'static str,
+        src: &GpuBuffer,
+        offset: u64,
+        len: u64,
+    ) -> Result<Vec<u8>> {
         let mut out = Vec::with_capacity(len as usize);
         if len == 0 {
             return Ok(out);
@@ -395,17 +395,13 @@ impl GpuContext {
             match status.lock().unwrap_or_else(|p| p.into_inner()).take() {
                 Some(Ok(())) => {}
                 other => {
-                    return Err(Error::Gpu {
-                        stage,
-                        what: format!("readback mapping failed: {other:?}"),
-                    });
+                    return Err(Error::Gpu { stage, what: format!("readback mapping failed: {other:?}") });
                 }
             }
             {
-                let view = slice.get_mapped_range().map_err(|e| Error::Gpu {
-                    stage,
-                    what: format!("readback view: {e}"),
-                })?;
+                let view = slice
+                    .get_mapped_range()
+                    .map_err(|e| Error::Gpu { stage, what: format!("readback view: {e}") })?;
                 out.extend_from_slice(&view[..n as usize]);
             }
             staging.buffer.unmap();
@@ -415,7 +411,12 @@ impl GpuContext {
     }
 
     /// Reads `count` Pod values from the start of `src`.
-    pub(crate) fn read_pod<T: bytemuck::Pod>(&self, stage: &'static str, src: &GpuBuffer, count: usize) -> Result<Vec<T>> {
+    pub(crate) fn read_pod<T: bytemuck::Pod>(
+        &self,
+        stage: &'static str,
+        src: &GpuBuffer,
+        count: usize,
+    ) -> Result<Vec<T>> {
         let bytes = self.read(stage, src, 0, (count * std::mem::size_of::<T>()) as u64)?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
     }

@@ -73,17 +73,15 @@ impl Kernel {
                     layout: Some(&pl),
                     module: &module,
                     entry_point: Some(entry),
-                    compilation_options: wgpu::PipelineCompilationOptions { constants: &constants, ..Default::default() },
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants: &constants,
+                        ..Default::default()
+                    },
                     cache: None,
                 });
                 (e, p)
             })
             .collect();
-        Kernel {
-            name,
-            layout,
-            bindings,
-            pipelines,
-        }
+        Kernel { name, layout, bindings, pipelines }
     }
 }

@@ -59,7 +59,10 @@ pub(crate) fn record_at(
     if groups == 0 {
         return Ok(());
     }
-    let params = ctx.uniform("scan", &Params { n: n as u32, add_offsets: (groups > 1) as u32, offset: offset as u32, _pad: 0 })?;
+    let params = ctx.uniform(
+        "scan",
+        &Params { n: n as u32, add_offsets: (groups > 1) as u32, offset: offset as u32, _pad: 0 },
+    )?;
     let sums = ctx.buffer("scan", groups * 4)?;
     if groups > 1 {
         ctx.dispatch(enc, &k, "reduce", &[&params, data, &sums], groups as u32)?;

@@ -23,8 +23,26 @@ pub const ALL: &[Spec] = &[
     Spec { name: "blocks", bindings: &[U, R, W, W, W, W], entries: &["split_levels", "flag", "compact"] },
     Spec { name: "top", bindings: &[U, R, W, W, W, W, W], entries: &["codes", "radix", "refit", "finish"] },
     Spec { name: "trace_top", bindings: &[U, R, R, W, W, W, W], entries: &["count", "write"] },
-    Spec { name: "trace_block", bindings: &[U, R, R, R, R, R, W, W], entries: &["clear", "tally", "intersect"] },
-    Spec { name: "sbvh", bindings: &[U, R, W, W, W, W, W, W, W], entries: &["init_refs", "decide", "decide@8", "decide@32", "choose", "mark", "finalize", "emit", "scatter"] },
+    Spec {
+        name: "trace_block",
+        bindings: &[U, R, R, R, R, R, W, W],
+        entries: &["clear", "tally", "intersect"],
+    },
+    Spec {
+        name: "sbvh",
+        bindings: &[U, R, W, W, W, W, W, W, W],
+        entries: &[
+            "init_refs",
+            "decide",
+            "decide@8",
+            "decide@32",
+            "choose",
+            "mark",
+            "finalize",
+            "emit",
+            "scatter",
+        ],
+    },
 ];
 
 fn raw(name: &str) -> Option<&'static str> {
@@ -48,9 +66,7 @@ fn raw(name: &str) -> Option<&'static str> {
 
 /// The spec of the pass `name`.
 pub fn spec(name: &str) -> Spec {
-    *ALL.iter()
-        .find(|s| s.name == name)
-        .unwrap_or_else(|| panic!("no shader spec named {name}"))
+    *ALL.iter().find(|s| s.name == name).unwrap_or_else(|| panic!("no shader spec named {name}"))
 }
 
 /// The full source of the pass `name`, includes resolved (each once).

@@ -81,7 +81,8 @@ pub(crate) fn record_sort_bits(
     let mut keep = Vec::new();
     let mut enc = ctx.encoder();
     for pass in bits.start / 8..bits.end.min(KEY_BITS).div_ceil(8) {
-        let params = ctx.uniform("sort", &Params { n: n as u32, shift: pass * 8, tiles: tiles as u32, _pad: 0 })?;
+        let params =
+            ctx.uniform("sort", &Params { n: n as u32, shift: pass * 8, tiles: tiles as u32, _pad: 0 })?;
         ctx.dispatch(&mut enc, &k, "histogram", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
         scan::record(ctx, &mut enc, &hist, tiles * 256, &mut keep)?;
         ctx.dispatch(&mut enc, &k, "scatter", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
@@ -193,7 +194,8 @@ mod tests {
     #[test]
     fn cpu_sort_is_stable_and_merge_equals_whole_sort() {
         let n = 100_000u32;
-        let keys: Vec<u64> = (0..n as u64).map(|i| (i.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 50) << 7).collect();
+        let keys: Vec<u64> =
+            (0..n as u64).map(|i| (i.wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 50) << 7).collect();
         let vals: Vec<u32> = (0..n).collect();
         let (mut k, mut v) = (keys.clone(), vals.clone());
         cpu(&mut k, &mut v);

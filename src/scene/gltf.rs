@@ -112,7 +112,10 @@ pub fn load(path: &Path, options: &LoadOptions, out: &mut SceneBuilder) -> Resul
     let bytes = super::reader::read_all(path, options.max_gzip_ratio, &file_limit)?;
     let (json_bytes, bin) = split_glb(&bytes).map_err(err)?;
     if json_bytes.len() as u64 > MAX_GLTF_JSON_BYTES {
-        return Err(err(format!("GLB's JSON chunk has {} bytes, more than {MAX_GLTF_JSON_BYTES} (the most a glTF's JSON may have)", json_bytes.len())));
+        return Err(err(format!(
+            "GLB's JSON chunk has {} bytes, more than {MAX_GLTF_JSON_BYTES} (the most a glTF's JSON may have)",
+            json_bytes.len()
+        )));
     }
     // Counted before it is parsed: a parsed object can take ~75 times the
     // bytes of its text (`{}` becomes a 224-byte node).
@@ -208,7 +211,8 @@ pub fn load(path: &Path, options: &LoadOptions, out: &mut SceneBuilder) -> Resul
 /// (node children and transforms, morph weights, skin joints): their
 /// number elements are not counted by [`json_items`]. (Any other element
 /// there is a type error, which stops the parse where it stands.)
-const PACKED_ARRAYS: &[&[u8]] = &[b"children", b"matrix", b"translation", b"rotation", b"scale", b"weights", b"joints"];
+const PACKED_ARRAYS: &[&[u8]] =
+    &[b"children", b"matrix", b"translation", b"rotation", b"scale", b"weights", b"joints"];
 
 /// The objects, object members and array elements of `json`, outside
 /// strings, except the number elements of [`PACKED_ARRAYS`]: what bounds
@@ -251,7 +255,11 @@ fn json_items(json: &[u8]) -> u64 {
             b'{' | b'[' => {
                 items += (c == b'{') as u64;
                 opened = c == b'[';
-                let kind = if c == b'[' && after_colon && top == b'{' && PACKED_ARRAYS.contains(&key) { b'(' } else { c };
+                let kind = if c == b'[' && after_colon && top == b'{' && PACKED_ARRAYS.contains(&key) {
+                    b'('
+                } else {
+                    c
+                };
                 if stack.len() < LEVELS && deep == 0 {
                     stack.push(kind);
                 } else {
@@ -292,7 +300,10 @@ fn file_limit(head: &[u8]) -> std::result::Result<(u64, &'static str), String> {
             return Err(format!("GLB version {}, expected 2", word(4)));
         }
         if word(8) < 20 {
-            return Err(format!("GLB header says the file has {} bytes, too few for a header and a chunk", word(8)));
+            return Err(format!(
+                "GLB header says the file has {} bytes, too few for a header and a chunk",
+                word(8)
+            ));
         }
         return Ok((word(8) as u64, "the length in its GLB header"));
     }
@@ -343,13 +354,20 @@ fn split_glb(bytes: &[u8]) -> std::result::Result<(&[u8], Option<&[u8]>), String
 /// needs: it refuses infinite POSITION bounds and harmless extensions.)
 fn check_references(root: &gltf::json::Root) -> std::result::Result<(), String> {
     use gltf::json::validation::Checked;
-    let (nodes, meshes, accessors, views, buffers) =
-        (root.nodes.len(), root.meshes.len(), root.accessors.len(), root.buffer_views.len(), root.buffers.len());
-    let bad = |what: String, i: usize, n: usize| format!("{what} refers to index {i}, but there are only {n}");
+    let (nodes, meshes, accessors, views, buffers) = (
+        root.nodes.len(),
+        root.meshes.len(),
+        root.accessors.len(),
+        root.buffer_views.len(),
+        root.buffers.len(),
+    );
+    let bad =
+        |what: String, i: usize, n: usize| format!("{what} refers to index {i}, but there are only {n}");
     if let Some(s) = root.scene
-        && s.value() >= root.scenes.len() {
-            return Err(bad("the default scene".into(), s.value(), root.scenes.len()));
-        }
+        && s.value() >= root.scenes.len()
+    {
+        return Err(bad("the default scene".into(), s.value(), root.scenes.len()));
+    }
     for (k, sc) in root.scenes.iter().enumerate() {
         for n in &sc.nodes {
             if n.value() >= nodes {
@@ -359,9 +377,10 @@ fn check_references(root: &gltf::json::Root) -> std::result::Result<(), String> 
     }
     for (k, node) in root.nodes.iter().enumerate() {
         if let Some(m) = node.mesh
-            && m.value() >= meshes {
-                return Err(bad(format!("node {k} mesh"), m.value(), meshes));
-            }
+            && m.value() >= meshes
+        {
+            return Err(bad(format!("node {k} mesh"), m.value(), meshes));
+        }
         for c in node.children.iter().flatten() {
             if c.value() >= nodes {
                 return Err(bad(format!("node {k} child"), c.value(), nodes));
@@ -445,9 +464,10 @@ fn plan(root: &Root, roots: &[usize]) -> std::result::Result<Plan, String> {
         .meshes
         .iter()
         .map(|m| {
-            m.primitives.iter().map(|p| primitive_faces(root, p)).fold((0u128, 0u128), |(t, s), (a, b)| {
-                (t.saturating_add(a), s.saturating_add(b))
-            })
+            m.primitives
+                .iter()
+                .map(|p| primitive_faces(root, p))
+                .fold((0u128, 0u128), |(t, s), (a, b)| (t.saturating_add(a), s.saturating_add(b)))
         })
         .collect();
     let n = root.nodes.len();
@@ -505,15 +525,10 @@ fn plan(root: &Root, roots: &[usize]) -> std::result::Result<Plan, String> {
             mesh_uses[m.value()] = mesh_uses[m.value()].saturating_add(paths[v]);
         }
     }
-    let skipped = mesh_uses.iter().zip(&mesh).fold(0u128, |a, (&u, &(_, s))| a.saturating_add(u.saturating_mul(s)));
+    let skipped =
+        mesh_uses.iter().zip(&mesh).fold(0u128, |a, (&u, &(_, s))| a.saturating_add(u.saturating_mul(s)));
     let sum = |v: &[u128]| roots.iter().fold(0u128, |a, &r| a.saturating_add(v[r]));
-    Ok(Plan {
-        triangles: sum(&tris),
-        walk: sum(&walk),
-        skipped,
-        tris,
-        mesh_uses,
-    })
+    Ok(Plan { triangles: sum(&tris), walk: sum(&walk), skipped, tris, mesh_uses })
 }
 
 /// A node's local transform, as the gltf crate computes it.
@@ -541,7 +556,12 @@ fn local_matrix(node: &json::Node) -> Mat4 {
 /// up to the most any buffer naming it needs, however many buffers name it
 /// (by any path, or, on Unix, by a hard link), so the buffers cost what the
 /// files hold, not what their count times a file holds.
-fn load_buffers<'a>(path: &Path, root: &Root, mut bin: Option<&'a [u8]>, out: &mut SceneBuilder) -> Result<Vec<(Bytes<'a>, usize)>> {
+fn load_buffers<'a>(
+    path: &Path,
+    root: &Root,
+    mut bin: Option<&'a [u8]>,
+    out: &mut SceneBuilder,
+) -> Result<Vec<(Bytes<'a>, usize)>> {
     let err = |what: String| Error::mesh(path, what);
     let mut folder: Option<PathBuf> = None;
     // Each buffer's bytes, or the file (index into `files`) they come from,
@@ -553,12 +573,12 @@ fn load_buffers<'a>(path: &Path, root: &Root, mut bin: Option<&'a [u8]>, out: &m
     // Each path as resolved, recorded once ([`Scene::files`](super::Scene::files)).
     let mut recorded: HashSet<PathBuf> = HashSet::new();
     for (i, b) in root.buffers.iter().enumerate() {
-        let len = usize::try_from(b.byte_length.0).map_err(|_| err(format!("buffer {i}: byteLength {} is too large", b.byte_length.0)))?;
+        let len = usize::try_from(b.byte_length.0)
+            .map_err(|_| err(format!("buffer {i}: byteLength {} is too large", b.byte_length.0)))?;
         let data: Cow<'a, [u8]> = match b.uri.as_deref() {
-            None => Cow::Borrowed(
-                bin.take()
-                    .ok_or_else(|| err(format!("buffer {i} has no uri, and there is no (unclaimed) GLB binary chunk")))?,
-            ),
+            None => Cow::Borrowed(bin.take().ok_or_else(|| {
+                err(format!("buffer {i} has no uri, and there is no (unclaimed) GLB binary chunk"))
+            })?),
             // Decoded by the gltf crate without a base folder, so it can
             // touch no file.
             Some(uri) if uri.starts_with("data:") => Cow::Owned(
@@ -578,7 +598,9 @@ fn load_buffers<'a>(path: &Path, root: &Root, mut bin: Option<&'a [u8]>, out: &m
                             "buffer {i} uri {uri:?} is not read: {why} (buffer files are read only from inside the scene's folder)"
                         )));
                     }
-                    Err(Unresolved::Missing(e)) => return Err(err(format!("buffer {i} file {uri:?} not found ({e})"))),
+                    Err(Unresolved::Missing(e)) => {
+                        return Err(err(format!("buffer {i} file {uri:?} not found ({e})")));
+                    }
                 };
                 if recorded.insert(file.clone()) {
                     out.read_file(&file);
@@ -761,7 +783,12 @@ fn index(b: &[u8]) -> u32 {
 /// Buffer view `v`'s bytes and stride, checked: inside its buffer, and a
 /// stride the spec allows (a multiple of 4 from 4 to 252) that holds an
 /// `elem`-byte element.
-fn view<'a>(root: &Root, buffers: &[&'a [u8]], v: usize, elem: usize) -> std::result::Result<(&'a [u8], Option<usize>), String> {
+fn view<'a>(
+    root: &Root,
+    buffers: &[&'a [u8]],
+    v: usize,
+    elem: usize,
+) -> std::result::Result<(&'a [u8], Option<usize>), String> {
     let view = &root.buffer_views[v];
     let b = view.buffer.value();
     let data = buffers[b];
@@ -887,7 +914,10 @@ impl<'a> Accessors<'a> {
             return Err("its buffer views must not have a byteStride".into());
         }
         let fits = |off: u64, size: usize, data: &[u8]| {
-            (n as u64).checked_mul(size as u64).and_then(|x| x.checked_add(off)).is_some_and(|e| e <= data.len() as u64)
+            (n as u64)
+                .checked_mul(size as u64)
+                .and_then(|x| x.checked_add(off))
+                .is_some_and(|e| e <= data.len() as u64)
         };
         let (ioff, voff) = (s.indices.byte_offset.0, s.values.byte_offset.0);
         if !fits(ioff, size, idata) {
@@ -942,7 +972,12 @@ impl<'a> Accessors<'a> {
 
 /// Pushes one instance of a triangle primitive, placed by `world`; points
 /// and lines push nothing.
-fn primitive(acc: &mut Accessors<'_>, prim: &json::mesh::Primitive, world: Mat4, out: &mut SceneBuilder) -> std::result::Result<(), Fault> {
+fn primitive(
+    acc: &mut Accessors<'_>,
+    prim: &json::mesh::Primitive,
+    world: Mat4,
+    out: &mut SceneBuilder,
+) -> std::result::Result<(), Fault> {
     let Checked::Valid(mode) = prim.mode else {
         return Err(Fault::What("invalid mode".into()));
     };
@@ -965,7 +1000,13 @@ fn primitive(acc: &mut Accessors<'_>, prim: &json::mesh::Primitive, world: Mat4,
 /// used; those no triangle uses (an incomplete last triangle, a strip or fan
 /// of under 3) are checked too. (Their skipped faces are counted by the
 /// plan, over every instance at once.)
-fn emit(mode: Mode, positions: &Elements<'_>, indices: Option<&Elements<'_>>, world: Mat4, out: &mut SceneBuilder) -> std::result::Result<(), Fault> {
+fn emit(
+    mode: Mode,
+    positions: &Elements<'_>,
+    indices: Option<&Elements<'_>>,
+    world: Mat4,
+    out: &mut SceneBuilder,
+) -> std::result::Result<(), Fault> {
     let n = indices.map_or(positions.count, |x| x.count);
     let vertex = |k: usize| -> std::result::Result<usize, Fault> {
         let Some(ix) = indices else { return Ok(k) };
@@ -1031,12 +1072,14 @@ fn percent_decode(uri: &str) -> Vec<u8> {
     let mut i = 0;
     while i < b.len() {
         let hex = |c: u8| (c as char).to_digit(16);
-        if b[i] == b'%' && i + 2 < b.len()
-            && let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2])) {
-                out.push((h * 16 + l) as u8);
-                i += 3;
-                continue;
-            }
+        if b[i] == b'%'
+            && i + 2 < b.len()
+            && let (Some(h), Some(l)) = (hex(b[i + 1]), hex(b[i + 2]))
+        {
+            out.push((h * 16 + l) as u8);
+            i += 3;
+            continue;
+        }
         out.push(b[i]);
         i += 1;
     }

@@ -139,9 +139,7 @@ const _: () = assert!(std::mem::size_of::<Triangle>() == 36);
 
 impl Triangle {
     pub fn new(a: Vec3, b: Vec3, c: Vec3) -> Self {
-        Triangle {
-            v: [a.to_array(), b.to_array(), c.to_array()],
-        }
+        Triangle { v: [a.to_array(), b.to_array(), c.to_array()] }
     }
     pub fn vertex(&self, i: usize) -> Vec3 {
         Vec3::from_array(self.v[i])
@@ -246,19 +244,16 @@ impl Scene {
         if options.max_triangles > MAX_TRIANGLE_IDS {
             return Err(Error::InvalidOption {
                 name: "max_triangles",
-                what: format!("{} is more than 32-bit triangle ids can name ({MAX_TRIANGLE_IDS})", options.max_triangles),
+                what: format!(
+                    "{} is more than 32-bit triangle ids can name ({MAX_TRIANGLE_IDS})",
+                    options.max_triangles
+                ),
             });
         }
         if options.max_gzip_ratio == 0 {
-            return Err(Error::InvalidOption {
-                name: "max_gzip_ratio",
-                what: "must be at least 1".into(),
-            });
+            return Err(Error::InvalidOption { name: "max_gzip_ratio", what: "must be at least 1".into() });
         }
-        let name = path
-            .file_name()
-            .map(|n| n.to_string_lossy().to_ascii_lowercase())
-            .unwrap_or_default();
+        let name = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
         let base = name.strip_suffix(".gz").unwrap_or(&name);
         let ext = base.rsplit_once('.').map(|(_, e)| e).unwrap_or("");
         let mut builder = SceneBuilder::named(path.display().to_string());
@@ -269,9 +264,7 @@ impl Scene {
             "ply" => ply::load(path, options, &mut builder)?,
             "gltf" | "glb" => gltf::load(path, options, &mut builder)?,
             _ => {
-                return Err(Error::UnknownFormat {
-                    path: path.to_path_buf(),
-                });
+                return Err(Error::UnknownFormat { path: path.to_path_buf() });
             }
         }
         builder.finish()
@@ -297,10 +290,8 @@ impl Scene {
     }
     /// The kept triangle with this index among kept triangles.
     pub fn triangle(&self, kept_index: u64) -> Option<(u32, Triangle)> {
-        let (c, i) = (
-            (kept_index / CHUNK_TRIANGLES as u64) as usize,
-            (kept_index % CHUNK_TRIANGLES as u64) as usize,
-        );
+        let (c, i) =
+            ((kept_index / CHUNK_TRIANGLES as u64) as usize, (kept_index % CHUNK_TRIANGLES as u64) as usize);
         let (t, ids) = self.chunks.get(c)?;
         Some((*ids.get(i)?, t[i]))
     }
@@ -315,10 +306,7 @@ impl TriangleSource for Scene {
     }
     fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()> {
         for (t, ids) in &self.chunks {
-            f(Chunk {
-                triangles: t,
-                ids,
-            })?;
+            f(Chunk { triangles: t, ids })?;
         }
         Ok(())
     }
@@ -347,11 +335,7 @@ pub struct SceneBuilder {
 
 impl Default for SceneBuilder {
     fn default() -> Self {
-        SceneBuilder {
-            scene: Scene::default(),
-            name: None,
-            max_triangles: MAX_TRIANGLE_IDS,
-        }
+        SceneBuilder { scene: Scene::default(), name: None, max_triangles: MAX_TRIANGLE_IDS }
     }
 }
 
@@ -360,10 +344,7 @@ impl SceneBuilder {
         Self::default()
     }
     pub(crate) fn named(name: String) -> Self {
-        SceneBuilder {
-            name: Some(name),
-            ..Default::default()
-        }
+        SceneBuilder { name: Some(name), ..Default::default() }
     }
     /// Input triangles this builder accepts in all.
     pub(crate) fn max_triangles(&self) -> u64 {
@@ -405,10 +386,7 @@ impl SceneBuilder {
             Some(Defect::Degenerate) => s.dropped.degenerate += 1,
             None => {
                 if s.chunks.last().is_none_or(|c| c.0.len() == CHUNK_TRIANGLES) {
-                    s.chunks.push((
-                        Vec::with_capacity(1024),
-                        Vec::with_capacity(1024),
-                    ));
+                    s.chunks.push((Vec::with_capacity(1024), Vec::with_capacity(1024)));
                 }
                 let c = s.chunks.last_mut().expect("pushed above");
                 c.0.push(t);

@@ -43,10 +43,9 @@ pub fn load(path: &Path, options: &LoadOptions, out: &mut SceneBuilder) -> Resul
                 let mut p = [0f32; 3];
                 for c in &mut p {
                     let w = words.next().ok_or_else(|| at("a vertex needs x, y and z".into()))?;
-                    *c = std::str::from_utf8(w)
-                        .ok()
-                        .and_then(|s| s.parse().ok())
-                        .ok_or_else(|| at(format!("bad vertex coordinate {:?}", String::from_utf8_lossy(w))))?;
+                    *c = std::str::from_utf8(w).ok().and_then(|s| s.parse().ok()).ok_or_else(|| {
+                        at(format!("bad vertex coordinate {:?}", String::from_utf8_lossy(w)))
+                    })?;
                 }
                 verts.push(Vec3::from_array(p));
             }

@@ -175,7 +175,10 @@ impl Body<'_> {
 
     fn token(&mut self) -> std::result::Result<&str, Fail> {
         let Some(&(a, b)) = self.toks.get(self.pos) else {
-            return Err(Fail::Bad(format!("{} values, fewer than the element's properties take", self.toks.len())));
+            return Err(Fail::Bad(format!(
+                "{} values, fewer than the element's properties take",
+                self.toks.len()
+            )));
         };
         self.pos += 1;
         std::str::from_utf8(&self.line[a..b]).map_err(|_| Fail::Bad("a value is not ascii".into()))
@@ -226,9 +229,7 @@ impl Body<'_> {
     fn read_f32(&mut self, ty: Scalar) -> std::result::Result<f32, Fail> {
         if self.format == Format::Ascii && ty.int_range().is_none() {
             let tok = self.token()?;
-            return tok
-                .parse::<f32>()
-                .map_err(|_| Fail::Bad(format!("bad {} value {tok:?}", ty.name())));
+            return tok.parse::<f32>().map_err(|_| Fail::Bad(format!("bad {} value {tok:?}", ty.name())));
         }
         Ok(self.read(ty)? as f32)
     }
@@ -261,8 +262,12 @@ impl Body<'_> {
         // cannot break the one-line error or drive a terminal.
         let name = e.name.escape_debug();
         r.map_err(|fail| match fail {
-            Fail::Truncated => format!("truncated: the file ends in {name} {i} (the header says {})", e.count),
-            Fail::Bad(m) if self.format == Format::Ascii => format!("line {} ({name} {i}): {m}", self.line_no),
+            Fail::Truncated => {
+                format!("truncated: the file ends in {name} {i} (the header says {})", e.count)
+            }
+            Fail::Bad(m) if self.format == Format::Ascii => {
+                format!("line {} ({name} {i}): {m}", self.line_no)
+            }
             Fail::Bad(m) => format!("{name} {i}: {m}"),
         })
     }
@@ -312,9 +317,7 @@ fn parse_header(r: &mut dyn BufRead) -> std::result::Result<(Format, Vec<Element
             ["comment", ..] | ["obj_info", ..] | [] => {}
             ["element", name, count] => elements.push(Element {
                 name: name.to_string(),
-                count: count
-                    .parse()
-                    .map_err(|_| format!("line {n}: bad element count {count:?}"))?,
+                count: count.parse().map_err(|_| format!("line {n}: bad element count {count:?}"))?,
                 props: Vec::new(),
             }),
             ["property", "list", ct, t, name] => {
@@ -323,19 +326,11 @@ fn parse_header(r: &mut dyn BufRead) -> std::result::Result<(Format, Vec<Element
                 if ct.int_range().is_none() {
                     return Err(format!("line {n}: list count type {} is not an integer type", ct.name()));
                 }
-                e.props.push(Property {
-                    name: name.to_string(),
-                    list: Some(ct),
-                    ty: ty(t)?,
-                });
+                e.props.push(Property { name: name.to_string(), list: Some(ct), ty: ty(t)? });
             }
             ["property", t, name] => {
                 let e = elements.last_mut().ok_or(format!("line {n}: property before any element"))?;
-                e.props.push(Property {
-                    name: name.to_string(),
-                    list: None,
-                    ty: ty(t)?,
-                });
+                e.props.push(Property { name: name.to_string(), list: None, ty: ty(t)? });
             }
             _ => return Err(format!("line {n}: bad header line {:?}", text.trim_end())),
         }
@@ -355,14 +350,7 @@ pub fn load(path: &Path, options: &LoadOptions, out: &mut SceneBuilder) -> Resul
 /// Reads PLY from a stream.
 pub(crate) fn load_from(r: &mut dyn BufRead, out: &mut SceneBuilder) -> std::result::Result<(), Fault> {
     let (format, elements, header_lines) = parse_header(r)?;
-    let mut body = Body {
-        r,
-        format,
-        line: Vec::new(),
-        toks: Vec::new(),
-        pos: 0,
-        line_no: header_lines,
-    };
+    let mut body = Body { r, format, line: Vec::new(), toks: Vec::new(), pos: 0, line_no: header_lines };
     let mut vertices: Option<Vec<Vec3>> = None;
     let mut saw_face = false;
     for e in &elements {
@@ -396,9 +384,7 @@ pub(crate) fn load_from(r: &mut dyn BufRead, out: &mut SceneBuilder) -> std::res
                 vertices = Some(v);
             }
             "face" => {
-                let verts = vertices
-                    .as_ref()
-                    .ok_or("face element comes before the vertex element")?;
+                let verts = vertices.as_ref().ok_or("face element comes before the vertex element")?;
                 let list = e
                     .props
                     .iter()
@@ -442,8 +428,7 @@ pub(crate) fn load_from(r: &mut dyn BufRead, out: &mut SceneBuilder) -> std::res
                         out.skip_face();
                     }
                     for k in 1..poly.len().saturating_sub(1) {
-                        out.push(verts[poly[0]], verts[poly[k]], verts[poly[k + 1]])
-                            .map_err(Fault::Scene)?;
+                        out.push(verts[poly[0]], verts[poly[k]], verts[poly[k + 1]]).map_err(Fault::Scene)?;
                     }
                 }
             }

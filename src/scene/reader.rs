@@ -60,20 +60,12 @@ impl<R: Read> Read for RatioGuard<R> {
 pub(crate) fn open(path: &Path, max_ratio: u64) -> Result<Box<dyn BufRead>> {
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
     let compressed = Rc::new(Cell::new(0));
-    let counted = Counted {
-        inner: file,
-        read: compressed.clone(),
-    };
+    let counted = Counted { inner: file, read: compressed.clone() };
     let mut buf = BufReader::with_capacity(1 << 20, counted);
     let head = buf.fill_buf().map_err(|e| Error::io(path, e))?;
     if head.starts_with(&[0x1f, 0x8b]) {
         let gz = flate2::bufread::MultiGzDecoder::new(buf);
-        let guarded = RatioGuard {
-            inner: gz,
-            compressed,
-            out: 0,
-            ratio: max_ratio,
-        };
+        let guarded = RatioGuard { inner: gz, compressed, out: 0, ratio: max_ratio };
         Ok(Box::new(BufReader::with_capacity(1 << 20, guarded)))
     } else {
         Ok(Box::new(buf))

@@ -24,10 +24,7 @@ pub struct Soup {
 
 impl Soup {
     pub fn new(len: u64, seed: u64) -> Self {
-        Soup {
-            len: len.min(u32::MAX as u64),
-            seed,
-        }
+        Soup { len: len.min(u32::MAX as u64), seed }
     }
 
     /// The triangle with id `i`.
@@ -44,11 +41,7 @@ impl Soup {
         let e1 = Vec3::new(r.f() - 0.5, r.f() - 0.5, r.f() - 0.5) * size;
         let e2 = Vec3::new(r.f() - 0.5, r.f() - 0.5, r.f() - 0.5) * size;
         let t = Triangle::new(p, p + e1, p + e2);
-        if t.defect().is_some() {
-            Triangle::new(p, p + Vec3::X * size, p + Vec3::Y * size)
-        } else {
-            t
-        }
+        if t.defect().is_some() { Triangle::new(p, p + Vec3::X * size, p + Vec3::Y * size) } else { t }
     }
 }
 
@@ -68,10 +61,7 @@ impl TriangleSource for Soup {
                 tris.push(self.triangle(i));
                 ids.push(i as u32);
             }
-            f(Chunk {
-                triangles: &tris,
-                ids: &ids,
-            })?;
+            f(Chunk { triangles: &tris, ids: &ids })?;
             start = end;
         }
         Ok(())

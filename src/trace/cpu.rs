@@ -3,8 +3,10 @@
 //! threads; the results do not depend on how.
 
 use super::paging::{self, BlockCache, Report};
+use super::{
+    Hit, Query, Ray, RaySlabs, RayTriangles, Record, TopThread, TraceStats, entry_key, group_by_block, within,
+};
 use crate::build::Progress;
-use super::{Hit, Query, Ray, RaySlabs, RayTriangles, Record, TopThread, TraceStats, entry_key, group_by_block, within};
 use crate::error::Result;
 use crate::format::{BlockData, MlbvhFile};
 use std::time::Instant;
@@ -21,14 +23,34 @@ fn threads() -> usize {
 /// where its top-level pass passes the cap. `top` is the file's top tree
 /// threaded ([`super::thread_top`]).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn trace(file: &MlbvhFile, top: &[TopThread], cache: &mut BlockCache, rays: &[Ray], query: Query, batch: usize, record_cap: usize, progress: &dyn Progress, stats: &mut TraceStats) -> Result<Vec<Hit>> {
+pub(crate) fn trace(
+    file: &MlbvhFile,
+    top: &[TopThread],
+    cache: &mut BlockCache,
+    rays: &[Ray],
+    query: Query,
+    batch: usize,
+    record_cap: usize,
+    progress: &dyn Progress,
+    stats: &mut TraceStats,
+) -> Result<Vec<Hit>> {
     let mut hits = vec![Hit::MISS; rays.len()];
     let batch = batch.max(1);
     let mut at = 0;
     while at < rays.len() {
         let end = (at + batch).min(rays.len());
         let total = rays.len() as u64;
-        at += trace_batch(file, top, &rays[at..end], query, cache, &mut hits[at..end], record_cap, (progress, at as u64, total), stats)?;
+        at += trace_batch(
+            file,
+            top,
+            &rays[at..end],
+            query,
+            cache,
+            &mut hits[at..end],
+            record_cap,
+            (progress, at as u64, total),
+            stats,
+        )?;
     }
     stats.rays += rays.len() as u64;
     Ok(hits)
@@ -52,7 +74,17 @@ fn split<T: Sync, R: Send>(items: &[T], f: impl Fn(&[T]) -> R + Sync) -> Vec<R> 
 /// Returns how many rays it traced. `(progress, done, total)` place the
 /// batch in the call.
 #[allow(clippy::too_many_arguments)]
-fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, cache: &mut BlockCache, hits: &mut [Hit], cap: usize, (progress, done, total): (&dyn Progress, u64, u64), stats: &mut TraceStats) -> Result<usize> {
+fn trace_batch(
+    file: &MlbvhFile,
+    top: &[TopThread],
+    rays: &[Ray],
+    query: Query,
+    cache: &mut BlockCache,
+    hits: &mut [Hit],
+    cap: usize,
+    (progress, done, total): (&dyn Progress, u64, u64),
+    stats: &mut TraceStats,
+) -> Result<usize> {
     // 1. Top-level pass, in rounds small enough that one round cannot make
     //    more than `cap` records even if every ray entered every block: a
     //    file whose blocks all overlap cannot make a batch blow up memory.
@@ -76,7 +108,13 @@ fn trace_batch(file: &MlbvhFile, top: &[TopThread], rays: &[Ray], query: Query, 
 
 /// Phase 1 for rays `ids` (stackless, as trace_top.wgsl): their records,
 /// in ray order, appended to `records`.
-fn top_pass(top: &[TopThread], rays: &[Ray], ids: std::ops::Range<u32>, records: &mut Vec<Record>, stats: &mut TraceStats) {
+fn top_pass(
+    top: &[TopThread],
+    rays: &[Ray],
+    ids: std::ops::Range<u32>,
+    records: &mut Vec<Record>,
+    stats: &mut TraceStats,
+) {
     let idx: Vec<u32> = ids.collect();
     let parts = split(&idx, |ids| {
         let mut records = Vec::new();
@@ -114,7 +152,16 @@ fn top_pass(top: &[TopThread], rays: &[Ray], ids: std::ops::Range<u32>, records:
 /// Phases 2 and 3 of a batch: its records clustered by block, then block
 /// by block.
 #[allow(clippy::too_many_arguments)]
-fn block_pass(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCache, hits: &mut [Hit], records: Vec<Record>, report: &Report<'_>, stats: &mut TraceStats) -> Result<()> {
+fn block_pass(
+    file: &MlbvhFile,
+    rays: &[Ray],
+    query: Query,
+    cache: &mut BlockCache,
+    hits: &mut [Hit],
+    records: Vec<Record>,
+    report: &Report<'_>,
+    stats: &mut TraceStats,
+) -> Result<()> {
     // 2. Clustering: beams of one block, rays in order.
     let t = Instant::now();
     let records = group_by_block(records, file.blocks().len());
@@ -125,7 +172,8 @@ fn block_pass(file: &MlbvhFile, rays: &[Ray], query: Query, cache: &mut BlockCac
     let t = Instant::now();
     let mut io = (0.0, 0.0);
     let beams: Vec<&[Record]> = records.chunk_by(|a, b| a.block == b.block).collect();
-    let at: std::collections::HashMap<u32, usize> = beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
+    let at: std::collections::HashMap<u32, usize> =
+        beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
     let near = |b: u32| beams[at[&b]].iter().map(|r| entry_key(r.t_entry)).min().unwrap_or(u32::MAX);
     let mut order: Vec<(u32, bool)> = beams.iter().map(|b| (b[0].block, true)).collect();
     paging::order_beams(&mut order, cache, near);
@@ -183,10 +231,15 @@ fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &
         let node = &b.nodes[i as usize];
         if !node.is_leaf() {
             let tmax = hit.t.min(r.tmax);
-            let (ta, tb) = (bx(&b.nodes[node.first as usize], tmax), bx(&b.nodes[node.first as usize + 1], tmax));
+            let (ta, tb) =
+                (bx(&b.nodes[node.first as usize], tmax), bx(&b.nodes[node.first as usize + 1], tmax));
             match (ta, tb) {
                 (Some(ta), Some(tb)) => {
-                    let (near, far) = if tb < ta { ((node.first + 1), (node.first, ta)) } else { (node.first, (node.first + 1, tb)) };
+                    let (near, far) = if tb < ta {
+                        ((node.first + 1), (node.first, ta))
+                    } else {
+                        (node.first, (node.first + 1, tb))
+                    };
                     stack.push(far);
                     at = Some(near);
                     continue;

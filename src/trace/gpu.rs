@@ -5,8 +5,8 @@
 //! after it had to go.
 
 use super::paging::{self, BlockCache, Report};
-use crate::build::Progress;
 use super::{Hit, Query, Ray, Record, TraceStats};
+use crate::build::Progress;
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
 use crate::gpu::{GpuBuffer, GpuContext, sort};
@@ -124,11 +124,19 @@ impl From<Error> for BatchError {
 }
 
 impl<'a> GpuTracer<'a> {
-    pub(crate) fn new(ctx: &'a GpuContext, file: &'a MlbvhFile, top: &[super::TopThread], cache_cap: u64) -> Result<Self> {
+    pub(crate) fn new(
+        ctx: &'a GpuContext,
+        file: &'a MlbvhFile,
+        top: &[super::TopThread],
+        cache_cap: u64,
+    ) -> Result<Self> {
         if let Some((i, e)) = file.blocks().iter().enumerate().find(|(_, e)| e.depth > MAX_DEPTH) {
             return Err(Error::InvalidOption {
                 name: "block depth",
-                what: format!("block {i} is {} levels deep; the GPU traversal walks at most {MAX_DEPTH}", e.depth),
+                what: format!(
+                    "block {i} is {} levels deep; the GPU traversal walks at most {MAX_DEPTH}",
+                    e.depth
+                ),
             });
         }
         let nblocks = file.blocks().len() as u64;
@@ -136,7 +144,8 @@ impl<'a> GpuTracer<'a> {
         let largest = file.blocks().iter().map(slot_bytes).max().unwrap_or(0);
         // The smallest batch: a granule of rays, each entering every block.
         let g = granule(ctx);
-        let minimal = 32 * file.top().len().max(1) as u64 + headroom + batch_bytes(g, g * nblocks, nblocks, true);
+        let minimal =
+            32 * file.top().len().max(1) as u64 + headroom + batch_bytes(g, g * nblocks, nblocks, true);
         if largest + minimal > ctx.budget().limit() {
             return Err(Error::InvalidOption {
                 name: "gpu budget",
@@ -183,7 +192,15 @@ impl<'a> GpuTracer<'a> {
     fn evict_lru(&mut self) -> Result<bool> {
         let pinned = self.pinned;
         let awaiting = &self.awaiting;
-        let Some(lru) = self.slots.iter().filter(|(b, _)| Some(**b) != pinned && !awaiting.contains(*b)).min_by_key(|(_, s)| s.used).map(|(&b, _)| b) else { return Ok(false) };
+        let Some(lru) = self
+            .slots
+            .iter()
+            .filter(|(b, _)| Some(**b) != pinned && !awaiting.contains(*b))
+            .min_by_key(|(_, s)| s.used)
+            .map(|(&b, _)| b)
+        else {
+            return Ok(false);
+        };
         if self.pending {
             // The freed memory must be free on the device too.
             self.ctx.wait("trace")?;
@@ -213,7 +230,10 @@ impl<'a> GpuTracer<'a> {
     fn block_counters(&self, counters: &GpuBuffer, stats: &mut TraceStats) -> Result<u32> {
         let c: Vec<u32> = self.ctx.read_pod("trace", counters, 3)?;
         if c[1] != 0 {
-            return Err(Error::Gpu { stage: "trace", what: format!("{} traversals overflowed the stack", c[1]) });
+            return Err(Error::Gpu {
+                stage: "trace",
+                what: format!("{} traversals overflowed the stack", c[1]),
+            });
         }
         stats.records_skipped += c[0] as u64;
         Ok(c[2])
@@ -248,7 +268,9 @@ impl<'a> GpuTracer<'a> {
         let fits = |n: u64| {
             let r = (n as f64 * rpr * 1.1).ceil() as u64;
             // The rays (32 B each) and the keys must each fit one binding.
-            batch_bytes(n, r, nblocks, host) <= room && 8 * r <= self.ctx.max_binding_bytes() && 32 * n <= self.ctx.max_binding_bytes()
+            batch_bytes(n, r, nblocks, host) <= room
+                && 8 * r <= self.ctx.max_binding_bytes()
+                && 32 * n <= self.ctx.max_binding_bytes()
         };
         let mut n = cap;
         while n > g && !fits(n) {
@@ -261,8 +283,17 @@ impl<'a> GpuTracer<'a> {
     /// block must come from RAM or disk, in [`paging::order_beams`]'s order
     /// (`near`: per block the nearest entry's key).
     /// The resident ones are held on the GPU until traced (`awaiting`).
-    fn schedule(&mut self, cache: &BlockCache, records: &[u32], near: &[u32], stats: &mut TraceStats) -> Vec<(u32, bool)> {
-        let mut beams: Vec<(u32, bool)> = (0..records.len() as u32).filter(|&b| records[b as usize] > 0).map(|b| (b, !self.slots.contains_key(&b))).collect();
+    fn schedule(
+        &mut self,
+        cache: &BlockCache,
+        records: &[u32],
+        near: &[u32],
+        stats: &mut TraceStats,
+    ) -> Vec<(u32, bool)> {
+        let mut beams: Vec<(u32, bool)> = (0..records.len() as u32)
+            .filter(|&b| records[b as usize] > 0)
+            .map(|b| (b, !self.slots.contains_key(&b)))
+            .collect();
         paging::order_beams(&mut beams, cache, |b| near[b as usize]);
         self.awaiting = beams.iter().filter(|x| !x.1).map(|x| x.0).collect();
         stats.beams += beams.len() as u64;
@@ -286,7 +317,10 @@ impl<'a> GpuTracer<'a> {
             self.slots.insert(b, Slot { nodes, tris, bytes, used: 0 });
         }
         let clock = self.clock;
-        let slot = self.slots.get_mut(&b).ok_or_else(|| Error::Gpu { stage: "trace", what: format!("block {b} left the GPU before its beam") })?;
+        let slot = self.slots.get_mut(&b).ok_or_else(|| Error::Gpu {
+            stage: "trace",
+            what: format!("block {b} left the GPU before its beam"),
+        })?;
         slot.used = clock;
         Ok(())
     }
@@ -294,7 +328,15 @@ impl<'a> GpuTracer<'a> {
     /// Traces `rays` in batches of at most `batch` rays, each sized to fit
     /// the budget (and one binding); one that still does not fit is retried
     /// smaller. Returns the hits of host rays (none for device rays).
-    pub(crate) fn trace(&mut self, cache: &mut BlockCache, rays: Rays<'_>, query: Query, batch: usize, progress: &dyn Progress, stats: &mut TraceStats) -> Result<Vec<Hit>> {
+    pub(crate) fn trace(
+        &mut self,
+        cache: &mut BlockCache,
+        rays: Rays<'_>,
+        query: Query,
+        batch: usize,
+        progress: &dyn Progress,
+        stats: &mut TraceStats,
+    ) -> Result<Vec<Hit>> {
         let n = rays.len();
         let g = granule(self.ctx);
         let host = matches!(rays, Rays::Host(_));
@@ -309,13 +351,17 @@ impl<'a> GpuTracer<'a> {
             // the host instead, so each block is paged in once for it.
             let outer = cap.min(n - at);
             let others = self.ctx.budget().in_use().saturating_sub(self.resident_bytes);
-            let clustered = len < outer && others + self.all_blocks + self.headroom + batch_bytes(len, len, 1, true) > self.ctx.budget().limit();
+            let clustered = len < outer
+                && others + self.all_blocks + self.headroom + batch_bytes(len, len, 1, true)
+                    > self.ctx.budget().limit();
             if clustered {
                 len = outer;
             }
             let report = Report { progress, done: at, batch: len, total: n };
             let result = match rays {
-                Rays::Host(r) if clustered => self.batch_clustered(cache, &r[at as usize..(at + len) as usize], query, &report, &mut s),
+                Rays::Host(r) if clustered => {
+                    self.batch_clustered(cache, &r[at as usize..(at + len) as usize], query, &report, &mut s)
+                }
                 _ => self.batch(cache, rays, at, len, query, &report, &mut s),
             };
             match result {
@@ -342,7 +388,12 @@ impl<'a> GpuTracer<'a> {
                     // this context's budget.
                     let nblocks = self.file.blocks().len() as u64;
                     let requested = batch_bytes(len, t.records, nblocks, host) + self.largest + self.headroom;
-                    return Err(Error::Budget { stage: "trace batch", requested, in_use: self.ctx.budget().in_use(), budget: self.ctx.budget().limit() });
+                    return Err(Error::Budget {
+                        stage: "trace batch",
+                        requested,
+                        in_use: self.ctx.budget().in_use(),
+                        budget: self.ctx.budget().limit(),
+                    });
                 }
                 Err(BatchError::Other(e)) => return Err(e),
             }
@@ -355,11 +406,23 @@ impl<'a> GpuTracer<'a> {
     /// (ray, block) and t_entry bits, their number, and the per-block
     /// counters (records, then invalid rays, nearest entries, most records
     /// of one ray).
-    fn top_pass(&mut self, ray_buf: &GpuBuffer, n: u64) -> std::result::Result<(GpuBuffer, GpuBuffer, u64, GpuBuffer), BatchError> {
+    fn top_pass(
+        &mut self,
+        ray_buf: &GpuBuffer,
+        n: u64,
+    ) -> std::result::Result<(GpuBuffer, GpuBuffer, u64, GpuBuffer), BatchError> {
         let ctx = self.ctx;
         let nblocks = self.file.blocks().len() as u64;
         let kt = ctx.kernel("trace_top")?;
-        let params = ctx.uniform("trace", &TopParams { n_rays: n as u32, n_top: self.file.top().len() as u32, n_blocks: nblocks as u32, _pad: 0 })?;
+        let params = ctx.uniform(
+            "trace",
+            &TopParams {
+                n_rays: n as u32,
+                n_top: self.file.top().len() as u32,
+                n_blocks: nblocks as u32,
+                _pad: 0,
+            },
+        )?;
         let counts = self.buffer(4 * (n + 1))?;
         let per_block = self.buffer(4 * (2 * nblocks + 2))?;
         let mut init = vec![0u32; 2 * nblocks as usize + 2];
@@ -370,7 +433,13 @@ impl<'a> GpuTracer<'a> {
         let mut keep = Vec::new();
         let mut enc = ctx.encoder();
         let groups = GpuContext::groups(n, 256);
-        ctx.dispatch(&mut enc, &kt, "count", &[&params, &self.top, ray_buf, &counts, &ph[0], &ph[1], &per_block], groups)?;
+        ctx.dispatch(
+            &mut enc,
+            &kt,
+            "count",
+            &[&params, &self.top, ray_buf, &counts, &ph[0], &ph[1], &per_block],
+            groups,
+        )?;
         crate::gpu::scan::record(ctx, &mut enc, &counts, n + 1, &mut keep)?;
         ctx.run("trace", enc)?;
         self.pending = false;
@@ -385,19 +454,36 @@ impl<'a> GpuTracer<'a> {
         // The sort's peak beside what is held now and the largest block
         // must fit, and the keys must fit one binding.
         let held = ctx.budget().in_use() - self.resident_bytes;
-        if 8 * r > ctx.max_binding_bytes() || held + sort::footprint(r) + self.largest + self.headroom > ctx.budget().limit() {
+        if 8 * r > ctx.max_binding_bytes()
+            || held + sort::footprint(r) + self.largest + self.headroom > ctx.budget().limit()
+        {
             return Err(BatchError::TooBig(TooBig { records: r }));
         }
         let keys = self.buffer(8 * r.max(1))?;
         let vals = self.buffer(4 * r.max(1))?;
         let mut enc = ctx.encoder();
-        ctx.dispatch(&mut enc, &kt, "write", &[&params, &self.top, ray_buf, &counts, &keys, &vals, &per_block], groups)?;
+        ctx.dispatch(
+            &mut enc,
+            &kt,
+            "write",
+            &[&params, &self.top, ray_buf, &counts, &keys, &vals, &per_block],
+            groups,
+        )?;
         ctx.run("trace", enc)?;
         Ok((keys, vals, r, per_block))
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn batch(&mut self, cache: &mut BlockCache, rays: Rays<'_>, at: u64, n: u64, query: Query, report: &Report<'_>, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
+    fn batch(
+        &mut self,
+        cache: &mut BlockCache,
+        rays: Rays<'_>,
+        at: u64,
+        n: u64,
+        query: Query,
+        report: &Report<'_>,
+        stats: &mut TraceStats,
+    ) -> std::result::Result<Vec<Hit>, BatchError> {
         let ctx = self.ctx;
         let file = self.file;
         let nblocks = file.blocks().len() as u64;
@@ -408,7 +494,9 @@ impl<'a> GpuTracer<'a> {
                 self.room(32 * n + 16 * n)?;
                 (ctx.upload("trace", bytemuck::cast_slice(r))?, ctx.buffer("trace", 16 * n)?)
             }
-            Rays::Device { rays, hits, .. } => (GpuBuffer::view(rays, 32 * at, 32 * n), GpuBuffer::view(hits, 16 * at, 16 * n)),
+            Rays::Device { rays, hits, .. } => {
+                (GpuBuffer::view(rays, 32 * at, 32 * n), GpuBuffer::view(hits, 16 * at, 16 * n))
+            }
         };
         let kb = ctx.kernel("trace_block")?;
         let counters = self.buffer(16)?;
@@ -443,20 +531,24 @@ impl<'a> GpuTracer<'a> {
         let beams = self.schedule(cache, &per[..nblocks as usize], &per[nblocks as usize + 1..], stats);
         let any_hit = (query == Query::Any) as u32;
         let mut uniforms = Vec::with_capacity(beams.len());
-        let walked = paging::walk(file, cache, &beams, &mut io, report, &mut |b, data: Option<&BlockData>| {
-            self.make_resident(b, data, stats)?;
-            self.awaiting.remove(&b);
-            let slot = &self.slots[&b];
-            let len = per[b as usize];
-            let bp = ctx.uniform("trace", &BlockParams { start: start[b as usize] as u32, len, any_hit, _pad: 0 })?;
-            let mut enc = ctx.encoder();
-            let bind = [&bp, &ray_buf, &keys, &t_entry, &slot.nodes, &slot.tris, &hit_buf, &counters];
-            ctx.dispatch(&mut enc, &kb, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
-            ctx.submit("trace", enc)?;
-            self.pending = true;
-            uniforms.push(bp);
-            Ok(())
-        });
+        let walked =
+            paging::walk(file, cache, &beams, &mut io, report, &mut |b, data: Option<&BlockData>| {
+                self.make_resident(b, data, stats)?;
+                self.awaiting.remove(&b);
+                let slot = &self.slots[&b];
+                let len = per[b as usize];
+                let bp = ctx.uniform(
+                    "trace",
+                    &BlockParams { start: start[b as usize] as u32, len, any_hit, _pad: 0 },
+                )?;
+                let mut enc = ctx.encoder();
+                let bind = [&bp, &ray_buf, &keys, &t_entry, &slot.nodes, &slot.tris, &hit_buf, &counters];
+                ctx.dispatch(&mut enc, &kb, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
+                ctx.submit("trace", enc)?;
+                self.pending = true;
+                uniforms.push(bp);
+                Ok(())
+            });
         self.awaiting.clear();
         walked?;
         let mut enc = ctx.encoder();
@@ -481,7 +573,14 @@ impl GpuTracer<'_> {
     /// block (a stable counting sort: pieces and their records are in ray
     /// order), then block by block — each paged in once — its beam's rays
     /// and hits sent up in chunks that fit beside it and the hits read back.
-    fn batch_clustered(&mut self, cache: &mut BlockCache, rays: &[Ray], query: Query, report: &Report<'_>, stats: &mut TraceStats) -> std::result::Result<Vec<Hit>, BatchError> {
+    fn batch_clustered(
+        &mut self,
+        cache: &mut BlockCache,
+        rays: &[Ray],
+        query: Query,
+        report: &Report<'_>,
+        stats: &mut TraceStats,
+    ) -> std::result::Result<Vec<Hit>, BatchError> {
         let ctx = self.ctx;
         let file = self.file;
         let nb = file.blocks().len();
@@ -503,7 +602,12 @@ impl GpuTracer<'_> {
                 Ok((kb, vb, r, per_block)) => {
                     let k: Vec<[u32; 2]> = ctx.read_pod("trace", &kb, r as usize)?;
                     let v: Vec<u32> = ctx.read_pod("trace", &vb, r as usize)?;
-                    records.extend(k.iter().zip(v).map(|(&[ray, block], t)| Record { ray: ray + at as u32, block, t_entry: f32::from_bits(t), _pad: 0 }));
+                    records.extend(k.iter().zip(v).map(|(&[ray, block], t)| Record {
+                        ray: ray + at as u32,
+                        block,
+                        t_entry: f32::from_bits(t),
+                        _pad: 0,
+                    }));
                     let per: Vec<u32> = ctx.read_pod("trace", &per_block, 2 * nb + 2)?;
                     for b in 0..nb {
                         count[b] += per[b];
@@ -542,47 +646,56 @@ impl GpuTracer<'_> {
         let counters = self.buffer(16)?;
         ctx.write("trace", &counters, 0, &[0u8; 16])?;
         let max_chunk = (ctx.max_binding_bytes() / 32) as usize;
-        let walked = paging::walk(file, cache, &beams, &mut io, report, &mut |b, data: Option<&BlockData>| {
-            self.make_resident(b, data, stats)?;
-            self.awaiting.remove(&b);
-            self.pinned = Some(b);
-            let (lo, hi) = (start[b as usize], start[b as usize + 1]);
-            let mut i = lo;
-            while i < hi {
-                // A chunk of the beam: its rays, hits, keys and t_entry
-                // (60 bytes a record) in what the budget has left.
-                let per = 60u64;
-                let want = (hi - i).min(max_chunk);
-                self.room(per * want.min(1 << 16) as u64)?;
-                let len = ((ctx.budget().available().saturating_sub(self.headroom + 256) / per) as usize).min(want);
-                if len == 0 {
-                    return Err(Error::Budget { stage: "trace beam", requested: per, in_use: ctx.budget().in_use(), budget: ctx.budget().limit() });
+        let walked =
+            paging::walk(file, cache, &beams, &mut io, report, &mut |b, data: Option<&BlockData>| {
+                self.make_resident(b, data, stats)?;
+                self.awaiting.remove(&b);
+                self.pinned = Some(b);
+                let (lo, hi) = (start[b as usize], start[b as usize + 1]);
+                let mut i = lo;
+                while i < hi {
+                    // A chunk of the beam: its rays, hits, keys and t_entry
+                    // (60 bytes a record) in what the budget has left.
+                    let per = 60u64;
+                    let want = (hi - i).min(max_chunk);
+                    self.room(per * want.min(1 << 16) as u64)?;
+                    let len = ((ctx.budget().available().saturating_sub(self.headroom + 256) / per) as usize)
+                        .min(want);
+                    if len == 0 {
+                        return Err(Error::Budget {
+                            stage: "trace beam",
+                            requested: per,
+                            in_use: ctx.budget().in_use(),
+                            budget: ctx.budget().limit(),
+                        });
+                    }
+                    let recs = &records[i..i + len];
+                    let chunk_rays: Vec<Ray> = recs.iter().map(|r| rays[r.ray as usize]).collect();
+                    let chunk_hits: Vec<Hit> = recs.iter().map(|r| hits[r.ray as usize]).collect();
+                    let chunk_keys: Vec<[u32; 2]> = (0..len as u32).map(|k| [k, b]).collect();
+                    let chunk_t: Vec<u32> = recs.iter().map(|r| r.t_entry.to_bits()).collect();
+                    let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_rays))?;
+                    let hit_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_hits))?;
+                    let key_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_keys))?;
+                    let t_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_t))?;
+                    let bp =
+                        ctx.uniform("trace", &BlockParams { start: 0, len: len as u32, any_hit, _pad: 0 })?;
+                    let slot = &self.slots[&b];
+                    let mut enc = ctx.encoder();
+                    let bind =
+                        [&bp, &ray_buf, &key_buf, &t_buf, &slot.nodes, &slot.tris, &hit_buf, &counters];
+                    ctx.dispatch(&mut enc, &kb, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
+                    ctx.run("trace", enc)?;
+                    drop((ray_buf, key_buf, t_buf));
+                    let back: Vec<Hit> = ctx.read_pod("trace", &hit_buf, len)?;
+                    for (r, h) in recs.iter().zip(back) {
+                        hits[r.ray as usize] = h;
+                    }
+                    i += len;
                 }
-                let recs = &records[i..i + len];
-                let chunk_rays: Vec<Ray> = recs.iter().map(|r| rays[r.ray as usize]).collect();
-                let chunk_hits: Vec<Hit> = recs.iter().map(|r| hits[r.ray as usize]).collect();
-                let chunk_keys: Vec<[u32; 2]> = (0..len as u32).map(|k| [k, b]).collect();
-                let chunk_t: Vec<u32> = recs.iter().map(|r| r.t_entry.to_bits()).collect();
-                let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_rays))?;
-                let hit_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_hits))?;
-                let key_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_keys))?;
-                let t_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_t))?;
-                let bp = ctx.uniform("trace", &BlockParams { start: 0, len: len as u32, any_hit, _pad: 0 })?;
-                let slot = &self.slots[&b];
-                let mut enc = ctx.encoder();
-                let bind = [&bp, &ray_buf, &key_buf, &t_buf, &slot.nodes, &slot.tris, &hit_buf, &counters];
-                ctx.dispatch(&mut enc, &kb, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
-                ctx.run("trace", enc)?;
-                drop((ray_buf, key_buf, t_buf));
-                let back: Vec<Hit> = ctx.read_pod("trace", &hit_buf, len)?;
-                for (r, h) in recs.iter().zip(back) {
-                    hits[r.ray as usize] = h;
-                }
-                i += len;
-            }
-            self.pinned = None;
-            Ok(())
-        });
+                self.pinned = None;
+                Ok(())
+            });
         self.pinned = None;
         self.awaiting.clear();
         walked?;

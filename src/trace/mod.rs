@@ -297,7 +297,12 @@ pub fn thread_top(top: &[crate::bvh::Node]) -> Vec<TopThread> {
         }
         let node = &top[n];
         let leaf = node.is_leaf();
-        out.push(TopThread { min: node.min, escape: out.len() as u32 + 1, max: node.max, block: if leaf { node.first } else { u32::MAX } });
+        out.push(TopThread {
+            min: node.min,
+            escape: out.len() as u32 + 1,
+            max: node.max,
+            block: if leaf { node.first } else { u32::MAX },
+        });
         if !leaf {
             open.push(out.len() - 1);
             todo.push((node.first as usize + 1, depth + 1));
@@ -350,7 +355,14 @@ impl RaySlabs {
     #[inline]
     pub fn enter(&self, lo: &[f32; 3], hi: &[f32; 3], tmax: f32) -> Option<f32> {
         if !self.finite {
-            return ray_box(self.origin.into(), self.inv.into(), self.tmin, tmax, Vec3::from_array(*lo), Vec3::from_array(*hi));
+            return ray_box(
+                self.origin.into(),
+                self.inv.into(),
+                self.tmin,
+                tmax,
+                Vec3::from_array(*lo),
+                Vec3::from_array(*hi),
+            );
         }
         let t0 = (glam::Vec3A::from_array(*lo) - self.origin) * self.inv;
         let t1 = (glam::Vec3A::from_array(*hi) - self.origin) * self.inv;
@@ -415,7 +427,9 @@ impl RayTriangles {
         // same signs and barycentrics wherever the unscaled products stay in
         // range, and no edge product underflows in a tiny scene (or to a GPU's
         // flushed subnormals) or overflows in a huge one.
-        let k = crate::bvh::pow2_recip(ax.abs().max(ay.abs()).max(bx.abs()).max(by.abs()).max(cx.abs()).max(cy.abs()));
+        let k = crate::bvh::pow2_recip(
+            ax.abs().max(ay.abs()).max(bx.abs()).max(by.abs()).max(cx.abs()).max(cy.abs()),
+        );
         let (ax, ay, bx, by, cx, cy) = (ax * k, ay * k, bx * k, by * k, cx * k, cy * k);
         // Subnormal edge values read as 0 (a GPU may flush them): both
         // triangles of an edge see the same 0, so it stays watertight, and
@@ -434,7 +448,8 @@ impl RayTriangles {
             return None;
         }
         let inv = 1.0 / det;
-        let t = plane_distance(a, v[1] - v[0], v[2] - v[0], self.d).unwrap_or_else(|| (u * (sz * aa[kz]) + vv * (sz * ba[kz]) + w * (sz * ca[kz])) * inv);
+        let t = plane_distance(a, v[1] - v[0], v[2] - v[0], self.d)
+            .unwrap_or_else(|| (u * (sz * aa[kz]) + vv * (sz * ba[kz]) + w * (sz * ca[kz])) * inv);
         // A finite t: a hit past f32's range is no hit (t = +inf is a miss).
         if !(t >= self.tmin && t <= self.tmax && t < f32::INFINITY) {
             return None;
@@ -584,7 +599,9 @@ impl RayReader {
         let device = false;
         if m.is_dir() || device {
             let kind = crate::format::file_kind(&m);
-            return Err(io(std::io::Error::other(format!("is {kind}, not a ray file (give a file, or a pipe)"))));
+            return Err(io(std::io::Error::other(format!(
+                "is {kind}, not a ray file (give a file, or a pipe)"
+            ))));
         }
         let len = if m.is_file() {
             if m.len() % 32 != 0 {
@@ -594,13 +611,20 @@ impl RayReader {
         } else {
             None
         };
-        Ok(RayReader { path: path.to_path_buf(), file: std::io::BufReader::with_capacity(1 << 20, file), len, bytes: 0 })
+        Ok(RayReader {
+            path: path.to_path_buf(),
+            file: std::io::BufReader::with_capacity(1 << 20, file),
+            len,
+            bytes: 0,
+        })
     }
 
     fn not_whole(path: &std::path::Path, bytes: u64) -> crate::Error {
         crate::Error::Mesh {
             path: path.to_path_buf(),
-            what: format!("ray file is {bytes} bytes, not a multiple of 32 (ox oy oz tmin dx dy dz tmax as f32)"),
+            what: format!(
+                "ray file is {bytes} bytes, not a multiple of 32 (ox oy oz tmin dx dy dz tmax as f32)"
+            ),
         }
     }
 

@@ -72,7 +72,10 @@ impl<'a> Tracer<'a> {
         if options.ram_budget < largest {
             return Err(Error::InvalidOption {
                 name: "RAM budget",
-                what: format!("{} bytes is smaller than the largest block ({largest} bytes)", options.ram_budget),
+                what: format!(
+                    "{} bytes is smaller than the largest block ({largest} bytes)",
+                    options.ram_budget
+                ),
             });
         }
         let top = thread_top(file.top());
@@ -80,7 +83,14 @@ impl<'a> Tracer<'a> {
             Device::Gpu(ctx) => Some(GpuTracer::new(ctx, file, &top, options.gpu_cache)?),
             Device::Cpu => None,
         };
-        Ok(Tracer { file, top, options, cache: BlockCache::new(options.ram_budget), gpu, progress: &NoProgress })
+        Ok(Tracer {
+            file,
+            top,
+            options,
+            cache: BlockCache::new(options.ram_budget),
+            gpu,
+            progress: &NoProgress,
+        })
     }
 
     /// Reports progress of each trace to `progress` as ("trace", rays done,
@@ -110,8 +120,25 @@ impl<'a> Tracer<'a> {
         let before = self.begin();
         let mut stats = TraceStats::default();
         let hits = match &mut self.gpu {
-            Some(g) => g.trace(&mut self.cache, Rays::Host(rays), query, self.options.batch, self.progress, &mut stats)?,
-            None => super::cpu::trace(self.file, &self.top, &mut self.cache, rays, query, self.options.batch, super::record_cap(self.options.ram_budget), self.progress, &mut stats)?,
+            Some(g) => g.trace(
+                &mut self.cache,
+                Rays::Host(rays),
+                query,
+                self.options.batch,
+                self.progress,
+                &mut stats,
+            )?,
+            None => super::cpu::trace(
+                self.file,
+                &self.top,
+                &mut self.cache,
+                rays,
+                query,
+                self.options.batch,
+                super::record_cap(self.options.ram_budget),
+                self.progress,
+                &mut stats,
+            )?,
         };
         if self.gpu.is_none() {
             stats.hits = hits.iter().filter(|h| h.is_hit()).count() as u64;
@@ -154,17 +181,29 @@ impl<'a> Tracer<'a> {
     /// # std::fs::remove_file(path).ok();
     /// # Ok::<(), mlbvh::Error>(())
     /// ```
-    pub fn trace_buffers(&mut self, rays: &wgpu::Buffer, hits: &wgpu::Buffer, count: u64, query: Query) -> Result<TraceStats> {
+    pub fn trace_buffers(
+        &mut self,
+        rays: &wgpu::Buffer,
+        hits: &wgpu::Buffer,
+        count: u64,
+        query: Query,
+    ) -> Result<TraceStats> {
         let bad = |what: String| Error::InvalidOption { name: "trace buffers", what };
         if self.gpu.is_none() {
-            return Err(bad("tracing from GPU buffers needs a GPU device; this tracer runs on the CPU".into()));
+            return Err(bad(
+                "tracing from GPU buffers needs a GPU device; this tracer runs on the CPU".into()
+            ));
         }
         for (name, b, per) in [("ray", rays, 32u64), ("hit", hits, 16u64)] {
             if !b.usage().contains(wgpu::BufferUsages::STORAGE) {
                 return Err(bad(format!("the {name} buffer lacks STORAGE usage")));
             }
             if b.size() < count * per {
-                return Err(bad(format!("the {name} buffer holds {} bytes; {count} rays need {}", b.size(), count * per)));
+                return Err(bad(format!(
+                    "the {name} buffer holds {} bytes; {count} rays need {}",
+                    b.size(),
+                    count * per
+                )));
             }
         }
         if count > u32::MAX as u64 {
@@ -173,7 +212,14 @@ impl<'a> Tracer<'a> {
         let before = self.begin();
         let mut stats = TraceStats::default();
         if let Some(g) = &mut self.gpu {
-            g.trace(&mut self.cache, Rays::Device { rays, hits, count }, query, self.options.batch, self.progress, &mut stats)?;
+            g.trace(
+                &mut self.cache,
+                Rays::Device { rays, hits, count },
+                query,
+                self.options.batch,
+                self.progress,
+                &mut stats,
+            )?;
         }
         self.end(before, &mut stats);
         Ok(stats)

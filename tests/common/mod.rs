@@ -16,7 +16,11 @@ pub fn gpu_with(options: GpuOptions) -> Option<GpuContext> {
             // Straight to stderr, past the test harness's capture, so the
             // skip shows in the run's output.
             use std::io::Write;
-            let _ = writeln!(std::io::stderr(), "SKIPPED {} (no GPU adapter): {e}", std::thread::current().name().unwrap_or("?"));
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED {} (no GPU adapter): {e}",
+                std::thread::current().name().unwrap_or("?")
+            );
             None
         }
         Err(e) => panic!("{e}"),
@@ -69,7 +73,11 @@ pub fn obvhs_hits(scene: &mlbvh::Scene, rays: &[mlbvh::trace::Ray]) -> Vec<(f32,
             Ok(())
         })
         .unwrap();
-    let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut Default::default());
+    let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(
+        &tris,
+        obvhs::BvhBuildParams::medium_build(),
+        &mut Default::default(),
+    );
     let per = rays.len().div_ceil(std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
     let (bvh, tris, ids) = (&bvh, &tris, &ids);
     std::thread::scope(|s| {
@@ -81,8 +89,15 @@ pub fn obvhs_hits(scene: &mlbvh::Scene, rays: &[mlbvh::trace::Ray]) -> Vec<(f32,
                         .iter()
                         .map(|r| {
                             let mut hit = obvhs::ray::RayHit::none();
-                            let ray = obvhs::ray::Ray::new(Vec3A::from(r.origin()), Vec3A::from(r.dir()), r.tmin, r.tmax);
-                            bvh.ray_traverse(ray, &mut hit, |ray, i| tris[bvh.primitive_indices[i] as usize].intersect(ray));
+                            let ray = obvhs::ray::Ray::new(
+                                Vec3A::from(r.origin()),
+                                Vec3A::from(r.dir()),
+                                r.tmin,
+                                r.tmax,
+                            );
+                            bvh.ray_traverse(ray, &mut hit, |ray, i| {
+                                tris[bvh.primitive_indices[i] as usize].intersect(ray)
+                            });
                             if hit.t < f32::INFINITY {
                                 (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize])
                             } else {
@@ -100,7 +115,11 @@ pub fn obvhs_hits(scene: &mlbvh::Scene, rays: &[mlbvh::trace::Ray]) -> Vec<(f32,
 /// Fraction of rays where two mlbvh tracers give the same triangle and t
 /// within 1e-5 relative (the GPU against the CPU twin).
 pub fn same_hits(a: &[mlbvh::trace::Hit], b: &[mlbvh::trace::Hit]) -> f64 {
-    let same = a.iter().zip(b).filter(|(x, y)| x.tri == y.tri && (!y.is_hit() || (x.t - y.t).abs() <= 1e-5 * y.t.abs())).count();
+    let same = a
+        .iter()
+        .zip(b)
+        .filter(|(x, y)| x.tri == y.tri && (!y.is_hit() || (x.t - y.t).abs() <= 1e-5 * y.t.abs()))
+        .count();
     same as f64 / a.len().max(1) as f64
 }
 
@@ -109,7 +128,10 @@ pub fn same_hits(a: &[mlbvh::trace::Hit], b: &[mlbvh::trace::Hit]) -> f64 {
 pub fn build_temp(scene: &mlbvh::Scene, name: &str, gpu_budget: u64) -> mlbvh::format::MlbvhFile {
     use mlbvh::build::file::{BuildOptions, build_file};
     let out = std::env::temp_dir().join(format!("mlbvh-test-{}-{name}.mlbvh", std::process::id()));
-    let options = BuildOptions { blocks: mlbvh::build::BlockOptions { gpu_budget, ..Default::default() }, ..Default::default() };
+    let options = BuildOptions {
+        blocks: mlbvh::build::BlockOptions { gpu_budget, ..Default::default() },
+        ..Default::default()
+    };
     build_file(&mlbvh::build::Device::Cpu, scene, &options, &out, &mlbvh::build::NoProgress).unwrap();
     mlbvh::format::MlbvhFile::open(&out).unwrap()
 }

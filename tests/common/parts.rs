@@ -28,7 +28,10 @@ impl Parts {
         let s = e.offset as usize;
         let split = s + 32 * e.nodes as usize;
         let end = s + e.length as usize;
-        (bytemuck::pod_collect_to_vec(&self.bytes[s..split]), bytemuck::pod_collect_to_vec(&self.bytes[split..end]))
+        (
+            bytemuck::pod_collect_to_vec(&self.bytes[s..split]),
+            bytemuck::pod_collect_to_vec(&self.bytes[split..end]),
+        )
     }
 
     /// Writes block `i` back in place (same sizes as stored).
