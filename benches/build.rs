@@ -13,9 +13,10 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use glam::Vec3A;
-use mlbvh::build::file::{BuildOptions, build_file};
-use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::builder::BlockOptions;
+use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::scene::synthetic::Soup;
+use mlbvh::{Device, NoProgress};
 use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
 use std::time::{Duration, Instant};
 

@@ -7,9 +7,10 @@
 //! `cargo bench --bench stages`; GPU rows are left out when no adapter exists.
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
-use mlbvh::build::blocks::{self, CpuBoundaries, GpuBoundaries};
-use mlbvh::build::morton::Quantizer;
-use mlbvh::build::{BlockOptions, Device, block_scene, bounds, morton};
+use mlbvh::Device;
+use mlbvh::builder::blocks::{self, CpuBoundaries, GpuBoundaries};
+use mlbvh::builder::morton::Quantizer;
+use mlbvh::builder::{BlockOptions, block_scene, bounds, morton};
 use mlbvh::gpu::sort;
 use mlbvh::scene::synthetic::Soup;
 use mlbvh::{GpuContext, GpuOptions, Scene, TriangleSource};

@@ -13,10 +13,11 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use glam::{Vec3, Vec3A};
-use mlbvh::build::file::{BuildOptions, build_file};
-use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::builder::BlockOptions;
+use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, agreement, random_rays};
+use mlbvh::{Device, NoProgress};
 use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
 use std::cell::RefCell;
 use std::time::{Duration, Instant};

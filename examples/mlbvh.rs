@@ -10,8 +10,9 @@
 //! the last line of stdout. Any error exits non-zero with one line.
 
 use clap::{CommandFactory, Parser, Subcommand};
-use mlbvh::build::{Backend, BlockOptions, Device, Progress, block_scene_with};
+use mlbvh::builder::{BlockOptions, block_scene_with};
 use mlbvh::scene::synthetic::Soup;
+use mlbvh::{Backend, Device, Progress};
 use mlbvh::{GpuOptions, Scene, TriangleSource};
 use serde_json::json;
 use std::cell::Cell;
@@ -258,7 +259,7 @@ fn parse_size(s: &str) -> Result<u64, String> {
 /// A GPU budget: a size, at least the build's minimum.
 fn parse_budget(s: &str) -> Result<u64, String> {
     let b = parse_size(s)?;
-    let min = mlbvh::build::MIN_BUDGET_BYTES;
+    let min = mlbvh::MIN_BUDGET_BYTES;
     if b < min {
         return Err(format!("{b} bytes is below the minimum of {} MiB", min >> 20));
     }
@@ -608,13 +609,13 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 eprintln!("notice: {n}");
             }
             eprintln!("backend {} on {}", device.name(), device.adapter());
-            let options = mlbvh::build::file::BuildOptions {
+            let options = mlbvh::builder::file::BuildOptions {
                 blocks: BlockOptions { gpu_budget, ..Default::default() },
-                sbvh: mlbvh::build::sbvh::SbvhOptions { max_leaf: leaf_size, ..Default::default() },
+                sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: leaf_size, ..Default::default() },
             };
             notice_removed(&mlbvh::format::remove_stale_temporaries(&output));
             let bar = Bar::new();
-            let r = mlbvh::build::file::build_file(&device, src, &options, &output, &bar)?;
+            let r = mlbvh::builder::file::build_file(&device, src, &options, &output, &bar)?;
             bar.clear();
             let s = r.seconds;
             eprintln!(
@@ -975,13 +976,18 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     // Neither output may be a file the load read.
                     refuse_input(&output, "-o", scene.files())?;
                     refuse_input(&out, "--mlbvh", scene.files())?;
-                    let options = mlbvh::build::file::BuildOptions {
+                    let options = mlbvh::builder::file::BuildOptions {
                         blocks: BlockOptions { gpu_budget, ..Default::default() },
                         ..Default::default()
                     };
                     notice_removed(&mlbvh::format::remove_stale_temporaries(&out));
-                    let r =
-                        mlbvh::build::file::build_file(&device, scene.source(), &options, &out, &Bar::new())?;
+                    let r = mlbvh::builder::file::build_file(
+                        &device,
+                        scene.source(),
+                        &options,
+                        &out,
+                        &Bar::new(),
+                    )?;
                     eprintln!(
                         "built {}: {} triangles in {} blocks, SAH {:.2}, {:.2} s",
                         out.display(),

@@ -10,9 +10,9 @@
 mod parts;
 
 use glam::Vec3;
-use mlbvh::build::{Device, NoProgress};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, ray_triangle};
+use mlbvh::{Device, NoProgress};
 use mlbvh::{Error, Scene, TriangleSource};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
@@ -283,7 +283,7 @@ fn ray_scene() -> &'static RayScene {
         }
         let scene = b.finish().expect("non-empty");
         let path = scratch().join("rays.mlbvh");
-        mlbvh::build::file::build_file(&Device::Cpu, &scene, &Default::default(), &path, &NoProgress)
+        mlbvh::builder::file::build_file(&Device::Cpu, &scene, &Default::default(), &path, &NoProgress)
             .expect("build the ray scene");
         RayScene { file: MlbvhFile::open(&path).expect("open the ray scene"), tris }
     })

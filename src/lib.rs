@@ -9,18 +9,19 @@
 //! same algorithm and data layout — which is both the test oracle and the
 //! backend when no GPU exists. The stages, in the order the data flows:
 //!
-//! 1. [`build::bounds`]: centroid bounds;
-//! 2. [`build::morton`]: 63-bit Morton codes;
+//! 1. [`builder::bounds`]: centroid bounds;
+//! 2. [`builder::morton`]: 63-bit Morton codes;
 //! 3. [`gpu::sort`]: stable radix sort, in segments merged on the host;
-//! 4. [`build::blocks`]: blocks at Morton-prefix boundaries within the budget;
-//! 5. [`build::sbvh`]: an SBVH per block (binned SAH with spatial splits);
-//! 6. [`build::top`]: the top-level LBVH over the block roots;
-//! 7. [`build::file`] and [`mod@format`]: the whole build streamed into a `.mlbvh`;
+//! 4. [`builder::blocks`]: blocks at Morton-prefix boundaries within the budget;
+//! 5. [`builder::sbvh`]: an SBVH per block (binned SAH with spatial splits);
+//! 6. [`builder::top`]: the top-level LBVH over the block roots;
+//! 7. [`builder::file`] and [`mod@format`]: the whole build streamed into a `.mlbvh`;
 //! 8. [`trace`]: the two-phase tracer ([`trace::Tracer`]) with its block
 //!    paging, on the GPU or the CPU.
 //!
 //! ```
-//! use mlbvh::build::{block_scene, BlockOptions, Backend, Device};
+//! use mlbvh::{Backend, Device};
+//! use mlbvh::builder::{block_scene, BlockOptions};
 //! use mlbvh::GpuOptions;
 //! use glam::Vec3;
 //!
@@ -39,16 +40,21 @@
 //! # Ok::<(), mlbvh::Error>(())
 //! ```
 
-pub mod build;
+pub mod builder;
 pub mod bvh;
+pub mod device;
 pub mod error;
 pub mod format;
 pub mod gpu;
+pub mod progress;
 pub mod scene;
 pub mod trace;
 
+pub use device::{Backend, Device, require_gpu};
 pub use error::{Error, Result};
+pub use gpu::budget::MIN_BUDGET_BYTES;
 pub use gpu::{GpuContext, GpuOptions};
+pub use progress::{NoProgress, Progress};
 pub use scene::{DropStats, LoadOptions, Scene, SceneBuilder, Triangle, TriangleSource};
 /// The wgpu this crate is built on, for callers that hand it their own device.
 pub use wgpu;

@@ -13,7 +13,7 @@ mod common;
 
 use common::{build_temp, camera_rays, obvhs_hits, same_hits};
 use glam::{Mat3, Vec3};
-use mlbvh::build::Device;
+use mlbvh::Device;
 use mlbvh::trace::{Query, TraceOptions, Tracer, agreement, random_rays};
 use mlbvh::{GpuOptions, Scene, SceneBuilder};
 
@@ -54,7 +54,7 @@ fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
         let (file_bytes, blocks) = (f.header().file_len, f.header().blocks as u64);
         let eighth = file_bytes / 8;
         let gpu_paged = common::gpu_with(GpuOptions {
-            budget_bytes: eighth.max(mlbvh::build::MIN_BUDGET_BYTES),
+            budget_bytes: eighth.max(mlbvh::MIN_BUDGET_BYTES),
             ..Default::default()
         })
         .map(|c| Device::Gpu(Box::new(c)));

@@ -3,10 +3,11 @@
 
 mod common;
 
-use mlbvh::build::file::{BuildOptions, build_file};
-use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::builder::BlockOptions;
+use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::scene::synthetic::Soup;
+use mlbvh::{Device, NoProgress};
 use mlbvh::{Error, Scene, TriangleSource};
 use std::path::PathBuf;
 

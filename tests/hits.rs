@@ -4,10 +4,11 @@
 mod common;
 
 use glam::{Vec3, Vec3A};
-use mlbvh::build::file::{BuildOptions, build_file};
-use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::builder::BlockOptions;
+use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::bvh::Node;
 use mlbvh::format::{BlockData, MlbvhFile};
+use mlbvh::{Device, NoProgress};
 use mlbvh::{Scene, TriangleSource};
 use obvhs::ray::Ray;
 use obvhs::triangle::Triangle as OTri;

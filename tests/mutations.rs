@@ -75,8 +75,9 @@ mod parts;
 /// block sections, the rest the header, top tree and table.
 #[test]
 fn mlbvh_with_checksums_recomputed_never_panics_or_hangs() {
-    use mlbvh::build::file::{BuildOptions, build_file};
-    use mlbvh::build::{BlockOptions, Device, NoProgress};
+    use mlbvh::builder::BlockOptions;
+    use mlbvh::builder::file::{BuildOptions, build_file};
+    use mlbvh::{Device, NoProgress};
     let dir = std::env::temp_dir().join(format!("mlbvh-mut-{}-mlbvh", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let src = dir.join("soup.mlbvh");

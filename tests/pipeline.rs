@@ -5,7 +5,8 @@
 mod common;
 
 use glam::Vec3;
-use mlbvh::build::{BlockOptions, Blocked, Device, block_scene};
+use mlbvh::Device;
+use mlbvh::builder::{BlockOptions, Blocked, block_scene};
 use mlbvh::scene::synthetic::Soup;
 use mlbvh::{GpuOptions, Scene, SceneBuilder, TriangleSource};
 

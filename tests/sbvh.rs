@@ -4,7 +4,7 @@
 mod common;
 
 use glam::{Vec3, Vec3A};
-use mlbvh::build::sbvh::{SbvhOptions, build_cpu};
+use mlbvh::builder::sbvh::{SbvhOptions, build_cpu};
 use mlbvh::bvh::{self, Node};
 use mlbvh::{Scene, Triangle, TriangleSource};
 
@@ -165,12 +165,12 @@ fn gpu_sbvh_equals_cpu_twin() {
     }
     for (name, tris, ids) in &cases {
         let cpu = build_cpu(tris, ids, &opt);
-        let gpu = mlbvh::build::sbvh::build_gpu(&ctx, tris, ids, &opt).unwrap();
+        let gpu = mlbvh::builder::sbvh::build_gpu(&ctx, tris, ids, &opt).unwrap();
         let s = bvh::validate(&gpu.nodes, &gpu.tris, Some(ids)).unwrap_or_else(|e| panic!("{name}: {e}"));
         let c = bvh::validate(&cpu.nodes, &cpu.tris, Some(ids)).unwrap();
         assert!((s.sah - c.sah).abs() <= 0.01 * c.sah, "{name}: GPU SAH {} vs CPU {}", s.sah, c.sah);
         assert!(gpu == cpu, "{name}: GPU tree differs from the CPU twin");
-        let again = mlbvh::build::sbvh::build_gpu(&ctx, tris, ids, &opt).unwrap();
+        let again = mlbvh::builder::sbvh::build_gpu(&ctx, tris, ids, &opt).unwrap();
         assert!(
             bytemuck::cast_slice::<Node, u8>(&again.nodes) == bytemuck::cast_slice::<Node, u8>(&gpu.nodes),
             "{name}: rerun differs"
@@ -190,7 +190,7 @@ fn gpu_sbvh_refuses_a_block_beyond_one_binding() {
         return;
     };
     let (tris, ids) = load("good/dragon_vrip_res4.ply.gz");
-    match mlbvh::build::sbvh::build_gpu(&ctx, &tris, &ids, &SbvhOptions::default()) {
+    match mlbvh::builder::sbvh::build_gpu(&ctx, &tris, &ids, &SbvhOptions::default()) {
         Err(mlbvh::Error::InvalidOption { name: "block size", what }) => {
             assert!(what.contains("binding"), "{what}")
         }

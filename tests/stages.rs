@@ -2,9 +2,9 @@
 
 mod common;
 
-use mlbvh::build::blocks::{self, BoundarySource, CpuBoundaries, GpuBoundaries};
-use mlbvh::build::morton::Quantizer;
-use mlbvh::build::{bounds, morton};
+use mlbvh::builder::blocks::{self, BoundarySource, CpuBoundaries, GpuBoundaries};
+use mlbvh::builder::morton::Quantizer;
+use mlbvh::builder::{bounds, morton};
 use mlbvh::gpu::{scan, sort};
 use mlbvh::scene::synthetic::Soup;
 use mlbvh::{GpuOptions, TriangleSource};
@@ -123,9 +123,9 @@ fn chunked_beyond_one_binding_matches_cpu() {
     assert_eq!(bounds::gpu(&ctx, &soup).unwrap().to_bits(), b_cpu.to_bits());
     let q = Quantizer::new(&b_cpu);
     assert!(morton::gpu(&ctx, &soup, &q).unwrap() == morton::cpu(&soup, &q).unwrap());
-    let options = mlbvh::build::BlockOptions { gpu_budget: 8 << 20, ..Default::default() };
-    let gpu = mlbvh::build::block_scene(&mlbvh::build::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
-    let cpu = mlbvh::build::block_scene(&mlbvh::build::Device::Cpu, &soup, &options).unwrap();
+    let options = mlbvh::builder::BlockOptions { gpu_budget: 8 << 20, ..Default::default() };
+    let gpu = mlbvh::builder::block_scene(&mlbvh::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
+    let cpu = mlbvh::builder::block_scene(&mlbvh::Device::Cpu, &soup, &options).unwrap();
     assert!(gpu.segments > 1, "expected several sort segments, got {}", gpu.segments);
     assert!(gpu.keys == cpu.keys && gpu.ids == cpu.ids);
     assert_eq!(gpu.blocking, cpu.blocking);
@@ -186,9 +186,9 @@ fn runs_on_a_callers_device() {
     )
     .unwrap();
     let soup = Soup::new(50_000, 8);
-    let options = mlbvh::build::BlockOptions { gpu_budget: 16 << 20, ..Default::default() };
-    let gpu = mlbvh::build::block_scene(&mlbvh::build::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
-    let cpu = mlbvh::build::block_scene(&mlbvh::build::Device::Cpu, &soup, &options).unwrap();
+    let options = mlbvh::builder::BlockOptions { gpu_budget: 16 << 20, ..Default::default() };
+    let gpu = mlbvh::builder::block_scene(&mlbvh::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
+    let cpu = mlbvh::builder::block_scene(&mlbvh::Device::Cpu, &soup, &options).unwrap();
     assert_eq!(gpu.digest(), cpu.digest());
 }
 
@@ -212,7 +212,7 @@ fn over_budget_is_a_typed_error() {
 #[test]
 fn top_level_lbvh_matches_cpu() {
     let Some(ctx) = common::gpu() else { return };
-    use mlbvh::build::top;
+    use mlbvh::builder::top;
     use mlbvh::bvh::Aabb;
     let mut x = 7u64;
     let mut r = || {

@@ -8,10 +8,11 @@ mod common;
 
 use common::{build_temp, camera_rays, obvhs_hits, same_hits};
 use glam::Vec3;
-use mlbvh::build::file::{BuildOptions, build_file};
-use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::builder::BlockOptions;
+use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, agreement, random_rays};
+use mlbvh::{Device, NoProgress};
 use mlbvh::{GpuOptions, Scene};
 
 fn build(scene: &Scene, name: &str) -> MlbvhFile {
@@ -516,7 +517,7 @@ fn the_threaded_top_tree_matches_a_stack_walk_at_any_depth() {
 #[test]
 fn tracing_reports_progress_up_to_every_ray() {
     struct Seen(std::cell::RefCell<Vec<(u64, u64)>>);
-    impl mlbvh::build::Progress for Seen {
+    impl mlbvh::Progress for Seen {
         fn update(&self, stage: &'static str, done: u64, total: u64) {
             assert_eq!(stage, "trace");
             self.0.borrow_mut().push((done, total));

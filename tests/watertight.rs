@@ -14,10 +14,11 @@ mod common;
 
 use common::XorShift as Rng;
 use glam::Vec3;
-use mlbvh::build::file::{BuildOptions, build_file};
-use mlbvh::build::{BlockOptions, Device, NoProgress};
+use mlbvh::builder::BlockOptions;
+use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, ray_triangle};
+use mlbvh::{Device, NoProgress};
 use mlbvh::{GpuOptions, SceneBuilder};
 
 /// A closed mesh: its triangles, and the points rays are aimed at.

@@ -42,10 +42,10 @@ pub(super) fn verify(f: &MlbvhFile) -> Result<()> {
 }
 
 /// Most references the builder writes for a block of `triangles` under
-/// `split_budget` (`build::sbvh`'s duplication budget).
+/// `split_budget` (`builder::sbvh`'s duplication budget).
 fn max_refs(triangles: u32, split_budget: f32) -> u64 {
-    let opt = crate::build::sbvh::SbvhOptions { split_budget, ..Default::default() };
-    crate::build::sbvh::max_refs(triangles as usize, &opt) as u64
+    let opt = crate::builder::sbvh::SbvhOptions { split_budget, ..Default::default() };
+    crate::builder::sbvh::max_refs(triangles as usize, &opt) as u64
 }
 
 /// The header's fields on their own and against each other.
@@ -82,11 +82,11 @@ fn check_header(h: &Header) -> std::result::Result<(), String> {
     if !(h.split_budget >= 1.0 && h.split_budget <= 4.0) {
         return Err(format!("split_budget {} is not in 1..=4", h.split_budget));
     }
-    if h.gpu_budget < crate::build::MIN_BUDGET_BYTES {
+    if h.gpu_budget < crate::MIN_BUDGET_BYTES {
         return Err(format!(
             "gpu_budget {} is below the minimum of {} bytes",
             h.gpu_budget,
-            crate::build::MIN_BUDGET_BYTES
+            crate::MIN_BUDGET_BYTES
         ));
     }
     if !bvh::is_sound_box(&h.scene_min, &h.scene_max) {

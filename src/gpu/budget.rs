@@ -5,6 +5,9 @@ use crate::error::{Error, Result};
 use std::sync::Arc;
 use std::sync::Mutex;
 
+/// Smallest GPU budget mlbvh accepts.
+pub const MIN_BUDGET_BYTES: u64 = 4 << 20;
+
 #[derive(Debug, Default)]
 struct State {
     in_use: u64,

@@ -122,13 +122,13 @@ impl GpuContext {
         options: GpuOptions,
         errors: Arc<Mutex<Vec<String>>>,
     ) -> Result<GpuContext> {
-        if options.budget_bytes < super::super::build::MIN_BUDGET_BYTES {
+        if options.budget_bytes < super::budget::MIN_BUDGET_BYTES {
             return Err(Error::InvalidOption {
                 name: "gpu budget",
                 what: format!(
                     "{} bytes is below the minimum of {} bytes",
                     options.budget_bytes,
-                    super::super::build::MIN_BUDGET_BYTES
+                    super::budget::MIN_BUDGET_BYTES
                 ),
             });
         }

@@ -7,7 +7,7 @@
 //! `GpuContext::buffer` or `GpuContext::upload` and counts against the
 //! [`Budget`].
 
-mod budget;
+pub mod budget;
 mod context;
 mod kernel;
 pub mod scan;

@@ -6,7 +6,7 @@ use super::paging::{self, BlockCache, Report};
 use super::{
     Hit, Query, Ray, RaySlabs, RayTriangles, Record, TopThread, TraceStats, entry_key, group_by_block, within,
 };
-use crate::build::Progress;
+use crate::Progress;
 use crate::error::Result;
 use crate::format::{BlockData, MlbvhFile};
 use std::time::Instant;

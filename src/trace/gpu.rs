@@ -6,7 +6,7 @@
 
 use super::paging::{self, BlockCache, Report};
 use super::{Hit, Query, Ray, Record, TraceStats};
-use crate::build::Progress;
+use crate::Progress;
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
 use crate::gpu::{GpuBuffer, GpuContext, sort};

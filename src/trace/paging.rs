@@ -2,7 +2,7 @@
 //! the RAM budget, and a walk over a batch's beams that reads the next
 //! uncached block on an I/O thread while the current one is intersected.
 
-use crate::build::Progress;
+use crate::Progress;
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
 use std::collections::{HashMap, VecDeque};

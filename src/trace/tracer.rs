@@ -4,9 +4,9 @@
 use super::gpu::{GpuTracer, Rays};
 use super::paging::BlockCache;
 use super::{Hit, Query, Ray, TopThread, TraceStats, thread_top};
-use crate::build::{Device, NoProgress, Progress};
 use crate::error::{Error, Result};
 use crate::format::MlbvhFile;
+use crate::{Device, NoProgress, Progress};
 
 /// Options of a [`Tracer`].
 #[derive(Clone, Copy, Debug)]
@@ -39,7 +39,7 @@ impl Default for TraceOptions {
 /// batches keeps one.
 ///
 /// ```
-/// use mlbvh::build::{Device, NoProgress, file::{build_file, BuildOptions}};
+/// use mlbvh::{Device, NoProgress}; use mlbvh::builder::file::{build_file, BuildOptions};
 /// use mlbvh::trace::{Query, Ray, TraceOptions, Tracer};
 /// let scene = mlbvh::scene::synthetic::Soup::new(5_000, 2);
 /// let path = std::env::temp_dir().join(format!("tracer-doc-{}.mlbvh", std::process::id()));
@@ -156,7 +156,8 @@ impl<'a> Tracer<'a> {
     /// renderer's device and queue). Hits are complete when this returns.
     ///
     /// ```
-    /// # use mlbvh::build::{Device, NoProgress, file::{build_file, BuildOptions}};
+    /// # use mlbvh::{Device, NoProgress};
+    /// # use mlbvh::builder::file::{build_file, BuildOptions};
     /// # use mlbvh::gpu::{GpuContext, GpuOptions};
     /// # use mlbvh::trace::{Query, Ray, TraceOptions, Tracer};
     /// # let scene = mlbvh::scene::synthetic::Soup::new(5_000, 2);

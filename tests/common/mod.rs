@@ -10,7 +10,7 @@ pub fn gpu_with(options: GpuOptions) -> Option<GpuContext> {
     match GpuContext::new(options) {
         Ok(ctx) => Some(ctx),
         Err(e @ (Error::NoAdapter(_) | Error::Device(_))) => {
-            if mlbvh::build::require_gpu() {
+            if mlbvh::require_gpu() {
                 panic!("MLBVH_REQUIRE_GPU=1 but {e}");
             }
             // Straight to stderr, past the test harness's capture, so the
@@ -126,12 +126,12 @@ pub fn same_hits(a: &[mlbvh::trace::Hit], b: &[mlbvh::trace::Hit]) -> f64 {
 /// Builds `scene` on the CPU into a temporary `.mlbvh` with blocks for a
 /// `gpu_budget` GPU, and opens it.
 pub fn build_temp(scene: &mlbvh::Scene, name: &str, gpu_budget: u64) -> mlbvh::format::MlbvhFile {
-    use mlbvh::build::file::{BuildOptions, build_file};
+    use mlbvh::builder::file::{BuildOptions, build_file};
     let out = std::env::temp_dir().join(format!("mlbvh-test-{}-{name}.mlbvh", std::process::id()));
     let options = BuildOptions {
-        blocks: mlbvh::build::BlockOptions { gpu_budget, ..Default::default() },
+        blocks: mlbvh::builder::BlockOptions { gpu_budget, ..Default::default() },
         ..Default::default()
     };
-    build_file(&mlbvh::build::Device::Cpu, scene, &options, &out, &mlbvh::build::NoProgress).unwrap();
+    build_file(&mlbvh::Device::Cpu, scene, &options, &out, &mlbvh::NoProgress).unwrap();
     mlbvh::format::MlbvhFile::open(&out).unwrap()
 }

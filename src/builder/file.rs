@@ -3,10 +3,12 @@
 //! the top-level LBVH over the block roots, and the atomic commit.
 
 use super::sbvh::{self, SbvhOptions};
-use super::{BlockOptions, Device, Progress, block_scene_with, top};
+use super::{BlockOptions, block_scene_with, top};
 use crate::bvh::{self, Aabb};
+use crate::device::Device;
 use crate::error::{Error, Result};
 use crate::format::{self, Header, Writer};
+use crate::progress::Progress;
 use crate::scene::{Triangle, TriangleSource};
 use std::path::Path;
 use std::time::Instant;
@@ -53,10 +55,10 @@ pub struct BuildSeconds {
 /// Builds `source` into the `.mlbvh` file `out`.
 ///
 /// ```
-/// use mlbvh::build::{Device, file::{build_file, BuildOptions}};
+/// use mlbvh::Device; use mlbvh::builder::file::{build_file, BuildOptions};
 /// let scene = mlbvh::scene::synthetic::Soup::new(20_000, 3);
 /// let out = std::env::temp_dir().join("doc-example.mlbvh");
-/// let report = build_file(&Device::Cpu, &scene, &BuildOptions::default(), &out, &mlbvh::build::NoProgress)?;
+/// let report = build_file(&Device::Cpu, &scene, &BuildOptions::default(), &out, &mlbvh::NoProgress)?;
 /// assert_eq!(report.triangles, 20_000);
 /// mlbvh::format::MlbvhFile::open(&out)?.verify()?;
 /// # std::fs::remove_file(out).ok();

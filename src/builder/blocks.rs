@@ -24,7 +24,7 @@
 //! union fits.
 //!
 //! **Working set.** [`WorkingSet`] is the GPU memory the next stage, the
-//! per-block SBVH (`build::sbvh::build_gpu`), allocates for a block of n
+//! per-block SBVH (`builder::sbvh::build_gpu`), allocates for a block of n
 //! triangles with a split budget of 1.3 (r = 1.3 n references at most):
 //! - the triangles in leaf-row layout: 48 B each;
 //! - references (box + triangle + task, 32 B) double-buffered by level: 64 B
@@ -64,7 +64,7 @@ impl Default for WorkingSet {
         WorkingSet {
             fixed_bytes: 64 << 10,
             bytes_per_triangle: 520,
-            max_triangles: crate::build::sbvh::max_block_triangles(128 << 20, &Default::default()),
+            max_triangles: crate::builder::sbvh::max_block_triangles(128 << 20, &Default::default()),
         }
     }
 }
@@ -428,9 +428,9 @@ mod tests {
         assert!(w.bytes(30_121, 16 << 20) <= 16 << 20);
         assert!(w.bytes(30_122, 16 << 20) > 16 << 20);
         // The estimate covers what the SBVH really allocates.
-        let o = crate::build::sbvh::SbvhOptions::default();
+        let o = crate::builder::sbvh::SbvhOptions::default();
         assert!(
-            crate::build::sbvh::gpu_bytes(30_121, &o) + crate::gpu::staging_bytes_for(16 << 20)
+            crate::builder::sbvh::gpu_bytes(30_121, &o) + crate::gpu::staging_bytes_for(16 << 20)
                 <= w.bytes(30_121, 16 << 20)
         );
         // Large budgets: blocks stop where the SBVH's buffers reach one binding.

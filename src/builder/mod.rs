@@ -1,7 +1,7 @@
 //! The build stages of the paper, in the order the data flows:
 //! [`bounds`] → [`morton`] → sort ([`crate::gpu::sort`]) → [`blocks`].
 //!
-//! [`block_scene`] runs them on the chosen [`Backend`] and returns the
+//! [`block_scene`] runs them on the chosen [`Backend`](crate::Backend) and returns the
 //! [`Blocked`] scene: triangle ids in Morton order cut into blocks.
 //! On the GPU every buffer stays within [`BlockOptions::gpu_budget`]:
 //! scenes whose keys exceed one binding or the budget are sorted in
@@ -14,95 +14,16 @@ pub mod morton;
 pub mod sbvh;
 pub mod top;
 
+use crate::device::Device;
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, GpuOptions, sort};
+use crate::gpu::budget::MIN_BUDGET_BYTES;
+use crate::gpu::{GpuContext, sort};
+use crate::progress::{NoProgress, Progress};
 use crate::scene::TriangleSource;
 use blocks::{Block, Blocking, CpuBoundaries, GpuBoundaries, WorkingSet};
 use bounds::Bounds;
 use morton::Quantizer;
 use std::time::Instant;
-
-/// Smallest GPU budget mlbvh accepts.
-pub const MIN_BUDGET_BYTES: u64 = 4 << 20;
-
-/// Where the stages run.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum Backend {
-    /// The GPU when an adapter exists, else the CPU with a notice
-    /// (an error instead when `MLBVH_REQUIRE_GPU=1`).
-    #[default]
-    Auto,
-    /// The GPU; no adapter is an error.
-    Gpu,
-    /// The CPU twins.
-    Cpu,
-}
-
-impl std::str::FromStr for Backend {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "auto" => Ok(Backend::Auto),
-            "gpu" => Ok(Backend::Gpu),
-            "cpu" => Ok(Backend::Cpu),
-            _ => {
-                Err(Error::InvalidOption { name: "backend", what: format!("{s:?} is not auto, gpu or cpu") })
-            }
-        }
-    }
-}
-
-/// The device a run uses, resolved from a [`Backend`].
-#[derive(Debug)]
-pub enum Device {
-    Gpu(Box<GpuContext>),
-    Cpu,
-}
-
-impl Device {
-    /// Resolves `backend`. With `Auto` and no adapter, returns the CPU and a
-    /// notice to show the user; `MLBVH_REQUIRE_GPU=1` makes that an error.
-    pub fn open(backend: Backend, options: GpuOptions) -> Result<(Device, Option<String>)> {
-        match backend {
-            Backend::Cpu => Ok((Device::Cpu, None)),
-            Backend::Gpu => Ok((Device::Gpu(Box::new(GpuContext::new(options)?)), None)),
-            Backend::Auto => match GpuContext::new(options) {
-                Ok(ctx) => Ok((Device::Gpu(Box::new(ctx)), None)),
-                Err(e @ (Error::NoAdapter(_) | Error::Device(_))) => {
-                    if require_gpu() {
-                        return Err(e);
-                    }
-                    Ok((Device::Cpu, Some(format!("{e}; running on the CPU backend"))))
-                }
-                Err(e) => Err(e),
-            },
-        }
-    }
-    /// The GPU context, if this is the GPU.
-    pub fn gpu(&self) -> Option<&GpuContext> {
-        match self {
-            Device::Gpu(g) => Some(g),
-            Device::Cpu => None,
-        }
-    }
-    pub fn name(&self) -> &'static str {
-        match self {
-            Device::Gpu(_) => "gpu",
-            Device::Cpu => "cpu",
-        }
-    }
-    pub fn adapter(&self) -> String {
-        match self {
-            Device::Gpu(g) => g.adapter_name().to_string(),
-            Device::Cpu => "cpu".into(),
-        }
-    }
-}
-
-/// True when `MLBVH_REQUIRE_GPU=1`.
-pub fn require_gpu() -> bool {
-    std::env::var("MLBVH_REQUIRE_GPU").is_ok_and(|v| v == "1")
-}
 
 /// Options of [`block_scene`].
 #[derive(Clone, Copy, Debug)]
@@ -184,22 +105,10 @@ impl Fnv {
     }
 }
 
-/// Receives progress of [`block_scene_with`]'s stages, for a progress bar.
-pub trait Progress {
-    /// `done` of `total` units (triangles or keys) of `stage` are finished.
-    fn update(&self, stage: &'static str, done: u64, total: u64);
-}
-
-/// Ignores progress.
-pub struct NoProgress;
-impl Progress for NoProgress {
-    fn update(&self, _: &'static str, _: u64, _: u64) {}
-}
-
 /// Runs bounds, Morton codes, sort and blocking on `device`.
 ///
 /// ```
-/// use mlbvh::build::{block_scene, BlockOptions, Device};
+/// use mlbvh::Device; use mlbvh::builder::{block_scene, BlockOptions};
 /// let scene = mlbvh::scene::synthetic::Soup::new(10_000, 1);
 /// let blocked = block_scene(&Device::Cpu, &scene, &BlockOptions { gpu_budget: 4 << 20, ..Default::default() })?;
 /// assert_eq!(blocked.ids.len(), 10_000);

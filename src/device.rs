@@ -1,0 +1,84 @@
+//! Where a run executes: the [`Backend`] a caller asks for and the
+//! [`Device`] it resolves to. Below both the builder and the tracer.
+
+use crate::error::{Error, Result};
+use crate::gpu::{GpuContext, GpuOptions};
+
+/// Where the stages run.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Backend {
+    /// The GPU when an adapter exists, else the CPU with a notice
+    /// (an error instead when `MLBVH_REQUIRE_GPU=1`).
+    #[default]
+    Auto,
+    /// The GPU; no adapter is an error.
+    Gpu,
+    /// The CPU twins.
+    Cpu,
+}
+
+impl std::str::FromStr for Backend {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "auto" => Ok(Backend::Auto),
+            "gpu" => Ok(Backend::Gpu),
+            "cpu" => Ok(Backend::Cpu),
+            _ => {
+                Err(Error::InvalidOption { name: "backend", what: format!("{s:?} is not auto, gpu or cpu") })
+            }
+        }
+    }
+}
+
+/// The device a run uses, resolved from a [`Backend`].
+#[derive(Debug)]
+pub enum Device {
+    Gpu(Box<GpuContext>),
+    Cpu,
+}
+
+impl Device {
+    /// Resolves `backend`. With `Auto` and no adapter, returns the CPU and a
+    /// notice to show the user; `MLBVH_REQUIRE_GPU=1` makes that an error.
+    pub fn open(backend: Backend, options: GpuOptions) -> Result<(Device, Option<String>)> {
+        match backend {
+            Backend::Cpu => Ok((Device::Cpu, None)),
+            Backend::Gpu => Ok((Device::Gpu(Box::new(GpuContext::new(options)?)), None)),
+            Backend::Auto => match GpuContext::new(options) {
+                Ok(ctx) => Ok((Device::Gpu(Box::new(ctx)), None)),
+                Err(e @ (Error::NoAdapter(_) | Error::Device(_))) => {
+                    if require_gpu() {
+                        return Err(e);
+                    }
+                    Ok((Device::Cpu, Some(format!("{e}; running on the CPU backend"))))
+                }
+                Err(e) => Err(e),
+            },
+        }
+    }
+    /// The GPU context, if this is the GPU.
+    pub fn gpu(&self) -> Option<&GpuContext> {
+        match self {
+            Device::Gpu(g) => Some(g),
+            Device::Cpu => None,
+        }
+    }
+    pub fn name(&self) -> &'static str {
+        match self {
+            Device::Gpu(_) => "gpu",
+            Device::Cpu => "cpu",
+        }
+    }
+    pub fn adapter(&self) -> String {
+        match self {
+            Device::Gpu(g) => g.adapter_name().to_string(),
+            Device::Cpu => "cpu".into(),
+        }
+    }
+}
+
+/// True when `MLBVH_REQUIRE_GPU=1`.
+pub fn require_gpu() -> bool {
+    std::env::var("MLBVH_REQUIRE_GPU").is_ok_and(|v| v == "1")
+}
