@@ -57,6 +57,19 @@ pub enum Error {
     /// An option is out of range.
     #[error("invalid option {name}: {what}")]
     InvalidOption { name: &'static str, what: String },
+    // Tracer variants (kept together).
+    /// A ray file that cannot be read as rays: not a whole number of
+    /// 32-byte rays, or a path that is no file or pipe.
+    #[error("{path}: {what}")]
+    RayFile { path: PathBuf, what: String },
+    /// A `.mlbvh` file that is sound but that the GPU tracer cannot walk: a
+    /// block deeper than its traversal stack (the CPU tracer can).
+    #[error("block {block} is {depth} levels deep; the GPU traversal walks at most {max}")]
+    BlockTooDeep { block: u32, depth: u32, max: u32 },
+    /// An invariant of mlbvh itself failed (a bug, not bad input): `what`
+    /// says which.
+    #[error("internal error in {stage}: {what}")]
+    Internal { stage: &'static str, what: String },
 }
 
 impl Error {

@@ -2,6 +2,7 @@
 //! the RAM budget, and a walk over a batch's beams that reads the next
 //! uncached block on an I/O thread while the current one is intersected.
 
+use super::stats::IoTimes;
 use crate::Progress;
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
@@ -23,6 +24,16 @@ pub(crate) struct BlockCache {
     bytes_read: u64,
 }
 
+/// What a [`BlockCache`] has done so far.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct CacheCounts {
+    /// Blocks read from disk.
+    pub reads: u64,
+    pub bytes_read: u64,
+    /// Most bytes held at once (cache and read-ahead).
+    pub peak: u64,
+}
+
 impl BlockCache {
     /// The RAM budget it was made with.
     pub(crate) fn budget(&self) -> u64 {
@@ -41,9 +52,9 @@ impl BlockCache {
         }
     }
 
-    /// (blocks read from disk, bytes read, peak bytes held).
-    pub(crate) fn stats(&self) -> (u64, u64, u64) {
-        (self.reads, self.bytes_read, self.peak)
+    /// Blocks read from disk so far, their bytes, and the peak bytes held.
+    pub(crate) fn counts(&self) -> CacheCounts {
+        CacheCounts { reads: self.reads, bytes_read: self.bytes_read, peak: self.peak }
     }
 
     pub(crate) fn contains(&self, b: u32) -> bool {
@@ -113,17 +124,26 @@ impl BlockCache {
     }
 }
 
-/// Orders a batch's beams, `(block, needs its data)`: blocks already on
-/// the GPU (`false`) first, then those in RAM, then the rest; in each group
-/// the nearest entry first (`near(block)`, an [`super::entry_key`]), so hits
-/// found early let farther records be skipped; then by block. Both tracers
-/// use this order.
-pub(crate) fn order_beams(beams: &mut [(u32, bool)], cache: &BlockCache, near: impl Fn(u32) -> u32) {
-    beams.sort_by_key(|&(b, needs)| (needs, needs && !cache.contains(b), near(b), b));
+/// A beam of a batch to visit: the records of one block.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct Beam {
+    pub block: u32,
+    /// Its block must come from RAM or the disk (false: it is on the GPU).
+    pub needs_data: bool,
+}
+
+/// Orders a batch's beams: blocks already on the GPU first, then those in
+/// RAM, then the rest; in each group the nearest entry first
+/// (`near(block)`, an [`super::cluster::entry_key`]), so hits found early
+/// let farther records be skipped; then by block. Both tracers use this
+/// order.
+pub(crate) fn order_beams(beams: &mut [Beam], cache: &BlockCache, near: impl Fn(u32) -> u32) {
+    beams.sort_by_key(|b| (b.needs_data, b.needs_data && !cache.contains(b.block), near(b.block), b.block));
 }
 
 /// Where one batch stands in a trace call, for progress reports ("trace",
 /// rays done, rays in all) after each beam.
+#[derive(Clone, Copy)]
 pub(crate) struct Report<'p> {
     pub progress: &'p dyn Progress,
     /// Rays of the call before this batch.
@@ -139,17 +159,17 @@ impl Report<'_> {
     }
 }
 
-/// Visits the blocks of `order` in turn. A block marked `true` needs its
-/// data: it comes from `cache`, or from the file; while `visit` runs on one
+/// Visits the blocks of `order` in turn. A beam that needs its block's
+/// data gets it from `cache`, or from the file; while `visit` runs on one
 /// block, the next block that needs reading is read on an I/O thread (when
-/// the RAM budget has room for both). Blocks marked `false` (already on the
-/// GPU) are visited without data. Seconds spent waiting for reads are
-/// added to `io.0`, seconds spent reading (on either thread) to `io.1`.
+/// the RAM budget has room for both). Blocks already on the GPU are visited
+/// without data. Seconds spent waiting for reads and reading (on either
+/// thread) are added to `io`.
 pub(crate) fn walk(
     file: &MlbvhFile,
     cache: &mut BlockCache,
-    order: &[(u32, bool)],
-    io: &mut (f64, f64),
+    order: &[Beam],
+    io: &mut IoTimes,
     report: &Report<'_>,
     visit: &mut dyn FnMut(u32, Option<&BlockData>) -> Result<()>,
 ) -> Result<()> {
@@ -165,17 +185,17 @@ pub(crate) fn walk(
                 }
             }
         });
-        let lost = || Error::Gpu { stage: "trace", what: "the block reader thread stopped".into() };
+        let lost = || Error::Internal { stage: "trace", what: "the block reader thread stopped".into() };
         let mut ahead: Option<u32> = None;
         let result = (|| {
-            for (k, &(b, needs)) in order.iter().enumerate() {
+            for (k, &Beam { block: b, needs_data }) in order.iter().enumerate() {
                 let t = Instant::now();
-                let data = match (needs, ahead) {
+                let data = match (needs_data, ahead) {
                     (false, _) => None,
                     (true, Some(a)) if a == b => {
                         ahead = None;
                         let (d, secs) = got_rx.recv().map_err(|_| lost())?;
-                        io.1 += secs;
+                        io.read += secs;
                         cache.unreserve(file, b);
                         Some(cache.insert(file, b, d?))
                     }
@@ -183,15 +203,15 @@ pub(crate) fn walk(
                         let reading = !cache.contains(b);
                         let d = cache.get(file, b)?;
                         if reading {
-                            io.1 += t.elapsed().as_secs_f64();
+                            io.read += t.elapsed().as_secs_f64();
                         }
                         Some(d)
                     }
                 };
-                io.0 += t.elapsed().as_secs_f64();
+                io.wait += t.elapsed().as_secs_f64();
                 // Read ahead: the next block that needs data, if not cached.
                 if ahead.is_none()
-                    && let Some(&(next, _)) = order[k + 1..].iter().find(|x| x.1)
+                    && let Some(&Beam { block: next, .. }) = order[k + 1..].iter().find(|x| x.needs_data)
                     && !cache.contains(next)
                     && cache.reserve(file, next, b)
                 {

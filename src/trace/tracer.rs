@@ -1,12 +1,79 @@
 //! The renderer-facing tracer: one opened `.mlbvh` on one [`Device`], with
 //! its caches kept between calls.
 
-use super::gpu::{GpuTracer, Rays};
-use super::paging::BlockCache;
-use super::{Hit, Query, Ray, TopThread, TraceStats, thread_top};
+use super::cpu::CpuTracer;
+use super::gpu::GpuTracer;
+use super::paging::{BlockCache, CacheCounts};
+use super::ray::{Hit, Query, Ray};
+use super::stats::TraceStats;
+use super::top::thread_top;
 use crate::error::{Error, Result};
 use crate::format::MlbvhFile;
 use crate::{Device, NoProgress, Progress};
+
+/// Where a trace's rays come from and its hits go.
+#[derive(Clone, Copy)]
+pub(super) enum Rays<'r> {
+    /// Host rays; hits are read back.
+    Host(&'r [Ray]),
+    /// The caller's GPU buffers (`count` rays from byte 0, hits likewise).
+    Device { rays: &'r wgpu::Buffer, hits: &'r wgpu::Buffer, count: u64 },
+}
+
+impl Rays<'_> {
+    pub(super) fn len(&self) -> u64 {
+        match self {
+            Rays::Host(r) => r.len() as u64,
+            Rays::Device { count, .. } => *count,
+        }
+    }
+}
+
+/// A tracer's backend ([`CpuTracer`], [`GpuTracer`]): the same call on
+/// both, each batch running the same phases (`top.rs`, `cluster.rs`,
+/// `block.rs`).
+pub(super) trait Backend {
+    /// `"gpu"` or `"cpu"`.
+    fn name(&self) -> &'static str;
+    /// Traces `rays` in batches of at most `batch` rays, blocks paging
+    /// through `cache`: the hits of host rays (none for device rays) and
+    /// the stats of the call, but for its cache and GPU counts (which the
+    /// [`Tracer`] takes around it).
+    fn trace(
+        &mut self,
+        cache: &mut BlockCache,
+        rays: Rays<'_>,
+        query: Query,
+        batch: usize,
+        progress: &dyn Progress,
+    ) -> Result<(Vec<Hit>, TraceStats)>;
+    /// Blocks held in GPU memory now.
+    fn resident_blocks(&self) -> usize {
+        0
+    }
+    /// Blocks freed from GPU memory so far.
+    fn evictions(&self) -> u64 {
+        0
+    }
+    /// The GPU budget it allocates from.
+    fn gpu_budget(&self) -> Option<&crate::gpu::Budget> {
+        None
+    }
+}
+
+/// Tracing from GPU buffers on the CPU backend.
+pub(super) fn needs_gpu() -> Error {
+    Error::InvalidOption {
+        name: "trace buffers",
+        what: "tracing from GPU buffers needs a GPU device; this tracer runs on the CPU".into(),
+    }
+}
+
+/// The counts a trace call reports as differences: taken before it.
+struct Before {
+    cache: CacheCounts,
+    evictions: u64,
+}
 
 /// Options of a [`Tracer`].
 #[derive(Clone, Copy, Debug)]
@@ -56,10 +123,9 @@ impl Default for TraceOptions {
 /// ```
 pub struct Tracer<'a> {
     file: &'a MlbvhFile,
-    top: Vec<TopThread>,
     options: TraceOptions,
     cache: BlockCache,
-    gpu: Option<GpuTracer<'a>>,
+    backend: Box<dyn Backend + 'a>,
     progress: &'a dyn Progress,
 }
 
@@ -79,16 +145,15 @@ impl<'a> Tracer<'a> {
             });
         }
         let top = thread_top(file.top());
-        let gpu = match device {
-            Device::Gpu(ctx) => Some(GpuTracer::new(ctx, file, &top, options.gpu_cache)?),
-            Device::Cpu => None,
+        let backend: Box<dyn Backend + 'a> = match device {
+            Device::Gpu(ctx) => Box::new(GpuTracer::new(ctx, file, &top, options.gpu_cache)?),
+            Device::Cpu => Box::new(CpuTracer::new(file, top, options.ram_budget)),
         };
         Ok(Tracer {
             file,
-            top,
             options,
             cache: BlockCache::new(options.ram_budget),
-            gpu,
+            backend,
             progress: &NoProgress,
         })
     }
@@ -102,12 +167,12 @@ impl<'a> Tracer<'a> {
 
     /// `"gpu"` or `"cpu"`.
     pub fn backend(&self) -> &'static str {
-        if self.gpu.is_some() { "gpu" } else { "cpu" }
+        self.backend.name()
     }
 
     /// Blocks held in GPU memory now (0 on the CPU).
     pub fn resident_blocks(&self) -> usize {
-        self.gpu.as_ref().map_or(0, |g| g.resident())
+        self.backend.resident_blocks()
     }
 
     pub fn file(&self) -> &MlbvhFile {
@@ -117,34 +182,7 @@ impl<'a> Tracer<'a> {
     /// Traces host rays; one hit per ray, in order. Invalid rays (non-finite,
     /// zero direction, bad interval) are misses, counted in the stats.
     pub fn trace(&mut self, rays: &[Ray], query: Query) -> Result<(Vec<Hit>, TraceStats)> {
-        let before = self.begin();
-        let mut stats = TraceStats::default();
-        let hits = match &mut self.gpu {
-            Some(g) => g.trace(
-                &mut self.cache,
-                Rays::Host(rays),
-                query,
-                self.options.batch,
-                self.progress,
-                &mut stats,
-            )?,
-            None => super::cpu::trace(
-                self.file,
-                &self.top,
-                &mut self.cache,
-                rays,
-                query,
-                self.options.batch,
-                super::record_cap(self.options.ram_budget),
-                self.progress,
-                &mut stats,
-            )?,
-        };
-        if self.gpu.is_none() {
-            stats.hits = hits.iter().filter(|h| h.is_hit()).count() as u64;
-        }
-        self.end(before, &mut stats);
-        Ok((hits, stats))
+        self.run(Rays::Host(rays), query)
     }
 
     /// Traces `count` rays from the caller's GPU buffer `rays` (32 bytes a
@@ -190,10 +228,8 @@ impl<'a> Tracer<'a> {
         query: Query,
     ) -> Result<TraceStats> {
         let bad = |what: String| Error::InvalidOption { name: "trace buffers", what };
-        if self.gpu.is_none() {
-            return Err(bad(
-                "tracing from GPU buffers needs a GPU device; this tracer runs on the CPU".into()
-            ));
+        if self.backend.gpu_budget().is_none() {
+            return Err(needs_gpu());
         }
         for (name, b, per) in [("ray", rays, 32u64), ("hit", hits, 16u64)] {
             if !b.usage().contains(wgpu::BufferUsages::STORAGE) {
@@ -210,36 +246,24 @@ impl<'a> Tracer<'a> {
         if count > u32::MAX as u64 {
             return Err(bad(format!("{count} rays; at most {} a call", u32::MAX)));
         }
-        let before = self.begin();
-        let mut stats = TraceStats::default();
-        if let Some(g) = &mut self.gpu {
-            g.trace(
-                &mut self.cache,
-                Rays::Device { rays, hits, count },
-                query,
-                self.options.batch,
-                self.progress,
-                &mut stats,
-            )?;
-        }
-        self.end(before, &mut stats);
-        Ok(stats)
+        Ok(self.run(Rays::Device { rays, hits, count }, query)?.1)
     }
 
-    fn begin(&self) -> (u64, u64, u64) {
-        if let Some(g) = &self.gpu {
-            g.budget().reset_peak();
+    /// One trace call on the backend, with the cache's and the GPU's counts
+    /// taken around it.
+    fn run(&mut self, rays: Rays<'_>, query: Query) -> Result<(Vec<Hit>, TraceStats)> {
+        if let Some(b) = self.backend.gpu_budget() {
+            b.reset_peak();
         }
-        let (reads, bytes, _) = self.cache.stats();
-        (reads, bytes, self.gpu.as_ref().map_or(0, |g| g.evictions()))
-    }
-
-    fn end(&self, (reads, bytes, evictions): (u64, u64, u64), stats: &mut TraceStats) {
-        let (r, b, peak) = self.cache.stats();
-        stats.block_reads = r - reads;
-        stats.bytes_read = b - bytes;
-        stats.gpu_evictions = self.gpu.as_ref().map_or(0, |g| g.evictions()) - evictions;
-        stats.peak_ram_bytes = peak;
-        stats.peak_gpu_bytes = self.gpu.as_ref().map_or(0, |g| g.budget().peak());
+        let before = Before { cache: self.cache.counts(), evictions: self.backend.evictions() };
+        let (hits, mut stats) =
+            self.backend.trace(&mut self.cache, rays, query, self.options.batch, self.progress)?;
+        let now = self.cache.counts();
+        stats.block_reads = now.reads - before.cache.reads;
+        stats.bytes_read = now.bytes_read - before.cache.bytes_read;
+        stats.gpu_evictions = self.backend.evictions() - before.evictions;
+        stats.peak_ram_bytes = now.peak;
+        stats.peak_gpu_bytes = self.backend.gpu_budget().map_or(0, |b| b.peak());
+        Ok((hits, stats))
     }
 }

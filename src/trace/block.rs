@@ -1,0 +1,452 @@
+//! The block pass (phase 3): block by block, in the batch's beam order,
+//! each record's ray traverses its block's tree. One shape for every
+//! backend: [`run`] walks the beams (reading ahead, [`paging::walk`]) and
+//! hands each to a [`BlockPass`], then finishes it, which counts the
+//! batch's hits. Three passes implement it: [`CpuBlockPass`], and on the
+//! GPU [`GpuBlockPass`] (the batch's rays, hits and sorted records all on
+//! the GPU) and [`ClusteredBlockPass`] (records clustered on the host, each
+//! beam's rays sent up in chunks).
+
+use super::cluster::{Record, Sorted, entry_key};
+use super::cpu::split;
+use super::gpu::GpuTracer;
+use super::intersect::{RaySlabs, RayTriangles, within};
+use super::paging::{self, Beam, BlockCache, Report};
+use super::ray::{Hit, Query, Ray};
+use super::stats::{IoTimes, TraceStats};
+use crate::error::{Error, Result};
+use crate::format::{BlockData, MlbvhFile};
+use crate::gpu::{GpuBuffer, GpuContext, Kernel};
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// One batch's block pass on one backend, driven by [`run`].
+pub(super) trait BlockPass {
+    /// Traces the beam of `block`: `data` is the block from RAM or the disk,
+    /// `None` where it is on the GPU already.
+    fn beam(&mut self, block: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()>;
+    /// After the walk over the beams, whether or not it succeeded.
+    fn walked(&mut self) {}
+    /// After the last beam: completes the batch's hits and returns how many
+    /// of its rays hit.
+    fn finish(self, stats: &mut TraceStats) -> Result<u64>;
+}
+
+/// Phase 3 of a batch: the beams of `beams` (in [`paging::order_beams`]'s
+/// order) traced by `pass`, the next block read ahead while one is traced;
+/// beams, hits and times added to `stats`.
+pub(super) fn run(
+    file: &MlbvhFile,
+    cache: &mut BlockCache,
+    beams: &[Beam],
+    report: &Report<'_>,
+    stats: &mut TraceStats,
+    mut pass: impl BlockPass,
+) -> Result<()> {
+    let t = Instant::now();
+    let mut io = IoTimes::default();
+    stats.beams += beams.len() as u64;
+    stats.resident_beams += beams.iter().filter(|b| !b.needs_data).count() as u64;
+    let walked = paging::walk(file, cache, beams, &mut io, report, &mut |b, data| pass.beam(b, data, stats));
+    pass.walked();
+    walked?;
+    stats.hits += pass.finish(stats)?;
+    stats.add_block_pass(t.elapsed().as_secs_f64(), io);
+    Ok(())
+}
+
+/// The CPU's block pass over a batch's records grouped by block
+/// ([`super::cluster::group_by_block`]), each beam split over the threads.
+pub(super) struct CpuBlockPass<'p> {
+    rays: &'p [Ray],
+    hits: &'p mut [Hit],
+    query: Query,
+    /// The records of each block with any.
+    beams: Vec<&'p [Record]>,
+    /// Each block's index in `beams`.
+    at: HashMap<u32, usize>,
+}
+
+impl<'p> CpuBlockPass<'p> {
+    /// The pass over `records` (grouped by block) of `rays`, improving `hits`.
+    pub(super) fn new(rays: &'p [Ray], hits: &'p mut [Hit], query: Query, records: &'p [Record]) -> Self {
+        let beams: Vec<&[Record]> = records.chunk_by(|a, b| a.block == b.block).collect();
+        let at = beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
+        CpuBlockPass { rays, hits, query, beams, at }
+    }
+
+    /// The beams in [`paging::order_beams`]'s order (as the GPU's); every
+    /// block needs its data.
+    pub(super) fn order(&self, cache: &BlockCache) -> Vec<Beam> {
+        let near =
+            |b: u32| self.beams[self.at[&b]].iter().map(|r| entry_key(r.t_entry)).min().unwrap_or(u32::MAX);
+        let mut order: Vec<Beam> =
+            self.beams.iter().map(|b| Beam { block: b[0].block, needs_data: true }).collect();
+        paging::order_beams(&mut order, cache, near);
+        order
+    }
+}
+
+impl BlockPass for CpuBlockPass<'_> {
+    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()> {
+        let Some(block) = data else { return Ok(()) };
+        let (rays, query) = (self.rays, self.query);
+        let beam = self.beams[self.at[&b]];
+        let hits_now: &[Hit] = self.hits;
+        let parts = split(beam, |recs| {
+            let mut stack: Vec<(u32, f32)> = Vec::with_capacity(64);
+            let mut out = Vec::with_capacity(recs.len());
+            let mut skip = 0u64;
+            for rec in recs {
+                let mut h = hits_now[rec.ray as usize];
+                let done = match query {
+                    Query::Closest => !within(rec.t_entry, h.t),
+                    Query::Any => h.is_hit(),
+                };
+                if done {
+                    skip += 1;
+                    continue;
+                }
+                if intersect_block(block, &rays[rec.ray as usize], query, &mut h, &mut stack) {
+                    out.push((rec.ray, h));
+                }
+            }
+            (out, skip)
+        });
+        for (out, skip) in parts {
+            stats.records_skipped += skip;
+            for (ray, h) in out {
+                self.hits[ray as usize] = h;
+            }
+        }
+        Ok(())
+    }
+
+    fn finish(self, _: &mut TraceStats) -> Result<u64> {
+        Ok(self.hits.iter().filter(|h| h.is_hit()).count() as u64)
+    }
+}
+
+/// Traverses one block's tree, improving `hit`; true if it did. The nearer
+/// child goes first, the farther waits with its entry distance (as
+/// trace_block.wgsl). Equal distances keep the smaller triangle id.
+fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &mut Vec<(u32, f32)>) -> bool {
+    let Some(root) = b.nodes.first() else { return false };
+    let slabs = RaySlabs::new(r);
+    let bx = |n: &crate::bvh::Node, tmax: f32| slabs.enter(&n.min, &n.max, tmax);
+    let tris = RayTriangles::new(r);
+    let mut better = false;
+    stack.clear();
+    let mut at = bx(root, hit.t.min(r.tmax)).map(|_| 0u32);
+    while let Some(i) = at {
+        let node = &b.nodes[i as usize];
+        if !node.is_leaf() {
+            let tmax = hit.t.min(r.tmax);
+            let (ta, tb) =
+                (bx(&b.nodes[node.first as usize], tmax), bx(&b.nodes[node.first as usize + 1], tmax));
+            match (ta, tb) {
+                (Some(ta), Some(tb)) => {
+                    let (near, far) = if tb < ta {
+                        ((node.first + 1), (node.first, ta))
+                    } else {
+                        (node.first, (node.first + 1, tb))
+                    };
+                    stack.push(far);
+                    at = Some(near);
+                    continue;
+                }
+                (Some(_), None) => {
+                    at = Some(node.first);
+                    continue;
+                }
+                (None, Some(_)) => {
+                    at = Some(node.first + 1);
+                    continue;
+                }
+                (None, None) => {}
+            }
+        } else {
+            for t in &b.tris[node.first as usize..(node.first + node.count) as usize] {
+                if let Some((d, u, v)) = tris.hit(t.vertices())
+                    && (d < hit.t || (d == hit.t && t.id < hit.tri))
+                {
+                    *hit = Hit { t: d, tri: t.id, u, v };
+                    better = true;
+                    if query == Query::Any {
+                        return true;
+                    }
+                }
+            }
+        }
+        // Next: the nearest waiting node the hit has not passed.
+        at = None;
+        while let Some((n, te)) = stack.pop() {
+            if within(te, hit.t.min(r.tmax)) {
+                at = Some(n);
+                break;
+            }
+        }
+    }
+    better
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BlockParams {
+    start: u32,
+    len: u32,
+    any_hit: u32,
+    _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<BlockParams>() == 16);
+
+/// The block pass's counters as trace_block.wgsl packs them (the first 12
+/// bytes of a 16-byte buffer).
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct BlockCounters {
+    /// Records skipped: the ray's hit was nearer than the block.
+    skipped: u32,
+    /// Traversals that overflowed the stack.
+    overflows: u32,
+    /// Rays that hit (the `tally` entry's count).
+    hits: u32,
+}
+
+/// Reads the block pass's counters: adds the skipped records to `stats`
+/// and returns the `tally` of hits; overflows are an error.
+fn read_counters(ctx: &GpuContext, counters: &GpuBuffer, stats: &mut TraceStats) -> Result<u32> {
+    let c: BlockCounters = ctx.read_pod("trace", counters, 1)?[0];
+    if c.overflows != 0 {
+        return Err(Error::Gpu {
+            stage: "trace",
+            what: format!("{} traversals overflowed the stack", c.overflows),
+        });
+    }
+    stats.records_skipped += c.skipped as u64;
+    Ok(c.hits)
+}
+
+/// A batch's buffers for the all-on-GPU block pass, made (hits and
+/// counters cleared) before its top pass.
+pub(super) struct BatchBuffers {
+    kernel: Arc<Kernel>,
+    rays: GpuBuffer,
+    hits: GpuBuffer,
+    counters: GpuBuffer,
+    /// Parameters over the whole batch, for `clear` and `tally`.
+    all: GpuBuffer,
+    /// Bound where `clear` and `tally` use no buffer.
+    placeholder: GpuBuffer,
+    n: u64,
+}
+
+impl BatchBuffers {
+    /// The buffers of a batch of `n` rays in `rays`, hits in `hits`; the
+    /// clearing of hits and counters is submitted (it runs before the top
+    /// pass).
+    pub(super) fn clear(gpu: &mut GpuTracer<'_>, rays: GpuBuffer, hits: GpuBuffer, n: u64) -> Result<Self> {
+        let ctx = gpu.ctx;
+        let kb = ctx.kernel("trace_block")?;
+        let counters = gpu.buffer(16)?;
+        let ph = gpu.buffer(16)?;
+        let all = ctx.uniform("trace", &BlockParams { start: 0, len: n as u32, any_hit: 0, _pad: 0 })?;
+        let b = BatchBuffers { kernel: kb, rays, hits, counters, all, placeholder: ph, n };
+        let mut enc = ctx.encoder();
+        ctx.dispatch(&mut enc, &b.kernel, "clear", &b.whole(), GpuContext::groups(n.max(4), 64))?;
+        ctx.submit("trace", enc)?;
+        Ok(b)
+    }
+
+    /// The bindings of `clear` and `tally`, over the whole batch.
+    fn whole(&self) -> [&GpuBuffer; 8] {
+        let ph = &self.placeholder;
+        [&self.all, &self.rays, ph, ph, ph, ph, &self.hits, &self.counters]
+    }
+
+    pub(super) fn rays(&self) -> &GpuBuffer {
+        &self.rays
+    }
+}
+
+/// The block pass of a batch held on the GPU: each beam reads the batch's
+/// rays, sorted records and hits in place; the hits are tallied on the GPU
+/// (the caller's hit buffer may never come to the host).
+pub(super) struct GpuBlockPass<'p, 'a> {
+    gpu: &'p mut GpuTracer<'a>,
+    bufs: BatchBuffers,
+    sorted: Sorted,
+    /// Where each block's beam starts among the sorted records.
+    start: Vec<usize>,
+    any_hit: u32,
+    /// Each beam's parameters, held until the batch is done.
+    uniforms: Vec<GpuBuffer>,
+    /// Where host rays' hits are read back (`None`: the caller's buffer).
+    out: Option<&'p mut Vec<Hit>>,
+}
+
+impl<'p, 'a> GpuBlockPass<'p, 'a> {
+    pub(super) fn new(
+        gpu: &'p mut GpuTracer<'a>,
+        bufs: BatchBuffers,
+        sorted: Sorted,
+        query: Query,
+        out: Option<&'p mut Vec<Hit>>,
+    ) -> Self {
+        let start = super::cluster::beam_starts(&sorted.counts.records);
+        let any_hit = (query == Query::Any) as u32;
+        GpuBlockPass { gpu, bufs, sorted, start, any_hit, uniforms: Vec::new(), out }
+    }
+}
+
+impl BlockPass for GpuBlockPass<'_, '_> {
+    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()> {
+        self.gpu.enter_beam(b, data, stats)?;
+        let ctx = self.gpu.ctx;
+        let slot = self.gpu.slot(b)?;
+        let len = self.sorted.counts.records[b as usize];
+        let bp = ctx.uniform(
+            "trace",
+            &BlockParams { start: self.start[b as usize] as u32, len, any_hit: self.any_hit, _pad: 0 },
+        )?;
+        let (bufs, sorted) = (&self.bufs, &self.sorted);
+        let mut enc = ctx.encoder();
+        let bind = [
+            &bp,
+            &bufs.rays,
+            &sorted.keys,
+            &sorted.t_entry,
+            &slot.nodes,
+            &slot.tris,
+            &bufs.hits,
+            &bufs.counters,
+        ];
+        ctx.dispatch(&mut enc, &bufs.kernel, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
+        ctx.submit("trace", enc)?;
+        self.gpu.pending = true;
+        self.gpu.leave_beam();
+        self.uniforms.push(bp);
+        Ok(())
+    }
+
+    fn walked(&mut self) {
+        self.gpu.end_walk();
+    }
+
+    fn finish(self, stats: &mut TraceStats) -> Result<u64> {
+        let GpuBlockPass { gpu, bufs, sorted, uniforms, out, .. } = self;
+        let ctx = gpu.ctx;
+        let mut enc = ctx.encoder();
+        ctx.dispatch(&mut enc, &bufs.kernel, "tally", &bufs.whole(), GpuContext::groups(bufs.n, 64))?;
+        ctx.run("trace", enc)?;
+        gpu.pending = false;
+        drop(uniforms);
+        drop(sorted);
+        let hits = read_counters(ctx, &bufs.counters, stats)?;
+        if let Some(out) = out {
+            *out = ctx.read_pod("trace", &bufs.hits, bufs.n as usize)?;
+        }
+        Ok(hits as u64)
+    }
+}
+
+/// The block pass of a batch clustered on the host: each block (paged in
+/// once) traces its beam's rays and current hits sent up in chunks that fit
+/// beside it, the hits read back; they are counted on the host.
+pub(super) struct ClusteredBlockPass<'p, 'a> {
+    gpu: &'p mut GpuTracer<'a>,
+    rays: &'p [Ray],
+    hits: &'p mut [Hit],
+    /// The batch's records grouped by block.
+    records: &'p [Record],
+    /// Where each block's beam starts in `records`.
+    start: Vec<usize>,
+    any_hit: u32,
+    kernel: Arc<Kernel>,
+    counters: GpuBuffer,
+}
+
+impl<'p, 'a> ClusteredBlockPass<'p, 'a> {
+    /// The pass over `records` (grouped by block, `count` per block) of
+    /// `rays`, improving `hits`; its counters are made (and cleared) now.
+    pub(super) fn new(
+        gpu: &'p mut GpuTracer<'a>,
+        rays: &'p [Ray],
+        hits: &'p mut [Hit],
+        records: &'p [Record],
+        count: &[u32],
+        query: Query,
+    ) -> Result<Self> {
+        let start = super::cluster::beam_starts(count);
+        let any_hit = (query == Query::Any) as u32;
+        let ctx = gpu.ctx;
+        let kb = ctx.kernel("trace_block")?;
+        let counters = gpu.buffer(16)?;
+        ctx.write("trace", &counters, 0, &[0u8; 16])?;
+        Ok(ClusteredBlockPass { gpu, rays, hits, records, start, any_hit, kernel: kb, counters })
+    }
+}
+
+impl BlockPass for ClusteredBlockPass<'_, '_> {
+    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()> {
+        self.gpu.enter_beam(b, data, stats)?;
+        let ctx = self.gpu.ctx;
+        let max_chunk = (ctx.max_binding_bytes() / 32) as usize;
+        let (lo, hi) = (self.start[b as usize], self.start[b as usize + 1]);
+        let mut i = lo;
+        while i < hi {
+            // A chunk of the beam: its rays, hits, keys and t_entry
+            // (60 bytes a record) in what the budget has left.
+            let per = 60u64;
+            let want = (hi - i).min(max_chunk);
+            self.gpu.room(per * want.min(1 << 16) as u64)?;
+            let len =
+                ((ctx.budget().available().saturating_sub(self.gpu.headroom + 256) / per) as usize).min(want);
+            if len == 0 {
+                return Err(Error::Budget {
+                    stage: "trace beam",
+                    requested: per,
+                    in_use: ctx.budget().in_use(),
+                    budget: ctx.budget().limit(),
+                });
+            }
+            let recs = &self.records[i..i + len];
+            let chunk_rays: Vec<Ray> = recs.iter().map(|r| self.rays[r.ray as usize]).collect();
+            let chunk_hits: Vec<Hit> = recs.iter().map(|r| self.hits[r.ray as usize]).collect();
+            let chunk_keys: Vec<[u32; 2]> = (0..len as u32).map(|k| [k, b]).collect();
+            let chunk_t: Vec<u32> = recs.iter().map(|r| r.t_entry.to_bits()).collect();
+            let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_rays))?;
+            let hit_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_hits))?;
+            let key_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_keys))?;
+            let t_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_t))?;
+            let bp = ctx.uniform(
+                "trace",
+                &BlockParams { start: 0, len: len as u32, any_hit: self.any_hit, _pad: 0 },
+            )?;
+            let slot = self.gpu.slot(b)?;
+            let mut enc = ctx.encoder();
+            let bind = [&bp, &ray_buf, &key_buf, &t_buf, &slot.nodes, &slot.tris, &hit_buf, &self.counters];
+            ctx.dispatch(&mut enc, &self.kernel, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
+            ctx.run("trace", enc)?;
+            drop((ray_buf, key_buf, t_buf));
+            let back: Vec<Hit> = ctx.read_pod("trace", &hit_buf, len)?;
+            for (r, h) in recs.iter().zip(back) {
+                self.hits[r.ray as usize] = h;
+            }
+            i += len;
+        }
+        self.gpu.leave_beam();
+        Ok(())
+    }
+
+    fn walked(&mut self) {
+        self.gpu.end_walk();
+    }
+
+    fn finish(self, stats: &mut TraceStats) -> Result<u64> {
+        // Its tally is not run: the hits are on the host.
+        read_counters(self.gpu.ctx, &self.counters, stats)?;
+        Ok(self.hits.iter().filter(|h| h.is_hit()).count() as u64)
+    }
+}

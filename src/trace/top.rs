@@ -1,0 +1,237 @@
+//! The top-level pass (phase 1): every ray walks the threaded top tree and
+//! emits a [`Record`] for each block box it enters; on the CPU
+//! ([`cpu_pass`]) or the GPU (`GpuTracer::top_pass`, `trace_top.wgsl`).
+
+use super::cluster::Record;
+use super::cpu::split;
+use super::gpu::{BatchError, GpuTracer, TooBig};
+use super::intersect::RaySlabs;
+use super::ray::Ray;
+use super::stats::TraceStats;
+use crate::error::Result;
+use crate::gpu::{GpuBuffer, GpuContext, sort};
+
+/// A top-level node in depth-first order with its escape index: the
+/// top pass walks these without a stack (`i + 1` into a hit inner node,
+/// `escape` past a missed subtree or a leaf), so the tree's depth is not
+/// limited. 32 bytes, shared with `trace_top.wgsl`.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct TopThread {
+    pub min: [f32; 3],
+    /// The index after this node's subtree.
+    pub escape: u32,
+    pub max: [f32; 3],
+    /// The block of a leaf; `u32::MAX` for an inner node.
+    pub block: u32,
+}
+const _: () = assert!(std::mem::size_of::<TopThread>() == 32);
+
+/// Threads a top-level tree (children at `first`, `first + 1`; leaves
+/// hold a block) into depth-first order with escape indices.
+pub fn thread_top(top: &[crate::bvh::Node]) -> Vec<TopThread> {
+    let mut out: Vec<TopThread> = Vec::with_capacity(top.len());
+    // (node, index of its entry once placed); escapes are filled on the way back.
+    let mut open: Vec<usize> = Vec::new();
+    let mut todo = if top.is_empty() { vec![] } else { vec![(0usize, 0usize)] };
+    while let Some((n, depth)) = todo.pop() {
+        // Close the subtrees this node is not inside.
+        while open.len() > depth {
+            let k = open.pop().unwrap_or_default();
+            out[k].escape = out.len() as u32;
+        }
+        let node = &top[n];
+        let leaf = node.is_leaf();
+        out.push(TopThread {
+            min: node.min,
+            escape: out.len() as u32 + 1,
+            max: node.max,
+            block: if leaf { node.first } else { u32::MAX },
+        });
+        if !leaf {
+            open.push(out.len() - 1);
+            todo.push((node.first as usize + 1, depth + 1));
+            todo.push((node.first as usize, depth + 1));
+        }
+    }
+    while let Some(k) = open.pop() {
+        out[k].escape = out.len() as u32;
+    }
+    out
+}
+
+/// Phase 1 on the CPU for rays `ids` (stackless, as trace_top.wgsl): their
+/// records, in ray order, appended to `records`; invalid rays counted.
+pub(super) fn cpu_pass(
+    top: &[TopThread],
+    rays: &[Ray],
+    ids: std::ops::Range<u32>,
+    records: &mut Vec<Record>,
+    stats: &mut TraceStats,
+) {
+    let idx: Vec<u32> = ids.collect();
+    let parts = split(&idx, |ids| {
+        let mut records = Vec::new();
+        let mut invalid = 0u64;
+        for &i in ids {
+            let r = &rays[i as usize];
+            if !r.is_valid() {
+                invalid += 1;
+                continue;
+            }
+            let slabs = RaySlabs::new(r);
+            let mut k = 0usize;
+            while let Some(node) = top.get(k) {
+                let Some(te) = slabs.enter(&node.min, &node.max, r.tmax) else {
+                    k = node.escape as usize;
+                    continue;
+                };
+                if node.block != u32::MAX {
+                    records.push(Record { ray: i, block: node.block, t_entry: te, _pad: 0 });
+                    k = node.escape as usize;
+                } else {
+                    k += 1;
+                }
+            }
+        }
+        (records, invalid)
+    });
+    records.reserve(parts.iter().map(|p| p.0.len()).sum());
+    for (r, invalid) in parts {
+        records.extend(r);
+        stats.invalid_rays += invalid;
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct TopParams {
+    n_rays: u32,
+    n_top: u32,
+    n_blocks: u32,
+    _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<TopParams>() == 16);
+
+/// What the GPU's top pass leaves on the GPU: the records as sorted-to-be
+/// keys `(ray, block)` with their entry distances' bits beside them, and the
+/// per-block counters ([`BlockCounts`]).
+pub(super) struct TopRecords {
+    pub keys: GpuBuffer,
+    pub t_entry: GpuBuffer,
+    /// Records written.
+    pub records: u64,
+    pub per_block: GpuBuffer,
+}
+
+/// The top pass's per-block counters as trace_top.wgsl packs them in one
+/// u32 buffer: records per block, invalid rays, per block the nearest
+/// entry's [`super::cluster::entry_key`], and the most records of one ray.
+pub(super) struct BlockCounts {
+    pub records: Vec<u32>,
+    pub invalid: u32,
+    pub near: Vec<u32>,
+}
+
+impl BlockCounts {
+    /// Words of the buffer for `nblocks` blocks.
+    pub(super) fn words(nblocks: u64) -> u64 {
+        2 * nblocks + 2
+    }
+    /// Index of the most records of one ray.
+    fn most_at(nblocks: u64) -> u64 {
+        2 * nblocks + 1
+    }
+    /// The buffer's starting contents: zero counts, no nearest entry yet.
+    fn init(nblocks: usize) -> Vec<u32> {
+        let mut init = vec![0u32; 2 * nblocks + 2];
+        init[nblocks + 1..2 * nblocks + 1].fill(u32::MAX);
+        init
+    }
+    /// The counters of `nblocks` blocks read back from `per_block`.
+    pub(super) fn read(ctx: &GpuContext, per_block: &GpuBuffer, nblocks: usize) -> Result<Self> {
+        let per: Vec<u32> = ctx.read_pod("trace", per_block, 2 * nblocks + 2)?;
+        Ok(BlockCounts {
+            records: per[..nblocks].to_vec(),
+            invalid: per[nblocks],
+            near: per[nblocks + 1..2 * nblocks + 1].to_vec(),
+        })
+    }
+}
+
+impl GpuTracer<'_> {
+    /// Phase 1 on the GPU over the `n` rays in `ray_buf`: counted, scanned,
+    /// then written exactly. A batch whose records might wrap the u32 count,
+    /// or whose sort would not fit, is [`BatchError::TooBig`].
+    pub(super) fn top_pass(
+        &mut self,
+        ray_buf: &GpuBuffer,
+        n: u64,
+    ) -> std::result::Result<TopRecords, BatchError> {
+        let ctx = self.ctx;
+        let nblocks = self.file.blocks().len() as u64;
+        let kt = ctx.kernel("trace_top")?;
+        let params = ctx.uniform(
+            "trace",
+            &TopParams {
+                n_rays: n as u32,
+                n_top: self.file.top().len() as u32,
+                n_blocks: nblocks as u32,
+                _pad: 0,
+            },
+        )?;
+        let counts = self.buffer(4 * (n + 1))?;
+        let per_block = self.buffer(4 * BlockCounts::words(nblocks))?;
+        let init = BlockCounts::init(nblocks as usize);
+        ctx.write("trace", &per_block, 0, bytemuck::cast_slice(&init))?;
+        // Count; scan; then the records can be sized exactly.
+        let ph = [self.buffer(16)?, self.buffer(16)?];
+        let mut keep = Vec::new();
+        let mut enc = ctx.encoder();
+        let groups = GpuContext::groups(n, 256);
+        ctx.dispatch(
+            &mut enc,
+            &kt,
+            "count",
+            &[&params, &self.top, ray_buf, &counts, &ph[0], &ph[1], &per_block],
+            groups,
+        )?;
+        crate::gpu::scan::record(ctx, &mut enc, &counts, n + 1, &mut keep)?;
+        ctx.run("trace", enc)?;
+        self.pending = false;
+        drop(keep);
+        drop(ph);
+        let r = self.read_u32(&counts, n)? as u64;
+        let most = self.read_u32(&per_block, BlockCounts::most_at(nblocks))? as u64;
+        if n * most > u32::MAX as u64 {
+            // The records might have wrapped the u32 count: fewer rays.
+            return Err(BatchError::TooBig(TooBig { records: n * most }));
+        }
+        // The sort's peak beside what is held now and the largest block
+        // must fit, and the keys must fit one binding.
+        let held = ctx.budget().in_use() - self.resident_bytes;
+        if 8 * r > ctx.max_binding_bytes()
+            || held + sort::footprint(r) + self.largest + self.headroom > ctx.budget().limit()
+        {
+            return Err(BatchError::TooBig(TooBig { records: r }));
+        }
+        let keys = self.buffer(8 * r.max(1))?;
+        let vals = self.buffer(4 * r.max(1))?;
+        let mut enc = ctx.encoder();
+        ctx.dispatch(
+            &mut enc,
+            &kt,
+            "write",
+            &[&params, &self.top, ray_buf, &counts, &keys, &vals, &per_block],
+            groups,
+        )?;
+        ctx.run("trace", enc)?;
+        Ok(TopRecords { keys, t_entry: vals, records: r, per_block })
+    }
+
+    /// One u32 of `buf` at index `i`.
+    fn read_u32(&self, buf: &GpuBuffer, i: u64) -> Result<u32> {
+        let b = self.ctx.read("trace", buf, 4 * i, 4)?;
+        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+    }
+}
