@@ -566,3 +566,26 @@ fn gpu_batches_fit_one_binding() {
     assert!(s.peak_gpu_bytes <= 256 << 20);
     assert_eq!(hits, cpu);
 }
+
+/// A ray file that is not a whole number of rays, and a folder given as a
+/// ray file, are refused as `Error::RayFile` naming the path; whole rays
+/// read back as written.
+#[test]
+fn ray_files_are_read_whole_or_refused_as_ray_file_errors() {
+    let dir = std::env::temp_dir().join(format!("mlbvh-trace-rayfile-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let rays = random_rays(100, Vec3::ZERO, Vec3::ONE, 3);
+    let path = dir.join("rays.bin");
+    std::fs::write(&path, bytemuck::cast_slice::<Ray, u8>(&rays)).unwrap();
+    assert_eq!(mlbvh::trace::read_rays(&path).unwrap(), rays);
+    let mut bytes = std::fs::read(&path).unwrap();
+    bytes.push(0);
+    std::fs::write(&path, &bytes).unwrap();
+    for p in [&path, &dir] {
+        match mlbvh::trace::read_rays(p) {
+            Err(mlbvh::Error::RayFile { path: got, what }) => assert_eq!(&got, p, "{what}"),
+            other => panic!("{}: {other:?}", p.display()),
+        }
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
