@@ -7,6 +7,7 @@
 // its prefix length), in order.
 #include "common.wgsl"
 
+// builder::blocks::Params.
 struct Params {
     n: u32,        // pairs in this chunk (keys in the chunk minus one)
     level: u32,
@@ -14,12 +15,19 @@ struct Params {
     _pad: u32,
 }
 
+// builder::blocks::Boundary: block `start` begins there; the keys either
+// side share `prefix` bits.
+struct Boundary {
+    start: u32,
+    prefix: u32,
+}
+
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> keys: array<vec2<u32>>;
 @group(0) @binding(2) var<storage, read_write> split: array<u32>;
 @group(0) @binding(3) var<storage, read_write> level_hist: array<atomic<u32>>;
 @group(0) @binding(4) var<storage, read_write> offsets: array<u32>;
-@group(0) @binding(5) var<storage, read_write> boundaries: array<vec2<u32>>;
+@group(0) @binding(5) var<storage, read_write> boundaries: array<Boundary>;
 
 var<workgroup> local_hist: array<atomic<u32>, 64>;
 
@@ -80,6 +88,6 @@ fn compact(
 ) {
     let i = flat_group(wid, nwg) * 256u + lid;
     if i < params.n && split[i] < params.level {
-        boundaries[offsets[i]] = vec2<u32>(params.base + i + 1u, split[i]);
+        boundaries[offsets[i]] = Boundary(params.base + i + 1u, split[i]);
     }
 }

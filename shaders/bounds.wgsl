@@ -5,6 +5,7 @@
 #include "common.wgsl"
 #include "centroid.wgsl"
 
+// builder::bounds::Params.
 struct Params {
     count: u32,
     groups: u32,

@@ -5,6 +5,7 @@
 #include "centroid.wgsl"
 #include "morton_code.wgsl"
 
+// builder::morton::Params.
 struct Params {
     count: u32,
     dst_offset: u32,

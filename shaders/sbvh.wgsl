@@ -15,7 +15,9 @@
 //             children's tasks, and the level's totals.
 //   scatter   per ref: to its leaf's slot, or to its child's range.
 #include "common.wgsl"
+#include "layout.wgsl"
 
+// builder::sbvh::GpuParams.
 struct Params {
     n_tasks: u32,
     n_refs: u32,
@@ -36,6 +38,7 @@ struct Params {
     area_scale: f32,
 }
 
+// builder::sbvh::GpuRef.
 struct Ref {
     min: vec3<f32>,
     tri: u32,
@@ -43,6 +46,7 @@ struct Ref {
     task: u32,
 }
 
+// builder::sbvh::GpuTask.
 struct Task {
     start: u32,
     count: u32,
@@ -50,14 +54,7 @@ struct Task {
     _pad: u32,
 }
 
-struct Node {
-    min: vec3<f32>,
-    first: u32,
-    max: vec3<f32>,
-    count: u32,
-}
-
-// mode: 0 leaf, 1 object, 2 spatial, 3 halve.
+// builder::sbvh::GpuDecision; mode: 0 leaf, 1 object, 2 spatial, 3 halve.
 struct Decision {
     bmin: vec3<f32>,
     mode: u32,
@@ -84,6 +81,8 @@ struct Decision {
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
+// crate::bvh::BlockTriangle rows, read as three vec4 a triangle: vert() picks
+// a vertex by a runtime index.
 @group(0) @binding(1) var<storage, read> tris: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read_write> refs: array<Ref>;
 @group(0) @binding(3) var<storage, read_write> tasks: array<Task>;

@@ -5,11 +5,12 @@
 // each block and adds sums[g] when add_offsets is set.
 #include "common.wgsl"
 
+// gpu::scan::Params.
 struct Params {
     n: u32,
     add_offsets: u32,
     offset: u32,
-    _pad1: u32,
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;

@@ -7,6 +7,7 @@
 // and needs no subgroup operations).
 #include "common.wgsl"
 
+// gpu::sort::Params.
 struct Params {
     n: u32,
     shift: u32,

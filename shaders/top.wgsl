@@ -8,7 +8,9 @@
 // on order-preserving integer encodings. `finish`: decodes those boxes.
 #include "common.wgsl"
 #include "morton_code.wgsl"
+#include "layout.wgsl"
 
+// builder::top::Params.
 struct Params {
     n: u32,
     _pad0: u32,
@@ -20,13 +22,6 @@ struct Params {
     _pad3: u32,
     _pad4: u32,
     _pad5: u32,
-}
-
-struct Node {
-    min: vec3<f32>,
-    first: u32,
-    max: vec3<f32>,
-    count: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;

@@ -5,10 +5,11 @@
 // counted; any hit stops at the first hit. A ray has at most one record a
 // block, so no two threads of a beam write the same hit. `clear`: every
 // hit of the batch to a miss and the counters to 0, before the beams;
-// `tally`: hits of the batch into counters[2], after them.
+// `tally`: hits of the batch into counters.hits, after them.
 #include "common.wgsl"
 #include "trace_common.wgsl"
 
+// trace::gpu::BlockParams.
 struct Params {
     start: u32,
     len: u32,
@@ -16,20 +17,33 @@ struct Params {
     _pad: u32,
 }
 
+// trace::gpu::BlockCounters: the batch's totals, read back by the host.
+struct Counters {
+    // Records whose entry lies beyond the ray's hit (any hit: after one).
+    skipped: atomic<u32>,
+    // Far children dropped because the stack was full (refused on the host).
+    overflows: atomic<u32>,
+    hits: atomic<u32>,
+    _pad: atomic<u32>,
+}
+
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> rays: array<Ray>;
 @group(0) @binding(2) var<storage, read> keys: array<vec2<u32>>;
 @group(0) @binding(3) var<storage, read> t_entry: array<u32>;
 @group(0) @binding(4) var<storage, read> nodes: array<Node>;
-@group(0) @binding(5) var<storage, read> tris: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> tris: array<BlockTriangle>;
 @group(0) @binding(6) var<storage, read_write> hits: array<Hit>;
-@group(0) @binding(7) var<storage, read_write> counters: array<atomic<u32>>;
+@group(0) @binding(7) var<storage, read_write> counters: Counters;
 
 @compute @workgroup_size(64)
 fn clear(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_group(wid, nwg) * 64u + lid;
-    if i < 4u {
-        atomicStore(&counters[i], 0u);
+    if i == 0u {
+        atomicStore(&counters.skipped, 0u);
+        atomicStore(&counters.overflows, 0u);
+        atomicStore(&counters.hits, 0u);
+        atomicStore(&counters._pad, 0u);
     }
     if i < params.len {
         hits[i] = Hit(bitcast<f32>(0x7f800000u), 0xffffffffu, 0.0, 0.0);
@@ -40,7 +54,7 @@ fn clear(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
 fn tally(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let i = flat_group(wid, nwg) * 64u + lid;
     if i < params.len && hits[i].tri != 0xffffffffu {
-        atomicAdd(&counters[2], 1u);
+        atomicAdd(&counters.hits, 1u);
     }
 }
 
@@ -56,7 +70,7 @@ fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
     var h = hits[ray];
     let is_hit = h.tri != 0xffffffffu;
     if (params.any_hit == 0u && !within(te, h.t)) || (params.any_hit != 0u && is_hit) {
-        atomicAdd(&counters[0], 1u);
+        atomicAdd(&counters.skipped, 1u);
         return;
     }
     // Nearer child first; the farther one waits on the stack with its
@@ -87,7 +101,7 @@ fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
                     stack[sp] = far;
                     sp = sp + 1u;
                 } else {
-                    atomicAdd(&counters[1], 1u); // stack overflow: refused on the host
+                    atomicAdd(&counters.overflows, 1u);
                 }
                 idx = near;
                 continue;
@@ -103,11 +117,9 @@ fn intersect(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
         } else {
             var done = false;
             for (var k = node.first; k < node.first + node.count; k = k + 1u) {
-                let a = tris[3u * k];
-                let b = tris[3u * k + 1u];
-                let c = tris[3u * k + 2u];
-                let id = bitcast<u32>(a.w);
-                let x = ray_triangle(r, a.xyz, b.xyz, c.xyz);
+                let tri = tris[k];
+                let id = tri.id;
+                let x = ray_triangle(r, tri.v0, tri.v1, tri.v2);
                 if x.x >= 0.0 && (x.x < h.t || (x.x == h.t && id < h.tri)) {
                     h = Hit(x.x, id, x.y, x.z);
                     if params.any_hit != 0u {

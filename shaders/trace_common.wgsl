@@ -1,26 +1,7 @@
-// Layouts and tests shared by the tracer passes; the same arithmetic as
-// trace::{ray_box, ray_triangle} on the CPU.
+// Ray tests shared by the tracer passes (their layouts: layout.wgsl); the
+// same arithmetic as trace::{ray_box, ray_triangle} on the CPU.
 
-struct Node {
-    min: vec3<f32>,
-    first: u32,
-    max: vec3<f32>,
-    count: u32,
-}
-
-struct Ray {
-    origin: vec3<f32>,
-    tmin: f32,
-    dir: vec3<f32>,
-    tmax: f32,
-}
-
-struct Hit {
-    t: f32,
-    tri: u32,
-    u: f32,
-    v: f32,
-}
+#include "layout.wgsl"
 
 fn is_finite(x: f32) -> bool {
     return abs(x) <= F32_MAX;

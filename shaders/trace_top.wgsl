@@ -10,11 +10,12 @@
 #include "common.wgsl"
 #include "trace_common.wgsl"
 
+// trace::gpu::TopParams.
 struct Params {
     n_rays: u32,
     n_top: u32,
     n_blocks: u32,
-    _pad1: u32,
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;

@@ -151,11 +151,11 @@ impl BoundarySource for CpuBoundaries<'_> {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    level: u32,
-    base: u32,
-    _pad: u32,
+pub(crate) struct Params {
+    pub(crate) n: u32,
+    pub(crate) level: u32,
+    pub(crate) base: u32,
+    pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 

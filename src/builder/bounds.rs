@@ -62,10 +62,10 @@ pub(crate) const GROUPS: u32 = 256;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    count: u32,
-    groups: u32,
-    _pad: [u32; 2],
+pub(crate) struct Params {
+    pub(crate) count: u32,
+    pub(crate) groups: u32,
+    pub(crate) _pad: [u32; 2],
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 

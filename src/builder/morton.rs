@@ -89,13 +89,13 @@ pub fn cpu(source: &dyn TriangleSource, q: &Quantizer) -> Result<(Vec<u64>, Vec<
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    count: u32,
-    dst_offset: u32,
-    pre: f32,
-    _pad: u32,
-    lo: [f32; 4],
-    scale: [f32; 4],
+pub(crate) struct Params {
+    pub(crate) count: u32,
+    pub(crate) dst_offset: u32,
+    pub(crate) pre: f32,
+    pub(crate) _pad: u32,
+    pub(crate) lo: [f32; 4],
+    pub(crate) scale: [f32; 4],
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 48);
 

@@ -481,7 +481,39 @@ pub fn max_block_triangles(binding: u64, opt: &SbvhOptions) -> u64 {
 }
 
 /// Bytes of one task's decision record in `sbvh.wgsl`.
-const DECISION_BYTES: u64 = 144;
+const DECISION_BYTES: u64 = std::mem::size_of::<GpuDecision>() as u64;
+
+/// A task's decision as `sbvh.wgsl` stores it (written by `decide` and
+/// `choose`, read by `mark` and `finalize`; the host only sizes it). `mode`:
+/// 0 leaf, 1 object, 2 spatial, 3 halve. `o_*`: the best object split,
+/// `s_*`: the best spatial split, `nl`/`nr`: the chosen split's sides.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct GpuDecision {
+    pub(crate) bmin: [f32; 3],
+    pub(crate) mode: u32,
+    pub(crate) bmax: [f32; 3],
+    pub(crate) count: u32,
+    pub(crate) cmin: [f32; 3],
+    pub(crate) o_axis: u32,
+    pub(crate) o_scale: f32,
+    pub(crate) o_bin: u32,
+    pub(crate) o_cost: f32,
+    pub(crate) o_valid: u32,
+    pub(crate) s_lmin: [f32; 3],
+    pub(crate) s_axis: u32,
+    pub(crate) s_lmax: [f32; 3],
+    pub(crate) s_valid: u32,
+    pub(crate) s_rmin: [f32; 3],
+    pub(crate) s_nl: u32,
+    pub(crate) s_rmax: [f32; 3],
+    pub(crate) s_nr: u32,
+    pub(crate) s_plane: f32,
+    pub(crate) s_cost: f32,
+    pub(crate) nl: u32,
+    pub(crate) nr: u32,
+}
+const _: () = assert!(std::mem::size_of::<GpuDecision>() == 144);
 
 pub(crate) fn max_refs(n: usize, opt: &SbvhOptions) -> usize {
     ((n as f64 * opt.split_budget.max(1.0) as f64) as usize).max(n)
@@ -489,36 +521,48 @@ pub(crate) fn max_refs(n: usize, opt: &SbvhOptions) -> usize {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct GpuParams {
-    n_tasks: u32,
-    n_refs: u32,
-    ref_in: u32,
-    ref_out: u32,
-    task_in: u32,
-    task_out: u32,
-    leaf_base: u32,
-    node_base: u32,
-    total_refs: u32,
-    max_refs: u32,
-    max_leaf: u32,
-    bins: u32,
-    sbins: u32,
-    min_overlap: f32,
-    spatial_allowed: u32,
-    area_scale: f32,
+pub(crate) struct GpuParams {
+    pub(crate) n_tasks: u32,
+    pub(crate) n_refs: u32,
+    pub(crate) ref_in: u32,
+    pub(crate) ref_out: u32,
+    pub(crate) task_in: u32,
+    pub(crate) task_out: u32,
+    pub(crate) leaf_base: u32,
+    pub(crate) node_base: u32,
+    pub(crate) total_refs: u32,
+    pub(crate) max_refs: u32,
+    pub(crate) max_leaf: u32,
+    pub(crate) bins: u32,
+    pub(crate) sbins: u32,
+    pub(crate) min_overlap: f32,
+    pub(crate) spatial_allowed: u32,
+    pub(crate) area_scale: f32,
 }
 const _: () = assert!(std::mem::size_of::<GpuParams>() == 64);
 
 /// A reference as `sbvh.wgsl` stores it.
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
-struct GpuRef {
-    min: [f32; 3],
-    tri: u32,
-    max: [f32; 3],
-    task: u32,
+pub(crate) struct GpuRef {
+    pub(crate) min: [f32; 3],
+    pub(crate) tri: u32,
+    pub(crate) max: [f32; 3],
+    pub(crate) task: u32,
 }
 const _: () = assert!(std::mem::size_of::<GpuRef>() == 32);
+
+/// A task (one node to split: its references `start..start + count`) as
+/// `sbvh.wgsl` stores it.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct GpuTask {
+    pub(crate) start: u32,
+    pub(crate) count: u32,
+    pub(crate) node: u32,
+    pub(crate) _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<GpuTask>() == 16);
 
 /// Builds the SBVH of one block with the `sbvh.wgsl` passes: one round of
 /// passes per tree level, the host only sizing and dispatching them.

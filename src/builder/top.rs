@@ -132,13 +132,13 @@ pub fn build_cpu(boxes: &[Aabb]) -> Vec<Node> {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    _pad: [u32; 3],
-    lo: [f32; 4],
-    scale: [f32; 4],
-    pre: f32,
-    _pad2: [u32; 3],
+pub(crate) struct Params {
+    pub(crate) n: u32,
+    pub(crate) _pad: [u32; 3],
+    pub(crate) lo: [f32; 4],
+    pub(crate) scale: [f32; 4],
+    pub(crate) pre: f32,
+    pub(crate) _pad2: [u32; 3],
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 64);
 

@@ -2,7 +2,7 @@
 //! budget, kernel cache, upload/readback, dispatch and error capture.
 
 use super::budget::{Budget, GpuBuffer};
-use super::kernel::Kernel;
+use super::kernel::{EntryRef, Kernel, ShaderRef};
 use crate::error::{Error, Result};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -192,18 +192,17 @@ impl GpuContext {
         Ok(out)
     }
 
-    /// The kernel named `name`, compiled on first use.
-    pub(crate) fn kernel(&self, name: &'static str) -> Result<Arc<Kernel>> {
+    /// The kernel of `shader` (a [`Shader`](super::shaders::Shader) handle
+    /// such as `shaders::SBVH`; its name still works until the call sites
+    /// move), compiled on first use.
+    pub(crate) fn kernel(&self, shader: impl ShaderRef) -> Result<Arc<Kernel>> {
+        let shader = shader.shader()?;
         let mut k = self.kernels.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(k) = k.get(name) {
+        if let Some(k) = k.get(shader.name) {
             return Ok(k.clone());
         }
-        let spec = super::shaders::spec(name);
-        let src = super::shaders::source(name);
-        let kernel = Arc::new(
-            self.scoped(name, || Kernel::new(&self.device, name, &src, spec.bindings, spec.entries))?,
-        );
-        k.insert(name, kernel.clone());
+        let kernel = Arc::new(self.scoped(shader.name, || Kernel::new(&self.device, shader))?);
+        k.insert(shader.name, kernel.clone());
         Ok(kernel)
     }
 
@@ -274,18 +273,22 @@ impl GpuContext {
         self.scoped(stage, || self.queue.write_buffer(&dst.buffer, offset, data))
     }
 
-    /// Records one dispatch of `entry` with `buffers` bound in slot order.
-    /// `groups` workgroups are laid out 2-D when they exceed one dimension;
-    /// shaders flatten them with `flat_group()` (common.wgsl).
+    /// Records one dispatch of `entry` (an [`Entry`](super::shaders::Entry)
+    /// handle of `kernel`'s shader such as `shaders::sbvh::DECIDE`; its name
+    /// still works until the call sites move) with `buffers` bound in slot
+    /// order. `groups` workgroups are laid out 2-D when they exceed one
+    /// dimension; shaders flatten them with `flat_group()` (common.wgsl).
     pub(crate) fn dispatch(
         &self,
         encoder: &mut wgpu::CommandEncoder,
         kernel: &Kernel,
-        entry: &'static str,
+        entry: impl EntryRef,
         buffers: &[&GpuBuffer],
         groups: u32,
     ) -> Result<()> {
-        debug_assert_eq!(buffers.len(), kernel.bindings.len(), "{}::{entry}", kernel.name);
+        let entry = entry.entry(&kernel.shader)?;
+        let pipeline = kernel.pipeline(entry)?;
+        debug_assert_eq!(buffers.len(), kernel.shader.bindings.len(), "{entry}");
         if groups == 0 {
             return Ok(());
         }
@@ -294,18 +297,20 @@ impl GpuContext {
             .enumerate()
             .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.binding() })
             .collect();
-        let bg = self.scoped(kernel.name, || {
+        let bg = self.scoped(kernel.shader.name, || {
             self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(entry),
+                label: Some(entry.name),
                 layout: &kernel.layout,
                 entries: &entries,
             })
         })?;
         let x = groups.min(self.max_workgroups);
         let y = groups.div_ceil(x);
-        let mut pass = encoder
-            .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(entry), timestamp_writes: None });
-        pass.set_pipeline(&kernel.pipelines[entry]);
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some(entry.name),
+            timestamp_writes: None,
+        });
+        pass.set_pipeline(pipeline);
         pass.set_bind_group(0, &bg, &[]);
         pass.dispatch_workgroups(x, y, 1);
         Ok(())

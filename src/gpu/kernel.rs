@@ -1,6 +1,8 @@
 //! A kernel: one WGSL file, its bindings declared once, one compute
 //! pipeline per entry point, all sharing one layout.
 
+use super::shaders::{Entry, Shader};
+use crate::error::{Error, Result};
 use std::collections::HashMap;
 
 /// How a binding slot is used; slot numbers are the list positions.
@@ -14,21 +16,61 @@ pub enum Binding {
 /// Pipelines of one shader file.
 #[derive(Debug)]
 pub struct Kernel {
-    pub(crate) name: &'static str,
+    pub(crate) shader: Shader,
     pub(crate) layout: wgpu::BindGroupLayout,
-    pub(crate) bindings: &'static [Binding],
-    pub(crate) pipelines: HashMap<&'static str, wgpu::ComputePipeline>,
+    pub(crate) pipelines: HashMap<Entry, wgpu::ComputePipeline>,
+}
+
+/// What [`GpuContext::kernel`](super::GpuContext::kernel) takes: a
+/// [`Shader`] handle (`shaders::SBVH`), or, until every call site has moved
+/// to the handles, the shader's name. A name that is no shader is an
+/// [`Error::Gpu`], not a panic.
+pub trait ShaderRef {
+    fn shader(self) -> Result<Shader>;
+}
+
+impl ShaderRef for Shader {
+    fn shader(self) -> Result<Shader> {
+        Ok(self)
+    }
+}
+
+impl ShaderRef for &str {
+    /// Deprecated: name the [`Shader`] constant instead.
+    fn shader(self) -> Result<Shader> {
+        Shader::by_name(self)
+            .ok_or_else(|| Error::Gpu { stage: "kernel", what: format!("no shader named {self:?}") })
+    }
+}
+
+/// What [`GpuContext::dispatch`](super::GpuContext::dispatch) takes: an
+/// [`Entry`] handle (`shaders::sbvh::DECIDE_8`), or, until every call site
+/// has moved to the handles, its name in the kernel's shader (`"decide@8"`).
+pub trait EntryRef {
+    fn entry(self, shader: &Shader) -> Result<Entry>;
+}
+
+impl EntryRef for Entry {
+    fn entry(self, _: &Shader) -> Result<Entry> {
+        Ok(self)
+    }
+}
+
+impl EntryRef for &str {
+    /// Deprecated: name the [`Entry`] constant instead.
+    fn entry(self, shader: &Shader) -> Result<Entry> {
+        shader.entry(self).ok_or_else(|| Error::Gpu {
+            stage: shader.name,
+            what: format!("{}.wgsl has no entry point {self:?}", shader.name),
+        })
+    }
 }
 
 impl Kernel {
-    pub(crate) fn new(
-        device: &wgpu::Device,
-        name: &'static str,
-        source: &str,
-        bindings: &'static [Binding],
-        entries: &[&'static str],
-    ) -> Kernel {
-        let layout_entries: Vec<wgpu::BindGroupLayoutEntry> = bindings
+    pub(crate) fn new(device: &wgpu::Device, shader: Shader) -> Kernel {
+        let name = shader.name;
+        let layout_entries: Vec<wgpu::BindGroupLayoutEntry> = shader
+            .bindings
             .iter()
             .enumerate()
             .map(|(i, b)| wgpu::BindGroupLayoutEntry {
@@ -57,22 +99,20 @@ impl Kernel {
         });
         let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
             label: Some(name),
-            source: wgpu::ShaderSource::Wgsl(source.into()),
+            source: wgpu::ShaderSource::Wgsl(shader.source().into()),
         });
-        // "name@N" is entry `name` with the override constant WG = N.
-        let pipelines = entries
+        // An entry with `wg` is compiled with the override constant WG = wg.
+        let pipelines = shader
+            .entries
             .iter()
             .map(|&e| {
-                let (entry, wg) = match e.split_once('@') {
-                    Some((n, w)) => (n, w.parse::<f64>().ok()),
-                    None => (e, None),
-                };
-                let constants: Vec<(&str, f64)> = wg.map(|w| ("WG", w)).into_iter().collect();
+                let constants: Vec<(&str, f64)> = e.wg.map(|w| ("WG", w as f64)).into_iter().collect();
+                let label = e.to_string();
                 let p = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(e),
+                    label: Some(&label),
                     layout: Some(&pl),
                     module: &module,
-                    entry_point: Some(entry),
+                    entry_point: Some(e.name),
                     compilation_options: wgpu::PipelineCompilationOptions {
                         constants: &constants,
                         ..Default::default()
@@ -82,6 +122,14 @@ impl Kernel {
                 (e, p)
             })
             .collect();
-        Kernel { name, layout, bindings, pipelines }
+        Kernel { shader, layout, pipelines }
+    }
+
+    /// The pipeline of `entry`; an entry of another shader is an error.
+    pub(crate) fn pipeline(&self, entry: Entry) -> Result<&wgpu::ComputePipeline> {
+        self.pipelines.get(&entry).ok_or_else(|| Error::Gpu {
+            stage: self.shader.name,
+            what: format!("entry {entry} dispatched on the {} kernel", self.shader.name),
+        })
     }
 }

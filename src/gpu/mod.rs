@@ -10,10 +10,12 @@
 pub mod budget;
 mod context;
 mod kernel;
+pub mod layout;
 pub mod scan;
 pub mod shaders;
 pub mod sort;
 
 pub use budget::{Budget, GpuBuffer};
 pub use context::{GpuContext, GpuOptions, staging_bytes_for};
-pub use kernel::{Binding, Kernel};
+pub use kernel::{Binding, EntryRef, Kernel, ShaderRef};
+pub use shaders::{Entry, Shader};

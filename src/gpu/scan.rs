@@ -13,11 +13,11 @@ pub const BLOCK: u64 = 1024;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    add_offsets: u32,
-    offset: u32,
-    _pad: u32,
+pub(crate) struct Params {
+    pub(crate) n: u32,
+    pub(crate) add_offsets: u32,
+    pub(crate) offset: u32,
+    pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 

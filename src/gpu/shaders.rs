@@ -1,75 +1,163 @@
 //! The WGSL sources, their bindings and entry points, declared once.
 //!
 //! Each pass lives in `shaders/<name>.wgsl`; shared code in
-//! `common.wgsl` / `centroid.wgsl` / `morton_code.wgsl` is pulled in by `#include "file"`
-//! lines, resolved here (a tiny preprocessor, as vello does).
+//! `common.wgsl` / `centroid.wgsl` / `morton_code.wgsl` / `layout.wgsl` is
+//! pulled in by `#include "file"` lines, resolved here (a tiny
+//! preprocessor, as vello does).
+//!
+//! Passes are addressed by typed handles: a [`Shader`] constant per file
+//! ([`SBVH`], ...) and an [`Entry`] constant per entry point in the module
+//! of the same name ([`sbvh::DECIDE`], ...). `tests/shaders.rs` reflects
+//! every shader with naga and checks each handle, binding kind and slot
+//! against it, and the layouts of [`super::layout`].
 
 use super::kernel::Binding::{self, ReadOnly as R, ReadWrite as W, Uniform as U};
 
-/// Bindings (slot = position) and entry points of one shader file.
-#[derive(Clone, Copy, Debug)]
-pub struct Spec {
+/// One pass shader: its file (`shaders/<name>.wgsl`), its bindings (slot =
+/// position, all in group 0) and its entry points.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shader {
     pub name: &'static str,
     pub bindings: &'static [Binding],
-    pub entries: &'static [&'static str],
+    pub entries: &'static [Entry],
 }
 
-/// Every pass shader, for the kernel cache and the naga validation test.
-pub const ALL: &[Spec] = &[
-    Spec { name: "bounds", bindings: &[U, R, W, W], entries: &["partial", "finish"] },
-    Spec { name: "morton", bindings: &[U, R, R, W, W], entries: &["main"] },
-    Spec { name: "scan", bindings: &[U, W, W], entries: &["reduce", "scan_blocks"] },
-    Spec { name: "sort", bindings: &[U, R, R, W, W, W], entries: &["histogram", "scatter"] },
-    Spec { name: "blocks", bindings: &[U, R, W, W, W, W], entries: &["split_levels", "flag", "compact"] },
-    Spec { name: "top", bindings: &[U, R, W, W, W, W, W], entries: &["codes", "radix", "refit", "finish"] },
-    Spec { name: "trace_top", bindings: &[U, R, R, W, W, W, W], entries: &["count", "write"] },
-    Spec {
-        name: "trace_block",
-        bindings: &[U, R, R, R, R, R, W, W],
-        entries: &["clear", "tally", "intersect"],
-    },
-    Spec {
-        name: "sbvh",
-        bindings: &[U, R, W, W, W, W, W, W, W],
-        entries: &[
-            "init_refs",
-            "decide",
-            "decide@8",
-            "decide@32",
-            "choose",
-            "mark",
-            "finalize",
-            "emit",
-            "scatter",
-        ],
-    },
+/// One entry point of a [`Shader`]; `wg` sets the override constant `WG`
+/// (one pipeline per variant, e.g. a narrow `decide`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Entry {
+    /// The [`Shader::name`] of the file it is in.
+    pub shader: &'static str,
+    /// The WGSL function name.
+    pub name: &'static str,
+    pub wg: Option<u32>,
+}
+
+impl std::fmt::Display for Entry {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}::{}", self.shader, self.name)?;
+        match self.wg {
+            Some(wg) => write!(f, "@{wg}"),
+            None => Ok(()),
+        }
+    }
+}
+
+/// Declares each shader's [`Shader`] constant, a module of the same name
+/// with its [`Entry`] constants, and [`ALL`].
+macro_rules! shaders {
+    (@wg) => { None };
+    (@wg $wg:literal) => { Some($wg) };
+    ($(
+        $(#[$doc:meta])*
+        $file:ident: $handle:ident [$($b:ident),* $(,)?] {
+            $($entry:ident = $fn_name:literal $(@ $wg:literal)?),* $(,)?
+        }
+    )*) => {
+        $(
+            $(#[$doc])*
+            pub const $handle: Shader = Shader {
+                name: stringify!($file),
+                bindings: &[$($b),*],
+                entries: &[$($file::$entry),*],
+            };
+
+            #[doc = concat!("Entry points of `shaders/", stringify!($file), ".wgsl` ([`", stringify!($handle), "`]).")]
+            pub mod $file {
+                use super::Entry;
+                $(
+                    pub const $entry: Entry =
+                        Entry { shader: stringify!($file), name: $fn_name, wg: shaders!(@wg $($wg)?) };
+                )*
+            }
+        )*
+
+        /// Every pass shader, for the kernel cache and the naga tests.
+        pub const ALL: &[Shader] = &[$($handle),*];
+    };
+}
+
+shaders! {
+    /// Stage 1: centroid bounds (a min/max reduction).
+    bounds: BOUNDS [U, R, W, W] { PARTIAL = "partial", FINISH = "finish" }
+    /// Stage 2: Morton codes of the centroids.
+    morton: MORTON [U, R, R, W, W] { MAIN = "main" }
+    /// Exclusive prefix sum of u32 (`gpu::scan`).
+    scan: SCAN [U, W, W] { REDUCE = "reduce", SCAN_BLOCKS = "scan_blocks" }
+    /// Radix sort of (key, value) pairs (`gpu::sort`).
+    sort: SORT [U, R, R, W, W, W] { HISTOGRAM = "histogram", SCATTER = "scatter" }
+    /// Stage 4: block boundaries over the sorted codes.
+    blocks: BLOCKS [U, R, W, W, W, W] { SPLIT_LEVELS = "split_levels", FLAG = "flag", COMPACT = "compact" }
+    /// Stage 6: the top-level LBVH over the block boxes.
+    top: TOP [U, R, W, W, W, W, W] { CODES = "codes", RADIX = "radix", REFIT = "refit", FINISH = "finish" }
+    /// Tracer phase 1: rays against the top tree.
+    trace_top: TRACE_TOP [U, R, R, W, W, W, W] { COUNT = "count", WRITE = "write" }
+    /// Tracer phase 3: a beam of records through one block.
+    trace_block: TRACE_BLOCK [U, R, R, R, R, R, W, W] {
+        CLEAR = "clear",
+        TALLY = "tally",
+        INTERSECT = "intersect",
+    }
+    /// Stage 5: one block's SBVH, a tree level per round of passes.
+    sbvh: SBVH [U, R, W, W, W, W, W, W, W] {
+        INIT_REFS = "init_refs",
+        DECIDE = "decide",
+        DECIDE_8 = "decide" @ 8,
+        DECIDE_32 = "decide" @ 32,
+        CHOOSE = "choose",
+        MARK = "mark",
+        FINALIZE = "finalize",
+        EMIT = "emit",
+        SCATTER = "scatter",
+    }
+}
+
+impl Shader {
+    /// The pass shader named `name`, if there is one.
+    pub fn by_name(name: &str) -> Option<Shader> {
+        ALL.iter().find(|s| s.name == name).copied()
+    }
+
+    /// The entry `name` of this shader: `"decide"`, or `"decide@8"` for the
+    /// variant with `WG = 8`; `None` when this shader declares none.
+    pub fn entry(&self, name: &str) -> Option<Entry> {
+        let (name, wg) = match name.split_once('@') {
+            Some((n, w)) => (n, Some(w.parse::<u32>().ok()?)),
+            None => (name, None),
+        };
+        self.entries.iter().find(|e| e.name == name && e.wg == wg).copied()
+    }
+
+    /// The full source, includes resolved (each once).
+    pub fn source(&self) -> String {
+        source(self.name)
+    }
+}
+
+/// Every WGSL file by name, includes unresolved.
+pub const FILES: &[(&str, &str)] = &[
+    ("common.wgsl", include_str!("../../shaders/common.wgsl")),
+    ("layout.wgsl", include_str!("../../shaders/layout.wgsl")),
+    ("centroid.wgsl", include_str!("../../shaders/centroid.wgsl")),
+    ("morton_code.wgsl", include_str!("../../shaders/morton_code.wgsl")),
+    ("bounds.wgsl", include_str!("../../shaders/bounds.wgsl")),
+    ("morton.wgsl", include_str!("../../shaders/morton.wgsl")),
+    ("scan.wgsl", include_str!("../../shaders/scan.wgsl")),
+    ("sort.wgsl", include_str!("../../shaders/sort.wgsl")),
+    ("blocks.wgsl", include_str!("../../shaders/blocks.wgsl")),
+    ("top.wgsl", include_str!("../../shaders/top.wgsl")),
+    ("sbvh.wgsl", include_str!("../../shaders/sbvh.wgsl")),
+    ("trace_common.wgsl", include_str!("../../shaders/trace_common.wgsl")),
+    ("trace_top.wgsl", include_str!("../../shaders/trace_top.wgsl")),
+    ("trace_block.wgsl", include_str!("../../shaders/trace_block.wgsl")),
 ];
 
 fn raw(name: &str) -> Option<&'static str> {
-    Some(match name {
-        "common.wgsl" => include_str!("../../shaders/common.wgsl"),
-        "centroid.wgsl" => include_str!("../../shaders/centroid.wgsl"),
-        "morton_code.wgsl" => include_str!("../../shaders/morton_code.wgsl"),
-        "bounds.wgsl" => include_str!("../../shaders/bounds.wgsl"),
-        "morton.wgsl" => include_str!("../../shaders/morton.wgsl"),
-        "scan.wgsl" => include_str!("../../shaders/scan.wgsl"),
-        "sort.wgsl" => include_str!("../../shaders/sort.wgsl"),
-        "blocks.wgsl" => include_str!("../../shaders/blocks.wgsl"),
-        "top.wgsl" => include_str!("../../shaders/top.wgsl"),
-        "sbvh.wgsl" => include_str!("../../shaders/sbvh.wgsl"),
-        "trace_common.wgsl" => include_str!("../../shaders/trace_common.wgsl"),
-        "trace_top.wgsl" => include_str!("../../shaders/trace_top.wgsl"),
-        "trace_block.wgsl" => include_str!("../../shaders/trace_block.wgsl"),
-        _ => return None,
-    })
-}
-
-/// The spec of the pass `name`.
-pub fn spec(name: &str) -> Spec {
-    *ALL.iter().find(|s| s.name == name).unwrap_or_else(|| panic!("no shader spec named {name}"))
+    FILES.iter().find(|(n, _)| *n == name).map(|(_, text)| *text)
 }
 
 /// The full source of the pass `name`, includes resolved (each once).
+/// Every file it includes is registered (the naga test expands them all).
 pub fn source(name: &str) -> String {
     let mut out = String::new();
     let mut seen = Vec::new();

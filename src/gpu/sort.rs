@@ -25,11 +25,11 @@ pub const KEY_BITS: u32 = 64;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    shift: u32,
-    tiles: u32,
-    _pad: u32,
+pub(crate) struct Params {
+    pub(crate) n: u32,
+    pub(crate) shift: u32,
+    pub(crate) tiles: u32,
+    pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 

@@ -18,23 +18,36 @@ pub const MAX_DEPTH: u32 = 62;
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct TopParams {
-    n_rays: u32,
-    n_top: u32,
-    n_blocks: u32,
-    _pad: u32,
+pub(crate) struct TopParams {
+    pub(crate) n_rays: u32,
+    pub(crate) n_top: u32,
+    pub(crate) n_blocks: u32,
+    pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<TopParams>() == 16);
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct BlockParams {
-    start: u32,
-    len: u32,
-    any_hit: u32,
-    _pad: u32,
+pub(crate) struct BlockParams {
+    pub(crate) start: u32,
+    pub(crate) len: u32,
+    pub(crate) any_hit: u32,
+    pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<BlockParams>() == 16);
+
+/// The block pass's counters (`Counters` in `trace_block.wgsl`): records
+/// skipped because the ray's hit came nearer (any hit: after one), far
+/// children dropped by a full stack, and the batch's hits (`tally`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct BlockCounters {
+    pub(crate) skipped: u32,
+    pub(crate) overflows: u32,
+    pub(crate) hits: u32,
+    pub(crate) _pad: u32,
+}
+const _: () = assert!(std::mem::size_of::<BlockCounters>() == 16);
 
 /// Where a trace's rays come from and its hits go.
 #[derive(Clone, Copy)]
