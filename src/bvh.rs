@@ -1,4 +1,7 @@
 //! The tree layouts shared with WGSL, their validation and the SAH.
+//! [`Node`] and [`BlockTriangle`] are declared once in WGSL too, in
+//! `shaders/layout.wgsl`; [`crate::gpu::layout`] registers both and
+//! `tests/shaders.rs` checks them against it.
 //!
 //! A block's tree is a binary BVH of [`Node`]s, 32 bytes each, with the
 //! two children of an inner node next to each other; its leaves point into

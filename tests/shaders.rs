@@ -157,8 +157,9 @@ fn every_struct_crossing_the_boundary_matches_its_rust_twin() {
                 let size = inner.size(m.to_ctx()) as usize;
                 let scalar = scalar_of(inner, &m);
                 if (w.offset as usize, size, scalar) != (r.offset, r.size, Some(r.scalar)) {
+                    let scalar = scalar.map_or("no 4-byte scalar".to_string(), |s| format!("{s:?}"));
                     failures.push(format!(
-                        "{at}: member {}: offset {}, {size} bytes of {scalar:?} in WGSL; offset {}, {} bytes of {:?} in Rust",
+                        "{at}: member {}: offset {}, {size} bytes of {scalar} in WGSL; offset {}, {} bytes of {:?} in Rust",
                         r.name, w.offset, r.offset, r.size, r.scalar
                     ));
                 }

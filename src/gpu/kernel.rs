@@ -21,11 +21,11 @@ pub struct Kernel {
     pub(crate) pipelines: HashMap<Entry, wgpu::ComputePipeline>,
 }
 
-/// What [`GpuContext::kernel`](super::GpuContext::kernel) takes: a
+/// What `GpuContext::kernel` takes: a
 /// [`Shader`] handle (`shaders::SBVH`), or, until every call site has moved
 /// to the handles, the shader's name. A name that is no shader is an
 /// [`Error::Gpu`], not a panic.
-pub trait ShaderRef {
+pub(crate) trait ShaderRef {
     fn shader(self) -> Result<Shader>;
 }
 
@@ -43,10 +43,10 @@ impl ShaderRef for &str {
     }
 }
 
-/// What [`GpuContext::dispatch`](super::GpuContext::dispatch) takes: an
+/// What `GpuContext::dispatch` takes: an
 /// [`Entry`] handle (`shaders::sbvh::DECIDE_8`), or, until every call site
 /// has moved to the handles, its name in the kernel's shader (`"decide@8"`).
-pub trait EntryRef {
+pub(crate) trait EntryRef {
     fn entry(self, shader: &Shader) -> Result<Entry>;
 }
 
@@ -131,5 +131,36 @@ impl Kernel {
             stage: self.shader.name,
             what: format!("entry {entry} dispatched on the {} kernel", self.shader.name),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::gpu::shaders::{SBVH, SCAN, sbvh, scan};
+    use crate::{Error, GpuContext, GpuOptions};
+
+    #[test]
+    fn handles_and_names_reach_the_same_kernel_and_typos_are_errors() {
+        let ctx = match GpuContext::new(GpuOptions::default()) {
+            Ok(ctx) => ctx,
+            Err(e @ (Error::NoAdapter(_) | Error::Device(_))) if !crate::require_gpu() => {
+                eprintln!("SKIPPED (no GPU adapter): {e}");
+                return;
+            }
+            Err(e) => panic!("{e}"),
+        };
+        let k = ctx.kernel(SCAN).unwrap();
+        assert!(std::sync::Arc::ptr_eq(&k, &ctx.kernel("scan").unwrap()), "one cached kernel");
+        assert!(matches!(ctx.kernel("scna"), Err(Error::Gpu { .. })));
+        assert_eq!(k.pipelines.len(), SCAN.entries.len());
+        let buf = ctx.buffer("test", 16).unwrap();
+        let params = ctx.uniform("test", &[0u32; 4]).unwrap();
+        let mut enc = ctx.encoder();
+        ctx.dispatch(&mut enc, &k, scan::REDUCE, &[&params, &buf, &buf], 0).unwrap();
+        ctx.dispatch(&mut enc, &k, "scan_blocks", &[&params, &buf, &buf], 0).unwrap();
+        // Another shader's entry, or a name the shader lacks, is refused.
+        assert!(ctx.dispatch(&mut enc, &k, sbvh::DECIDE, &[&params, &buf, &buf], 1).is_err());
+        assert!(ctx.dispatch(&mut enc, &k, "scan_block", &[&params, &buf, &buf], 1).is_err());
+        assert_eq!(SBVH.entry("decide@8"), Some(sbvh::DECIDE_8));
     }
 }

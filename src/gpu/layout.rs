@@ -3,7 +3,7 @@
 //! its Rust `#[repr(C)]` twin.
 //!
 //! The Rust types stay beside the code that fills or reads them; this file
-//! only names them by path. Each entry is written with [`layouts!`], which
+//! only names them by path. Each entry is written with `layouts!`, which
 //! takes every offset with `std::mem::offset_of!`: a member that the Rust
 //! type does not have fails to compile. `tests/shaders.rs` reflects every
 //! shader with naga and checks each entry against the WGSL struct (size,

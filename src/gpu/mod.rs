@@ -1,6 +1,8 @@
 //! The GPU side below every stage: device creation, budget accounting,
-//! kernels (WGSL modules with declared bindings), upload and readback, and
-//! the shared primitives [`scan`] and [`sort`].
+//! kernels (WGSL modules with declared bindings, addressed by the typed
+//! handles of [`shaders`]), the registry of the layouts shared with WGSL
+//! ([`layout`]), upload and readback, and the shared primitives [`scan`]
+//! and [`sort`].
 //!
 //! Stage code never touches raw wgpu plumbing beyond
 //! `GpuContext::dispatch`; every buffer comes from
@@ -17,5 +19,5 @@ pub mod sort;
 
 pub use budget::{Budget, GpuBuffer};
 pub use context::{GpuContext, GpuOptions, staging_bytes_for};
-pub use kernel::{Binding, EntryRef, Kernel, ShaderRef};
+pub use kernel::{Binding, Kernel};
 pub use shaders::{Entry, Shader};
