@@ -193,26 +193,27 @@ fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct BlockParams {
-    start: u32,
-    len: u32,
-    any_hit: u32,
-    _pad: u32,
+pub(crate) struct BlockParams {
+    pub(crate) start: u32,
+    pub(crate) len: u32,
+    pub(crate) any_hit: u32,
+    pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<BlockParams>() == 16);
 
-/// The block pass's counters as trace_block.wgsl packs them (the first 12
-/// bytes of a 16-byte buffer).
+/// The block pass's counters (`Counters` in trace_block.wgsl).
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct BlockCounters {
+pub(crate) struct BlockCounters {
     /// Records skipped: the ray's hit was nearer than the block.
-    skipped: u32,
+    pub(crate) skipped: u32,
     /// Traversals that overflowed the stack.
-    overflows: u32,
+    pub(crate) overflows: u32,
     /// Rays that hit (the `tally` entry's count).
-    hits: u32,
+    pub(crate) hits: u32,
+    pub(crate) _pad: u32,
 }
+const _: () = assert!(std::mem::size_of::<BlockCounters>() == 16);
 
 /// Reads the block pass's counters: adds the skipped records to `stats`
 /// and returns the `tally` of hits; overflows are an error.

@@ -40,7 +40,7 @@
 //! and camera rays) and `oracle.rs` (agreement with reference hits) serve
 //! callers and tests.
 
-mod block;
+pub(crate) mod block;
 mod cluster;
 mod cpu;
 mod generate;
@@ -51,7 +51,7 @@ mod paging;
 mod ray;
 mod ray_file;
 mod stats;
-mod top;
+pub(crate) mod top;
 mod tracer;
 
 pub use cluster::Record;

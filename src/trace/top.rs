@@ -105,11 +105,11 @@ pub(super) fn cpu_pass(
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct TopParams {
-    n_rays: u32,
-    n_top: u32,
-    n_blocks: u32,
-    _pad: u32,
+pub(crate) struct TopParams {
+    pub(crate) n_rays: u32,
+    pub(crate) n_top: u32,
+    pub(crate) n_blocks: u32,
+    pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<TopParams>() == 16);
 
