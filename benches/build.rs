@@ -13,7 +13,6 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use glam::Vec3A;
-use mlbvh::builder::BlockOptions;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::scene::synthetic::Soup;
 use mlbvh::{Device, NoProgress};
@@ -67,10 +66,7 @@ fn build(c: &mut Criterion) {
     };
     for (name, scene) in [("dragon-202k", &dragon), ("soup-1M", &soup)] {
         let n = scene.len_kept();
-        let options = BuildOptions {
-            blocks: BlockOptions { gpu_budget: 16 << 20, ..Default::default() },
-            ..Default::default()
-        };
+        let options = BuildOptions::default();
         let tris = obvhs_tris(scene);
         let mut rows = Vec::new();
         let mut timed = |label: &str, f: &mut dyn FnMut() -> f64| {
@@ -81,7 +77,9 @@ fn build(c: &mut Criterion) {
         if let Some(g) = &gpu {
             timed("mlbvh gpu", &mut || build_file(g, scene, &options, &out, &NoProgress).unwrap().sah);
         }
-        timed("mlbvh cpu", &mut || build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap().sah);
+        timed("mlbvh cpu", &mut || {
+            build_file(&Device::cpu(16 << 20), scene, &options, &out, &NoProgress).unwrap().sah
+        });
         timed("obvhs medium", &mut || {
             obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
                 &tris,
@@ -111,7 +109,7 @@ fn build(c: &mut Criterion) {
             .warm_up_time(Duration::from_millis(100))
             .measurement_time(Duration::from_secs(5));
         g.bench_function("mlbvh-cpu", |x| {
-            x.iter(|| build_file(&Device::Cpu, scene, &options, &out, &NoProgress).unwrap())
+            x.iter(|| build_file(&Device::cpu(16 << 20), scene, &options, &out, &NoProgress).unwrap())
         });
         if let (Some(d), true) = (&gpu, n < 500_000) {
             g.bench_function("mlbvh-gpu", |x| {

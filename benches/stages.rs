@@ -8,12 +8,12 @@
 
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use mlbvh::Device;
-use mlbvh::builder::blocks::{self, CpuBoundaries, GpuBoundaries};
+use mlbvh::builder::blocks;
 use mlbvh::builder::morton::Quantizer;
-use mlbvh::builder::{BlockOptions, block_scene, bounds, morton};
-use mlbvh::gpu::sort;
+use mlbvh::builder::{BlockOptions, GpuPlan, block_scene, bounds, morton, sort};
+use mlbvh::gpu::sort as radix;
 use mlbvh::scene::synthetic::Soup;
-use mlbvh::{GpuContext, GpuOptions, Scene, TriangleSource};
+use mlbvh::{GpuContext, GpuOptions, NoProgress, Scene, TriangleSource};
 use std::time::Duration;
 
 const BUDGET: u64 = 64 << 20;
@@ -68,23 +68,21 @@ fn stages(c: &mut Criterion) {
                 k
             })
         });
-        g.bench_function(BenchmarkId::new("blocking", "cpu"), |x| {
-            x.iter(|| blocks::plan(n, &mut CpuBoundaries(&sk), cap).unwrap())
-        });
+        g.bench_function(BenchmarkId::new("blocking", "cpu"), |x| x.iter(|| blocks::cpu(&sk, cap).unwrap()));
         if let Some(ctx) = gpu {
             g.bench_function(BenchmarkId::new("bounds", "gpu"), |x| {
-                x.iter(|| bounds::gpu(ctx, src).unwrap())
+                x.iter(|| bounds::gpu(ctx, src, &GpuPlan::new(ctx), &NoProgress).unwrap())
             });
             g.bench_function(BenchmarkId::new("morton", "gpu"), |x| {
                 x.iter(|| morton::gpu(ctx, src, &q).unwrap())
             });
             if n * 12 * 3 < BUDGET {
                 g.bench_function(BenchmarkId::new("sort", "gpu"), |x| {
-                    x.iter(|| sort::gpu(ctx, &keys, &ids).unwrap())
+                    x.iter(|| radix::gpu(ctx, &keys, &ids).unwrap())
                 });
             }
             g.bench_function(BenchmarkId::new("blocking", "gpu"), |x| {
-                x.iter(|| blocks::plan(n, &mut GpuBoundaries { ctx, keys: &sk }, cap).unwrap())
+                x.iter(|| blocks::gpu(ctx, &sk, cap).unwrap())
             });
         }
         g.finish();
@@ -94,8 +92,9 @@ fn stages(c: &mut Criterion) {
             .sample_size(10)
             .warm_up_time(Duration::from_millis(500))
             .measurement_time(Duration::from_secs(5));
-        let options = BlockOptions { gpu_budget: BUDGET, ..Default::default() };
-        g.bench_function("cpu", |x| x.iter(|| block_scene(&Device::Cpu, src, &options).unwrap()));
+        let options = BlockOptions::default();
+        let cpu = Device::cpu(BUDGET);
+        g.bench_function("cpu", |x| x.iter(|| block_scene(&cpu, src, &options).unwrap()));
         if let Some(dev) = &device {
             g.bench_function("gpu", |x| x.iter(|| block_scene(dev, src, &options).unwrap()));
         }

@@ -13,7 +13,6 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use glam::{Vec3, Vec3A};
-use mlbvh::builder::BlockOptions;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, agreement, random_rays};
@@ -106,11 +105,8 @@ fn bench(c: &mut Criterion) {
     for (name, scene) in [("dragon-202k", &dragon), ("soup-1M", &soup)] {
         let path =
             std::env::temp_dir().join(format!("mlbvh-bench-trace-{}-{name}.mlbvh", std::process::id()));
-        let options = BuildOptions {
-            blocks: BlockOptions { gpu_budget: 16 << 20, ..Default::default() },
-            ..Default::default()
-        };
-        build_file(&Device::Cpu, scene, &options, &path, &NoProgress).unwrap();
+        let options = BuildOptions::default();
+        build_file(&Device::cpu(16 << 20), scene, &options, &path, &NoProgress).unwrap();
         let f = MlbvhFile::open(&path).unwrap();
         let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
         let theirs = Obvhs::new(scene);
@@ -120,7 +116,7 @@ fn bench(c: &mut Criterion) {
                 .ok()
                 .map(|c| Device::Gpu(Box::new(c)))
         };
-        let (resident, paged, cpu) = (gpu(512 << 20), gpu(small), Device::Cpu);
+        let (resident, paged, cpu) = (gpu(512 << 20), gpu(small), Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES));
         // One tracer each, kept across runs as a renderer would: the
         // resident GPU tracer uploads its blocks on the first run only.
         let mut tracers: Vec<(&str, RefCell<Tracer>)> =

@@ -524,7 +524,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                 dropped.non_finite,
                 dropped.degenerate
             );
-            let options = BlockOptions { gpu_budget, ..Default::default() };
+            let options = BlockOptions::default();
             let (device, notice) = Device::open(
                 backend,
                 GpuOptions { budget_bytes: gpu_budget, max_binding_bytes: None, ..Default::default() },
@@ -610,8 +610,8 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             }
             eprintln!("backend {} on {}", device.name(), device.adapter());
             let options = mlbvh::builder::file::BuildOptions {
-                blocks: BlockOptions { gpu_budget, ..Default::default() },
                 sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: leaf_size, ..Default::default() },
+                ..Default::default()
             };
             notice_removed(&mlbvh::format::remove_stale_temporaries(&output));
             let bar = Bar::new();
@@ -976,10 +976,7 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
                     // Neither output may be a file the load read.
                     refuse_input(&output, "-o", scene.files())?;
                     refuse_input(&out, "--mlbvh", scene.files())?;
-                    let options = mlbvh::builder::file::BuildOptions {
-                        blocks: BlockOptions { gpu_budget, ..Default::default() },
-                        ..Default::default()
-                    };
+                    let options = mlbvh::builder::file::BuildOptions::default();
                     notice_removed(&mlbvh::format::remove_stale_temporaries(&out));
                     let r = mlbvh::builder::file::build_file(
                         &device,

@@ -200,7 +200,8 @@ pub fn mlbvh_file(bytes: &[u8]) {
     }
     let options = TraceOptions { ram_budget: 64 << 20, batch: 16, ..Default::default() };
     let rays = probe_rays(&f);
-    let tracer = Tracer::new(&f, &Device::Cpu, options);
+    let cpu = Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES);
+    let tracer = Tracer::new(&f, &cpu, options);
     let mut tracer = match tracer {
         Ok(t) => t,
         Err(e) => return check_error(&e),
@@ -283,8 +284,14 @@ fn ray_scene() -> &'static RayScene {
         }
         let scene = b.finish().expect("non-empty");
         let path = scratch().join("rays.mlbvh");
-        mlbvh::builder::file::build_file(&Device::Cpu, &scene, &Default::default(), &path, &NoProgress)
-            .expect("build the ray scene");
+        mlbvh::builder::file::build_file(
+            &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES),
+            &scene,
+            &Default::default(),
+            &path,
+            &NoProgress,
+        )
+        .expect("build the ray scene");
         RayScene { file: MlbvhFile::open(&path).expect("open the ray scene"), tris }
     })
 }
@@ -308,7 +315,8 @@ pub fn rays(bytes: &[u8]) {
         Ok(r) => r,
         Err(e) => return check_error(&e),
     };
-    let mut tracer = Tracer::new(&s.file, &Device::Cpu, TraceOptions::default()).expect("tracer");
+    let cpu = Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES);
+    let mut tracer = Tracer::new(&s.file, &cpu, TraceOptions::default()).expect("tracer");
     let (hits, stats) = tracer.trace(&rays, Query::Closest).expect("trace");
     let (any, _) = tracer.trace(&rays, Query::Any).expect("trace");
     assert_eq!(stats.invalid_rays, rays.iter().filter(|r| !r.is_valid()).count() as u64);

@@ -94,6 +94,11 @@ impl Aabb {
     pub fn contains(&self, o: &Aabb) -> bool {
         o.is_empty() || (self.min.cmple(o.min).all() && self.max.cmpge(o.max).all())
     }
+    /// The six floats as bits (min, then max), for exact comparison.
+    pub fn to_bits(&self) -> [u32; 6] {
+        let (a, b) = (self.min.to_array(), self.max.to_array());
+        [a[0], a[1], a[2], b[0], b[1], b[2]].map(f32::to_bits)
+    }
 }
 
 /// `2^-e` for `x` in `[2^e, 2^(e+1))`, from the bits (a power of two, so

@@ -1,5 +1,11 @@
 //! Where a run executes: the [`Backend`] a caller asks for and the
 //! [`Device`] it resolves to. Below both the builder and the tracer.
+//!
+//! **One budget.** A device carries the run's GPU memory budget: the GPU
+//! context owns it (every buffer is charged to it), and the CPU device
+//! holds the same number, because blocks are sized for a GPU budget
+//! wherever they are built (a file built on the CPU traces on a GPU of
+//! that budget). [`Device::budget`] is the one place the builder reads it.
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, GpuOptions};
@@ -34,16 +40,20 @@ impl std::str::FromStr for Backend {
 /// The device a run uses, resolved from a [`Backend`].
 #[derive(Debug)]
 pub enum Device {
+    /// A GPU context; its [`Budget`](crate::gpu::Budget) is the run's budget.
     Gpu(Box<GpuContext>),
-    Cpu,
+    /// The CPU twins. `budget` is the GPU budget in bytes that blocks are
+    /// sized for (see the module doc); [`Device::cpu`] makes one.
+    Cpu { budget: u64 },
 }
 
 impl Device {
     /// Resolves `backend`. With `Auto` and no adapter, returns the CPU and a
     /// notice to show the user; `MLBVH_REQUIRE_GPU=1` makes that an error.
     pub fn open(backend: Backend, options: GpuOptions) -> Result<(Device, Option<String>)> {
+        let budget = options.budget_bytes;
         match backend {
-            Backend::Cpu => Ok((Device::Cpu, None)),
+            Backend::Cpu => Ok((Device::cpu(budget), None)),
             Backend::Gpu => Ok((Device::Gpu(Box::new(GpuContext::new(options)?)), None)),
             Backend::Auto => match GpuContext::new(options) {
                 Ok(ctx) => Ok((Device::Gpu(Box::new(ctx)), None)),
@@ -51,29 +61,43 @@ impl Device {
                     if require_gpu() {
                         return Err(e);
                     }
-                    Ok((Device::Cpu, Some(format!("{e}; running on the CPU backend"))))
+                    Ok((Device::cpu(budget), Some(format!("{e}; running on the CPU backend"))))
                 }
                 Err(e) => Err(e),
             },
+        }
+    }
+    /// The CPU twins, with blocks sized for a GPU budget of `budget` bytes
+    /// (checked against [`MIN_BUDGET_BYTES`](crate::MIN_BUDGET_BYTES) when
+    /// a build starts, as a GPU context checks its own when created).
+    pub const fn cpu(budget: u64) -> Device {
+        Device::Cpu { budget }
+    }
+    /// The run's GPU budget in bytes: the GPU context's, or the one the CPU
+    /// device was made with.
+    pub fn budget(&self) -> u64 {
+        match self {
+            Device::Gpu(g) => g.budget().limit(),
+            Device::Cpu { budget } => *budget,
         }
     }
     /// The GPU context, if this is the GPU.
     pub fn gpu(&self) -> Option<&GpuContext> {
         match self {
             Device::Gpu(g) => Some(g),
-            Device::Cpu => None,
+            Device::Cpu { .. } => None,
         }
     }
     pub fn name(&self) -> &'static str {
         match self {
             Device::Gpu(_) => "gpu",
-            Device::Cpu => "cpu",
+            Device::Cpu { .. } => "cpu",
         }
     }
     pub fn adapter(&self) -> String {
         match self {
             Device::Gpu(g) => g.adapter_name().to_string(),
-            Device::Cpu => "cpu".into(),
+            Device::Cpu { .. } => "cpu".into(),
         }
     }
 }

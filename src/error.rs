@@ -57,6 +57,18 @@ pub enum Error {
     /// An option is out of range.
     #[error("invalid option {name}: {what}")]
     InvalidOption { name: &'static str, what: String },
+
+    // The builder's.
+    /// A block too large for this adapter: its SBVH's largest buffer (one
+    /// decision record per possible reference) must fit one storage binding.
+    #[error(
+        "a block of {triangles} triangles needs {bytes} bytes in one binding, over this adapter's {max_binding} (at most {max_triangles} triangles)"
+    )]
+    BlockTooLarge { triangles: u64, bytes: u64, max_binding: u64, max_triangles: u64 },
+    /// An invariant of mlbvh's own failed: a bug, or a GPU that computed
+    /// wrongly. Never the input's fault.
+    #[error("internal error in {stage}: {what}")]
+    Internal { stage: &'static str, what: String },
 }
 
 impl Error {

@@ -11,13 +11,19 @@
 //!
 //! 1. [`builder::bounds`]: centroid bounds;
 //! 2. [`builder::morton`]: 63-bit Morton codes;
-//! 3. [`gpu::sort`]: stable radix sort, in segments merged on the host;
-//! 4. [`builder::blocks`]: blocks at Morton-prefix boundaries within the budget;
+//! 3. [`builder::sort`]: the stable radix sort ([`gpu::sort`]) in segments
+//!    within the budget, merged on the host;
+//! 4. [`builder::blocks`]: blocks at Morton-prefix boundaries within the
+//!    budget, and [`builder::distribute`]: each block's triangles gathered;
 //! 5. [`builder::sbvh`]: an SBVH per block (binned SAH with spatial splits);
 //! 6. [`builder::top`]: the top-level LBVH over the block roots;
 //! 7. [`builder::file`] and [`mod@format`]: the whole build streamed into a `.mlbvh`;
 //! 8. [`trace`]: the two-phase tracer ([`trace::Tracer`]) with its block
 //!    paging, on the GPU or the CPU.
+//!
+//! A run's [`Device`] ([`device`]) carries its one GPU memory budget: the
+//! GPU context charges every buffer to it, and blocks are sized for it on
+//! either backend ([`Device::budget`]).
 //!
 //! ```
 //! use mlbvh::{Backend, Device};
@@ -31,7 +37,8 @@
 //!     b.push(p, p + Vec3::Y, p + Vec3::Z)?;
 //! }
 //! let scene = b.finish()?;
-//! // `Backend::Auto` picks the GPU if there is one.
+//! // `Backend::Auto` picks the GPU if there is one; the budget (here the
+//! // default, 256 MiB) sizes the blocks on either.
 //! let (device, notice) = Device::open(Backend::Cpu, GpuOptions::default())?;
 //! let blocked = block_scene(&device, &scene, &BlockOptions::default())?;
 //! assert_eq!(blocked.ids.len(), 1000);
@@ -52,7 +59,7 @@ pub mod trace;
 
 pub use device::{Backend, Device, require_gpu};
 pub use error::{Error, Result};
-pub use gpu::budget::MIN_BUDGET_BYTES;
+pub use gpu::budget::{DEFAULT_BUDGET_BYTES, MIN_BUDGET_BYTES};
 pub use gpu::{GpuContext, GpuOptions};
 pub use progress::{NoProgress, Progress};
 pub use scene::{DropStats, LoadOptions, Scene, SceneBuilder, Triangle, TriangleSource};

@@ -66,15 +66,18 @@ fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
             [("random", random_rays(1_000_000, lo, hi, 41)), ("camera", camera_rays(1000, 1000, lo, hi))]
         {
             let theirs = obvhs_hits(scene, &rays);
-            let (cpu, cs) = Tracer::new(&f, &Device::Cpu, TraceOptions::default())
-                .unwrap()
-                .trace(&rays, Query::Closest)
-                .unwrap();
+            let (cpu, cs) =
+                Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+                    .unwrap()
+                    .trace(&rays, Query::Closest)
+                    .unwrap();
             let a = agreement(&cpu, &theirs);
             assert!(a >= 0.9999, "{name} {kind}: CPU vs obvhs {a}");
             assert!(cs.hits > 0, "{name} {kind}: no hits at all");
-            let (cpu_paged, cps) =
-                Tracer::new(&f, &Device::Cpu, paged).unwrap().trace(&rays, Query::Closest).unwrap();
+            let (cpu_paged, cps) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), paged)
+                .unwrap()
+                .trace(&rays, Query::Closest)
+                .unwrap();
             assert!(cpu_paged == cpu, "{name} {kind}: RAM paging changed the CPU hits");
             assert!(cps.peak_ram_bytes <= ram, "{name} {kind}: {} bytes in RAM", cps.peak_ram_bytes);
             let mut line = format!(

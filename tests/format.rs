@@ -3,7 +3,6 @@
 
 mod common;
 
-use mlbvh::builder::BlockOptions;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::scene::synthetic::Soup;
@@ -19,12 +18,9 @@ fn tmp(name: &str) -> PathBuf {
 
 fn small_build(name: &str) -> (PathBuf, Vec<u8>) {
     let soup = Soup::new(60_000, 4);
-    let options = BuildOptions {
-        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
-        ..Default::default()
-    };
+    let options = BuildOptions::default();
     let out = tmp(name);
-    let r = build_file(&Device::Cpu, &soup, &options, &out, &NoProgress).unwrap();
+    let r = build_file(&Device::cpu(4 << 20), &soup, &options, &out, &NoProgress).unwrap();
     assert!(r.blocks >= 4, "want several blocks, got {}", r.blocks);
     let bytes = std::fs::read(&out).unwrap();
     (out, bytes)
@@ -112,7 +108,7 @@ fn a_flipped_byte_in_a_block_names_that_block() {
 fn bad_output_and_empty_scene_leave_no_file() {
     let soup = Soup::new(100, 1);
     let r = build_file(
-        &Device::Cpu,
+        &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES),
         &soup,
         &BuildOptions::default(),
         std::path::Path::new("/nonexistent-dir/x.mlbvh"),
@@ -124,7 +120,16 @@ fn bad_output_and_empty_scene_leave_no_file() {
     let dir = std::env::temp_dir().join(format!("mlbvh-format-empty-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let out = dir.join("empty.mlbvh");
-    assert!(build_file(&Device::Cpu, &empty, &BuildOptions::default(), &out, &NoProgress).is_err());
+    assert!(
+        build_file(
+            &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES),
+            &empty,
+            &BuildOptions::default(),
+            &out,
+            &NoProgress
+        )
+        .is_err()
+    );
     assert!(!out.exists());
     assert!(
         std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains("tmp-")),
@@ -137,12 +142,9 @@ fn bad_output_and_empty_scene_leave_no_file() {
 #[test]
 fn mlbvh_sah_beats_obvhs_medium_on_the_dragon() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
-    let options = BuildOptions {
-        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
-        ..Default::default()
-    };
+    let options = BuildOptions::default();
     let out = tmp("dragon.mlbvh");
-    let r = build_file(&Device::Cpu, &scene, &options, &out, &NoProgress).unwrap();
+    let r = build_file(&Device::cpu(4 << 20), &scene, &options, &out, &NoProgress).unwrap();
     assert!(r.blocks >= 8, "{} blocks", r.blocks);
     let mut tris = Vec::new();
     scene
@@ -185,16 +187,13 @@ fn gpu_build_writes_the_cpu_file_within_budget() {
             return;
         };
         let gpu = Device::Gpu(Box::new(ctx));
-        let options = BuildOptions {
-            blocks: BlockOptions { gpu_budget: budget, ..Default::default() },
-            ..Default::default()
-        };
+        let options = BuildOptions::default();
         let (a, b) = (tmp(&format!("gpu-{budget}.mlbvh")), tmp(&format!("cpu-{budget}.mlbvh")));
         let rg = build_file(&gpu, &scene, &options, &a, &NoProgress).unwrap();
         let first = std::fs::read(&a).unwrap();
         build_file(&gpu, &scene, &options, &a, &NoProgress).unwrap();
         assert!(std::fs::read(&a).unwrap() == first, "two GPU builds differ at {budget}");
-        let rc = build_file(&Device::Cpu, &scene, &options, &b, &NoProgress).unwrap();
+        let rc = build_file(&Device::cpu(budget), &scene, &options, &b, &NoProgress).unwrap();
         assert!(rg.peak_gpu_bytes <= budget, "peak {} over budget {budget}", rg.peak_gpu_bytes);
         assert!(rg.peak_gpu_bytes > 0);
         assert_eq!(rg.blocks, rc.blocks);
@@ -304,7 +303,7 @@ fn read_block_refuses_trees_a_tracer_cannot_walk() {
         let (lo, hi) = (glam::Vec3::from_array(e.min), glam::Vec3::from_array(e.max));
         let rays = common::camera_rays(16, 16, lo, hi);
         let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            mlbvh::trace::Tracer::new(&f, &Device::Cpu, Default::default())
+            mlbvh::trace::Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), Default::default())
                 .unwrap()
                 .trace(&rays, mlbvh::trace::Query::Closest)
                 .map(|_| ())
@@ -348,12 +347,9 @@ fn unique_slot(t: &[BlockTriangle]) -> usize {
 fn verify_checks_every_field_against_the_others() {
     // The dragon, for spatial splits (the soup has none), in two blocks.
     let scene = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
-    let options = BuildOptions {
-        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
-        ..Default::default()
-    };
+    let options = BuildOptions::default();
     let out = tmp("fields.mlbvh");
-    let r = build_file(&Device::Cpu, &scene, &options, &out, &NoProgress).unwrap();
+    let r = build_file(&Device::cpu(4 << 20), &scene, &options, &out, &NoProgress).unwrap();
     assert!(r.blocks >= 2, "{} blocks", r.blocks);
     let bytes = std::fs::read(&out).unwrap();
     MlbvhFile::open(&out).unwrap().verify().unwrap();
@@ -679,7 +675,14 @@ fn stale_temporaries_of_the_same_output_are_removed() {
     assert_eq!(removed, want);
     drop(f);
     assert_eq!(mlbvh::format::remove_stale_temporaries(&out), Vec::<PathBuf>::new());
-    build_file(&Device::Cpu, &Soup::new(2000, 1), &BuildOptions::default(), &out, &NoProgress).unwrap();
+    build_file(
+        &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES),
+        &Soup::new(2000, 1),
+        &BuildOptions::default(),
+        &out,
+        &NoProgress,
+    )
+    .unwrap();
     for (s, _) in &stale {
         assert!(!s.exists(), "{} left", s.display());
     }

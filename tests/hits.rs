@@ -4,7 +4,6 @@
 mod common;
 
 use glam::{Vec3, Vec3A};
-use mlbvh::builder::BlockOptions;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::bvh::Node;
 use mlbvh::format::{BlockData, MlbvhFile};
@@ -66,11 +65,8 @@ fn trace(top: &[Node], blocks: &[BlockData], o: Vec3, d: Vec3) -> (f32, u32) {
 fn closest_hits_equal_obvhs_for_100k_random_rays() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     let out = std::env::temp_dir().join(format!("mlbvh-hits-{}.mlbvh", std::process::id()));
-    let options = BuildOptions {
-        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
-        ..Default::default()
-    };
-    build_file(&Device::Cpu, &scene, &options, &out, &NoProgress).unwrap();
+    let options = BuildOptions::default();
+    build_file(&Device::cpu(4 << 20), &scene, &options, &out, &NoProgress).unwrap();
     let f = MlbvhFile::open(&out).unwrap();
     let blocks: Vec<BlockData> = (0..f.header().blocks).map(|i| f.read_block(i).unwrap()).collect();
     assert!(blocks.len() >= 8);

@@ -75,18 +75,14 @@ mod parts;
 /// block sections, the rest the header, top tree and table.
 #[test]
 fn mlbvh_with_checksums_recomputed_never_panics_or_hangs() {
-    use mlbvh::builder::BlockOptions;
     use mlbvh::builder::file::{BuildOptions, build_file};
     use mlbvh::{Device, NoProgress};
     let dir = std::env::temp_dir().join(format!("mlbvh-mut-{}-mlbvh", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let src = dir.join("soup.mlbvh");
     let soup = mlbvh::scene::synthetic::Soup::new(30_000, 7);
-    let options = BuildOptions {
-        blocks: BlockOptions { gpu_budget: 4 << 20, ..Default::default() },
-        ..Default::default()
-    };
-    build_file(&Device::Cpu, &soup, &options, &src, &NoProgress).unwrap();
+    let options = BuildOptions::default();
+    build_file(&Device::cpu(4 << 20), &soup, &options, &src, &NoProgress).unwrap();
     let bytes = std::fs::read(&src).unwrap();
     let whole = parts::Parts::of(&bytes);
     let (lo, hi) =
@@ -115,9 +111,13 @@ fn mlbvh_with_checksums_recomputed_never_panics_or_hangs() {
             let r = std::panic::catch_unwind(|| {
                 let f = mlbvh::format::MlbvhFile::open(&path)?;
                 let v = f.verify();
-                let t = mlbvh::trace::Tracer::new(&f, &Device::Cpu, Default::default())?
-                    .trace(&rays, mlbvh::trace::Query::Closest)
-                    .map(|_| ());
+                let t = mlbvh::trace::Tracer::new(
+                    &f,
+                    &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES),
+                    Default::default(),
+                )?
+                .trace(&rays, mlbvh::trace::Query::Closest)
+                .map(|_| ());
                 v.and(t)
             });
             let _ = tx.send(r.map_err(|_| ()).map(|r| r.err().map(|e| e.to_string())));

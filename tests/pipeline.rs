@@ -15,14 +15,15 @@ fn gpu_device(budget: u64) -> Option<Device> {
         .map(|c| Device::Gpu(Box::new(c)))
 }
 
-/// Blocks are consecutive, cover every kept triangle exactly once and fit.
-fn check_blocks(r: &Blocked, source: &dyn TriangleSource, options: &BlockOptions) {
-    let cap = options.working_set.capacity(options.gpu_budget);
+/// Blocks are consecutive, cover every kept triangle exactly once and fit
+/// `budget`.
+fn check_blocks(r: &Blocked, source: &dyn TriangleSource, options: &BlockOptions, budget: u64) {
+    let cap = options.working_set.capacity(budget);
     let mut next = 0;
     for b in r.blocks() {
         assert_eq!(b.start, next, "blocks are not consecutive");
         assert!(b.len >= 1 && b.len <= cap, "block of {} triangles over capacity {cap}", b.len);
-        assert!(options.working_set.bytes(b.len, options.gpu_budget) <= options.gpu_budget);
+        assert!(options.working_set.bytes(b.len, budget) <= budget);
         next += b.len;
     }
     assert_eq!(next, source.len());
@@ -40,9 +41,9 @@ fn check_blocks(r: &Blocked, source: &dyn TriangleSource, options: &BlockOptions
 }
 
 fn compare(name: &str, source: &dyn TriangleSource, budget: u64) {
-    let options = BlockOptions { gpu_budget: budget, ..Default::default() };
-    let cpu = block_scene(&Device::Cpu, source, &options).unwrap();
-    check_blocks(&cpu, source, &options);
+    let options = BlockOptions::default();
+    let cpu = block_scene(&Device::cpu(budget), source, &options).unwrap();
+    check_blocks(&cpu, source, &options, budget);
     let Some(gpu) = gpu_device(budget) else { return };
     let g = block_scene(&gpu, source, &options).unwrap();
     assert_eq!(g.bounds.to_bits(), cpu.bounds.to_bits(), "{name}: bounds");
@@ -82,9 +83,9 @@ fn five_million_triangles_gpu_equals_cpu() {
 #[test]
 fn runs_are_deterministic() {
     let soup = Soup::new(300_000, 9);
-    let options = BlockOptions { gpu_budget: 8 << 20, ..Default::default() };
-    let a = block_scene(&Device::Cpu, &soup, &options).unwrap();
-    let b = block_scene(&Device::Cpu, &soup, &options).unwrap();
+    let options = BlockOptions::default();
+    let a = block_scene(&Device::cpu(8 << 20), &soup, &options).unwrap();
+    let b = block_scene(&Device::cpu(8 << 20), &soup, &options).unwrap();
     assert_eq!(a.digest(), b.digest());
     let Some(gpu) = gpu_device(8 << 20) else { return };
     let c = block_scene(&gpu, &soup, &options).unwrap();
@@ -133,8 +134,8 @@ fn pathological_inputs_gpu_equals_cpu() {
             compare(name, scene, budget);
         }
     }
-    let options = BlockOptions { gpu_budget: 4 << 20, ..Default::default() };
-    let eq = block_scene(&Device::Cpu, &cases[3].1, &options).unwrap();
+    let options = BlockOptions::default();
+    let eq = block_scene(&Device::cpu(4 << 20), &cases[3].1, &options).unwrap();
     assert!(eq.blocking.forced_splits >= 1, "equal centroids must be split by count");
     assert!(eq.blocks().len() as u64 >= n / options.working_set.capacity(4 << 20));
 }
@@ -153,7 +154,7 @@ fn non_finite_and_degenerate_triangles_are_dropped_and_counted() {
     assert_eq!(s.dropped().degenerate, 2);
     assert_eq!(s.len_kept(), 2);
     compare("dropped", &s, 16 << 20);
-    let r = block_scene(&Device::Cpu, &s, &BlockOptions::default()).unwrap();
+    let r = block_scene(&Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), &s, &BlockOptions::default()).unwrap();
     let mut ids = r.ids.clone();
     ids.sort_unstable();
     assert_eq!(ids, vec![0, 5], "ids stay those of input order");
@@ -162,7 +163,6 @@ fn non_finite_and_degenerate_triangles_are_dropped_and_counted() {
 #[test]
 fn budget_below_minimum_is_an_error() {
     let soup = Soup::new(10, 1);
-    let e = block_scene(&Device::Cpu, &soup, &BlockOptions { gpu_budget: 1 << 20, ..Default::default() })
-        .unwrap_err();
+    let e = block_scene(&Device::cpu(1 << 20), &soup, &BlockOptions::default()).unwrap_err();
     assert!(e.to_string().contains("gpu budget"), "{e}");
 }

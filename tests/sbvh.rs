@@ -191,8 +191,9 @@ fn gpu_sbvh_refuses_a_block_beyond_one_binding() {
     };
     let (tris, ids) = load("good/dragon_vrip_res4.ply.gz");
     match mlbvh::builder::sbvh::build_gpu(&ctx, &tris, &ids, &SbvhOptions::default()) {
-        Err(mlbvh::Error::InvalidOption { name: "block size", what }) => {
-            assert!(what.contains("binding"), "{what}")
+        Err(e @ mlbvh::Error::BlockTooLarge { max_binding, .. }) => {
+            assert_eq!(max_binding, ctx.max_binding_bytes());
+            assert!(e.to_string().contains("binding"), "{e}")
         }
         other => panic!("expected a block-size error, got {:?}", other.map(|t| t.nodes.len())),
     }

@@ -4,10 +4,10 @@ mod common;
 
 use mlbvh::builder::blocks::{self, BoundarySource, CpuBoundaries, GpuBoundaries};
 use mlbvh::builder::morton::Quantizer;
-use mlbvh::builder::{bounds, morton};
-use mlbvh::gpu::{scan, sort};
+use mlbvh::builder::{GpuPlan, bounds, morton, sort};
+use mlbvh::gpu::{GpuContext, scan, sort as radix};
 use mlbvh::scene::synthetic::Soup;
-use mlbvh::{GpuOptions, TriangleSource};
+use mlbvh::{GpuOptions, NoProgress, TriangleSource};
 
 const SIZES: &[u64] = &[0, 1, 2, 3_001, 1 << 20];
 
@@ -51,15 +51,20 @@ fn stages_work_on_a_device_without_subgroups() {
     let keys = rand_u64(100_000, 4, 0x7fff_ffff_ffff_ffff);
     let vals: Vec<u32> = (0..100_000).collect();
     let (mut k, mut v) = (keys.clone(), vals.clone());
-    sort::cpu(&mut k, &mut v);
-    assert!(sort::gpu(&ctx, &keys, &vals).unwrap() == (k, v));
+    radix::cpu(&mut k, &mut v);
+    assert!(radix::gpu(&ctx, &keys, &vals).unwrap() == (k, v));
 }
 
-fn stages_match_cpu(ctx: &mlbvh::GpuContext) {
+/// The GPU bounds stage as the pipeline runs it.
+fn gpu_bounds(ctx: &GpuContext, source: &dyn TriangleSource) -> mlbvh::bvh::Aabb {
+    bounds::gpu(ctx, source, &GpuPlan::new(ctx), &NoProgress).unwrap()
+}
+
+fn stages_match_cpu(ctx: &GpuContext) {
     for &n in SIZES {
         let soup = Soup::new(n, 11);
         let b_cpu = bounds::cpu(&soup).unwrap();
-        let b_gpu = bounds::gpu(ctx, &soup).unwrap();
+        let b_gpu = gpu_bounds(ctx, &soup);
         assert_eq!(b_gpu.to_bits(), b_cpu.to_bits(), "bounds, n = {n}");
         let q = Quantizer::new(&b_cpu);
         let cpu = morton::cpu(&soup, &q).unwrap();
@@ -77,8 +82,8 @@ fn sort_matches_cpu() {
         let keys = rand_u64(n as usize, n + 1, 0x7fff_0000_0000_00ff);
         let vals: Vec<u32> = (0..n as u32).collect();
         let (mut k, mut v) = (keys.clone(), vals.clone());
-        sort::cpu(&mut k, &mut v);
-        let (gk, gv) = sort::gpu(&ctx, &keys, &vals).unwrap();
+        radix::cpu(&mut k, &mut v);
+        let (gk, gv) = radix::gpu(&ctx, &keys, &vals).unwrap();
         assert!(gk == k, "keys, n = {n}");
         assert!(gv == v, "values, n = {n}");
     }
@@ -120,12 +125,12 @@ fn chunked_beyond_one_binding_matches_cpu() {
     };
     let soup = Soup::new(200_000, 3);
     let b_cpu = bounds::cpu(&soup).unwrap();
-    assert_eq!(bounds::gpu(&ctx, &soup).unwrap().to_bits(), b_cpu.to_bits());
+    assert_eq!(gpu_bounds(&ctx, &soup).to_bits(), b_cpu.to_bits());
     let q = Quantizer::new(&b_cpu);
     assert!(morton::gpu(&ctx, &soup, &q).unwrap() == morton::cpu(&soup, &q).unwrap());
-    let options = mlbvh::builder::BlockOptions { gpu_budget: 8 << 20, ..Default::default() };
+    let options = mlbvh::builder::BlockOptions::default();
     let gpu = mlbvh::builder::block_scene(&mlbvh::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
-    let cpu = mlbvh::builder::block_scene(&mlbvh::Device::Cpu, &soup, &options).unwrap();
+    let cpu = mlbvh::builder::block_scene(&mlbvh::Device::cpu(8 << 20), &soup, &options).unwrap();
     assert!(gpu.segments > 1, "expected several sort segments, got {}", gpu.segments);
     assert!(gpu.keys == cpu.keys && gpu.ids == cpu.ids);
     assert_eq!(gpu.blocking, cpu.blocking);
@@ -153,7 +158,7 @@ fn beyond_a_real_128_mib_binding_matches_cpu() {
     }
     let scene = b.finish().unwrap();
     let b_cpu = bounds::cpu(&scene).unwrap();
-    assert_eq!(bounds::gpu(&ctx, &scene).unwrap().to_bits(), b_cpu.to_bits());
+    assert_eq!(gpu_bounds(&ctx, &scene).to_bits(), b_cpu.to_bits());
     let q = Quantizer::new(&b_cpu);
     assert!(morton::gpu(&ctx, &scene, &q).unwrap() == morton::cpu(&scene, &q).unwrap());
     drop(scene);
@@ -163,7 +168,7 @@ fn beyond_a_real_128_mib_binding_matches_cpu() {
     let vals: Vec<u32> = (0..n as u32).collect();
     let (gk, gv) = sort::gpu_segmented(&ctx, &keys, &vals).unwrap();
     let (mut k, mut v) = (keys, vals);
-    sort::cpu(&mut k, &mut v);
+    radix::cpu(&mut k, &mut v);
     assert!(gk == k && gv == v);
     assert!(ctx.budget().peak() <= 512 << 20);
 }
@@ -186,9 +191,9 @@ fn runs_on_a_callers_device() {
     )
     .unwrap();
     let soup = Soup::new(50_000, 8);
-    let options = mlbvh::builder::BlockOptions { gpu_budget: 16 << 20, ..Default::default() };
+    let options = mlbvh::builder::BlockOptions::default();
     let gpu = mlbvh::builder::block_scene(&mlbvh::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
-    let cpu = mlbvh::builder::block_scene(&mlbvh::Device::Cpu, &soup, &options).unwrap();
+    let cpu = mlbvh::builder::block_scene(&mlbvh::Device::cpu(16 << 20), &soup, &options).unwrap();
     assert_eq!(gpu.digest(), cpu.digest());
 }
 
@@ -199,7 +204,7 @@ fn over_budget_is_a_typed_error() {
     };
     let keys = vec![1u64; 1 << 20];
     let vals = vec![0u32; 1 << 20];
-    match sort::gpu(&ctx, &keys, &vals) {
+    match radix::gpu(&ctx, &keys, &vals) {
         Err(mlbvh::Error::Budget { budget, .. }) => assert_eq!(budget, 4 << 20),
         other => panic!("expected a budget error, got {other:?}"),
     }

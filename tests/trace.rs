@@ -8,7 +8,6 @@ mod common;
 
 use common::{build_temp, camera_rays, obvhs_hits, same_hits};
 use glam::Vec3;
-use mlbvh::builder::BlockOptions;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, agreement, random_rays};
@@ -39,10 +38,11 @@ fn cpu_tracer_agrees_with_obvhs_in_core_and_paging() {
         [("random", random_rays(200_000, lo, hi, 5)), ("camera", camera_rays(400, 400, lo, hi))]
     {
         let theirs = obvhs_hits(&scene, &rays);
-        let (hits, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default())
-            .unwrap()
-            .trace(&rays, Query::Closest)
-            .unwrap();
+        let (hits, stats) =
+            Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+                .unwrap()
+                .trace(&rays, Query::Closest)
+                .unwrap();
         let a = agreement(&hits, &theirs);
         assert!(a >= 0.9999, "{kind}: agreement {a}");
         assert!(stats.hits > 1000, "{kind}: {} hits", stats.hits);
@@ -50,13 +50,18 @@ fn cpu_tracer_agrees_with_obvhs_in_core_and_paging() {
         // A quarter of the file in RAM and small batches: blocks are read again.
         let file_bytes = f.header().file_len;
         let paged = TraceOptions { ram_budget: file_bytes / 4, batch: 20_000, ..Default::default() };
-        let (hits2, s2) = Tracer::new(&f, &Device::Cpu, paged).unwrap().trace(&rays, Query::Closest).unwrap();
+        let (hits2, s2) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), paged)
+            .unwrap()
+            .trace(&rays, Query::Closest)
+            .unwrap();
         assert!(hits2 == hits, "{kind}: paging changed the hits");
         assert!(s2.block_reads > blocks, "{kind}: {} reads of {blocks} blocks", s2.block_reads);
         assert!(s2.peak_ram_bytes <= file_bytes / 4, "{kind}: {} bytes in RAM", s2.peak_ram_bytes);
         // Any hit: occluded exactly when the closest-hit query hits.
-        let (any, _) =
-            Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Any).unwrap();
+        let (any, _) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+            .unwrap()
+            .trace(&rays, Query::Any)
+            .unwrap();
         assert!(
             any.iter().zip(&hits).all(|(a, c)| a.is_hit() == c.is_hit()),
             "{kind}: any-hit occlusion differs"
@@ -79,12 +84,19 @@ fn invalid_rays_are_counted_misses_and_budgets_are_checked() {
         Ray::new(Vec3::ZERO, Vec3::X, 2.0, 1.0),
     ];
     let rays = [good, bad[0], bad[1], bad[2]];
-    let (hits, stats) =
-        Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (hits, stats) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+        .unwrap()
+        .trace(&rays, Query::Closest)
+        .unwrap();
     assert_eq!(stats.invalid_rays, 3);
     assert!(hits[1..].iter().all(|h| *h == Hit::MISS));
-    let e =
-        Tracer::new(&f, &Device::Cpu, TraceOptions { ram_budget: 10, ..Default::default() }).err().unwrap();
+    let e = Tracer::new(
+        &f,
+        &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES),
+        TraceOptions { ram_budget: 10, ..Default::default() },
+    )
+    .err()
+    .unwrap();
     assert!(e.to_string().contains("RAM budget"), "{e}");
     let Some(gpu) = gpu_device(64 << 20) else { return };
     let (ghits, gs) =
@@ -116,8 +128,10 @@ fn subnormal_and_huge_directions_trace_alike_on_both_backends() {
         rays.push(Ray::new(r.origin(), d * 1e25, 0.0, f32::INFINITY)); // big but fine
         rays.push(Ray::new(r.origin(), d * 1e-35, 0.0, f32::INFINITY)); // small, normal: fine
     }
-    let (hits, stats) =
-        Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (hits, stats) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+        .unwrap()
+        .trace(&rays, Query::Closest)
+        .unwrap();
     assert!(hits.iter().all(|h| !h.is_hit() || h.t.is_finite()), "a hit at a non-finite t");
     assert_eq!(stats.invalid_rays, 2 * base.len() as u64);
     for (k, g) in hits.chunks(6).enumerate() {
@@ -147,9 +161,15 @@ fn batches_are_cut_where_their_records_pass_the_ram_budget() {
     let roomy = TraceOptions { ram_budget: 1 << 30, ..Default::default() };
     let tight = TraceOptions { ram_budget: largest, ..Default::default() };
     let cap = (16 << 20) / 16;
-    let (want, s1) = Tracer::new(&f, &Device::Cpu, roomy).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (want, s1) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), roomy)
+        .unwrap()
+        .trace(&rays, Query::Closest)
+        .unwrap();
     assert_eq!(s1.batches, 1);
-    let (hits, s2) = Tracer::new(&f, &Device::Cpu, tight).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (hits, s2) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), tight)
+        .unwrap()
+        .trace(&rays, Query::Closest)
+        .unwrap();
     assert!(hits == want, "cutting batches changed the hits");
     assert!(s2.records > cap + cap / 2, "too few records to test: {}", s2.records);
     assert!(
@@ -187,7 +207,7 @@ fn a_corrupt_block_is_an_error_naming_it_not_wrong_hits() {
     let f = MlbvhFile::open(&path).unwrap();
     let (lo, hi) = scene_box(&f);
     let rays = random_rays(20_000, lo, hi, 9);
-    let mut devices = vec![Device::Cpu];
+    let mut devices = vec![Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES)];
     devices.extend(gpu_device(64 << 20));
     for device in &devices {
         match Tracer::new(&f, device, TraceOptions::default()).unwrap().trace(&rays, Query::Closest) {
@@ -213,7 +233,10 @@ fn gpu_tracer_agrees_with_cpu_and_obvhs() {
     {
         let theirs = obvhs_hits(&scene, &rays);
         let opts = TraceOptions { ram_budget: f.header().file_len / 4, batch: 40_000, gpu_cache: 0 };
-        let (cpu, _) = Tracer::new(&f, &Device::Cpu, opts).unwrap().trace(&rays, Query::Closest).unwrap();
+        let (cpu, _) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), opts)
+            .unwrap()
+            .trace(&rays, Query::Closest)
+            .unwrap();
         let mut tracer = Tracer::new(&f, &gpu, opts).unwrap();
         let (hits, gs) = tracer.trace(&rays, Query::Closest).unwrap();
         let a = agreement(&hits, &theirs);
@@ -275,8 +298,10 @@ fn gpu_tracer_pages_each_block_once_a_batch_within_a_small_budget() {
     let (lo, hi) = scene_box(&f);
     let blocks = f.header().blocks as u64;
     let rays = random_rays(200_000, lo, hi, 23);
-    let (cpu, _) =
-        Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (cpu, _) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+        .unwrap()
+        .trace(&rays, Query::Closest)
+        .unwrap();
     let Some(gpu) = gpu_device(6 << 20) else { return };
     let mut tracer =
         Tracer::new(&f, &gpu, TraceOptions { ram_budget: f.header().file_len / 4, ..Default::default() })
@@ -308,12 +333,15 @@ fn gpu_tracer_pages_each_block_once_a_batch_within_a_small_budget() {
     assert_eq!(again, cpu);
     // The bunny as one 5.9 MB block cannot trace within 4 MiB.
     let out = std::env::temp_dir().join(format!("mlbvh-trace-{}-oneblock.mlbvh", std::process::id()));
-    let one = BuildOptions {
-        blocks: BlockOptions { gpu_budget: 64 << 20, ..Default::default() },
-        ..Default::default()
-    };
-    build_file(&Device::Cpu, &Scene::load(common::data("good/bunny.obj")).unwrap(), &one, &out, &NoProgress)
-        .unwrap();
+    let one = BuildOptions::default();
+    build_file(
+        &Device::cpu(64 << 20),
+        &Scene::load(common::data("good/bunny.obj")).unwrap(),
+        &one,
+        &out,
+        &NoProgress,
+    )
+    .unwrap();
     let big = MlbvhFile::open(&out).unwrap();
     assert!(big.blocks()[0].length > 4 << 20);
     let tiny = gpu_device(4 << 20).unwrap();
@@ -406,7 +434,7 @@ fn gpu_tracer_traces_caller_buffers_without_a_host_round_trip() {
     assert!(e.to_string().contains("ray buffer holds"), "{e}");
     let e = tracer.trace_buffers(&rays_buf, &read, 10, Query::Closest).unwrap_err();
     assert!(e.to_string().contains("STORAGE"), "{e}");
-    let e = Tracer::new(&f, &Device::Cpu, opts)
+    let e = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), opts)
         .unwrap()
         .trace_buffers(&rays_buf, &hits_buf, 10, Query::Closest)
         .unwrap_err();
@@ -526,7 +554,7 @@ fn tracing_reports_progress_up_to_every_ray() {
     let f = build(&Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap(), "progress");
     let (lo, hi) = scene_box(&f);
     let rays = random_rays(30_000, lo, hi, 43);
-    let mut devices = vec![Device::Cpu];
+    let mut devices = vec![Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES)];
     devices.extend(gpu_device(64 << 20));
     for device in &devices {
         let seen = Seen(Default::default());
@@ -558,8 +586,10 @@ fn gpu_batches_fit_one_binding() {
     let f = build(&Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap(), "binding");
     let (lo, hi) = scene_box(&f);
     let rays = random_rays(100_000, lo, hi, 47);
-    let (cpu, _) =
-        Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
+    let (cpu, _) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+        .unwrap()
+        .trace(&rays, Query::Closest)
+        .unwrap();
     let (hits, s) =
         Tracer::new(&f, &gpu, TraceOptions::default()).unwrap().trace(&rays, Query::Closest).unwrap();
     assert!(s.batches >= 4, "{} batches", s.batches);

@@ -14,7 +14,6 @@ mod common;
 
 use common::XorShift as Rng;
 use glam::Vec3;
-use mlbvh::builder::BlockOptions;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, ray_triangle};
@@ -219,18 +218,14 @@ fn scene_of(mesh: &Mesh) -> mlbvh::Scene {
     b.finish().unwrap()
 }
 
-fn build(mesh: &Mesh, name: &str, budget: u64, on: &Device) -> MlbvhFile {
+fn build(mesh: &Mesh, name: &str, on: &Device) -> MlbvhFile {
     let scene = scene_of(mesh);
     let out = std::env::temp_dir().join(format!(
         "mlbvh-watertight-{}-{name}-{}.mlbvh",
         std::process::id(),
         on.name()
     ));
-    let options = BuildOptions {
-        blocks: BlockOptions { gpu_budget: budget, ..Default::default() },
-        ..Default::default()
-    };
-    build_file(on, &scene, &options, &out, &NoProgress).unwrap();
+    build_file(on, &scene, &BuildOptions::default(), &out, &NoProgress).unwrap();
     let f = MlbvhFile::open(&out).unwrap();
     std::fs::remove_file(&out).ok();
     f
@@ -240,14 +235,15 @@ fn build(mesh: &Mesh, name: &str, budget: u64, on: &Device) -> MlbvhFile {
 /// asserts every ray hits and the backends agree bit for bit.
 fn check(mesh: &Mesh, rays: &[Ray], name: &str, budget: u64) {
     let gpu = device(64 << 20);
-    let mut builders = vec![Device::Cpu];
+    let mut builders = vec![Device::cpu(budget)];
     builders.extend(device(budget));
     for on in &builders {
-        let f = build(mesh, name, budget, on);
-        let (cpu, stats) = Tracer::new(&f, &Device::Cpu, TraceOptions::default())
-            .unwrap()
-            .trace(rays, Query::Closest)
-            .unwrap();
+        let f = build(mesh, name, on);
+        let (cpu, stats) =
+            Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+                .unwrap()
+                .trace(rays, Query::Closest)
+                .unwrap();
         let escaped: Vec<usize> = (0..rays.len()).filter(|&i| !cpu[i].is_hit()).collect();
         // Whether the intersection alone would have caught each escape.
         let caught = escaped
@@ -283,8 +279,10 @@ fn check(mesh: &Mesh, rays: &[Ray], name: &str, budget: u64) {
             let wrong = (0..rays.len()).filter(|&i| cpu[i] != brute_force(mesh, &rays[i])).count();
             assert_eq!(wrong, 0, "{name}: {wrong} closest hits differ from the brute force's");
         }
-        let (any, _) =
-            Tracer::new(&f, &Device::Cpu, TraceOptions::default()).unwrap().trace(rays, Query::Any).unwrap();
+        let (any, _) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), TraceOptions::default())
+            .unwrap()
+            .trace(rays, Query::Any)
+            .unwrap();
         assert!(any.iter().all(Hit::is_hit), "{name}: an any-hit ray escaped");
         if let Some(g) = &gpu {
             let (hits, _) =
@@ -385,10 +383,10 @@ fn check_clipped_boxes(f: &MlbvhFile) -> usize {
 
 #[test]
 fn clipped_reference_boxes_cover_their_triangles() {
-    let mut built = vec![Device::Cpu];
+    let mut built = vec![Device::cpu(64 << 20)];
     built.extend(device(64 << 20));
     for on in &built {
-        let f = build(&cube_around_sphere(), "clip", 64 << 20, on);
+        let f = build(&cube_around_sphere(), "clip", on);
         let n = check_clipped_boxes(&f);
         let dragon = mlbvh::Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
         let out = std::env::temp_dir().join(format!(

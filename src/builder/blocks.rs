@@ -25,7 +25,9 @@
 //!
 //! **Working set.** [`WorkingSet`] is the GPU memory the next stage, the
 //! per-block SBVH (`builder::sbvh::build_gpu`), allocates for a block of n
-//! triangles with a split budget of 1.3 (r = 1.3 n references at most):
+//! triangles with a split budget of 1.3 (r = 1.3 n references at most).
+//! `sbvh.rs` declares those buffers once; the rate here is derived from
+//! that declaration ([`sbvh::gpu_bytes_per_triangle`]):
 //! - the triangles in leaf-row layout: 48 B each;
 //! - references (box + triangle + task, 32 B) double-buffered by level: 64 B
 //!   per reference; the references of finished leaves: 32 B;
@@ -38,11 +40,21 @@
 //! plus the readback staging buffer (1/16 of the budget, 64 KiB to 4 MiB)
 //! and 64 KiB of parameters. A 16 MiB budget holds blocks of up to 30,121
 //! triangles. Whatever the budget, a block holds at most 716,975 triangles,
-//! so that the SBVH's largest buffer fits one 128 MiB binding. The estimate is an upper bound: the build charges what it
-//! really allocates to the same budget and fails, rather than overrun it.
+//! so that the SBVH's largest buffer fits one 128 MiB binding. The estimate
+//! is an upper bound: the build charges what it really allocates to the
+//! same budget and fails, rather than overrun it.
 
+use super::sbvh::{self, SbvhOptions};
 use crate::error::Result;
 use crate::gpu::{GpuBuffer, GpuContext, scan};
+
+/// Bytes of a block's working set that do not grow with it (the SBVH's
+/// parameters and counters), beside the readback staging buffer.
+const FIXED_BYTES: u64 = 64 << 10;
+const _: () = assert!(sbvh::GPU_FIXED_BYTES <= FIXED_BYTES);
+
+/// The storage binding every block's SBVH must fit, whatever the adapter.
+const BINDING_BYTES: u64 = 128 << 20;
 
 /// GPU bytes of building one block, as a function of its triangle count
 /// (see the module doc): `fixed_bytes + staging(budget) + n ×
@@ -60,16 +72,22 @@ pub struct WorkingSet {
 }
 
 impl Default for WorkingSet {
+    /// The working set of the default SBVH options.
     fn default() -> Self {
-        WorkingSet {
-            fixed_bytes: 64 << 10,
-            bytes_per_triangle: 520,
-            max_triangles: crate::builder::sbvh::max_block_triangles(128 << 20, &Default::default()),
-        }
+        WorkingSet::of_sbvh(&SbvhOptions::default())
     }
 }
 
 impl WorkingSet {
+    /// The working set of `sbvh::build_gpu` with `opt`, from the SBVH's
+    /// own declaration of its buffers.
+    pub fn of_sbvh(opt: &SbvhOptions) -> WorkingSet {
+        WorkingSet {
+            fixed_bytes: FIXED_BYTES,
+            bytes_per_triangle: sbvh::gpu_bytes_per_triangle(opt),
+            max_triangles: sbvh::max_block_triangles(BINDING_BYTES, opt),
+        }
+    }
     /// Estimated bytes of building a block of `triangles` under `budget`.
     pub fn bytes(&self, triangles: u64, budget: u64) -> u64 {
         (self.fixed_bytes + crate::gpu::staging_bytes_for(budget))
@@ -275,6 +293,18 @@ fn fits(n: u64, boundaries: &[Boundary], level: u32, cap: u64) -> bool {
     n - prev <= cap
 }
 
+/// CPU twin of the stage: cuts the sorted `keys` into blocks of at most
+/// `cap` triangles.
+pub fn cpu(keys: &[u64], cap: u64) -> Result<Blocking> {
+    plan(keys.len() as u64, &mut CpuBoundaries(keys), cap)
+}
+
+/// GPU stage: the same blocking, its levels and boundaries from
+/// `shaders/blocks.wgsl`.
+pub fn gpu(ctx: &GpuContext, keys: &[u64], cap: u64) -> Result<Blocking> {
+    plan(keys.len() as u64, &mut GpuBoundaries { ctx, keys }, cap)
+}
+
 /// Cuts `n` sorted triangles into blocks of at most `cap` triangles.
 pub fn plan(n: u64, src: &mut dyn BoundarySource, cap: u64) -> Result<Blocking> {
     let cap = cap.max(1);
@@ -427,12 +457,15 @@ mod tests {
         assert_eq!(w.capacity(16 << 20), 30_121);
         assert!(w.bytes(30_121, 16 << 20) <= 16 << 20);
         assert!(w.bytes(30_122, 16 << 20) > 16 << 20);
-        // The estimate covers what the SBVH really allocates.
-        let o = crate::builder::sbvh::SbvhOptions::default();
-        assert!(
-            crate::builder::sbvh::gpu_bytes(30_121, &o) + crate::gpu::staging_bytes_for(16 << 20)
-                <= w.bytes(30_121, 16 << 20)
-        );
+        assert_eq!((w.fixed_bytes, w.bytes_per_triangle), (64 << 10, 520));
+        // The estimate covers what the SBVH really allocates, at any size.
+        let o = SbvhOptions::default();
+        for n in (0..=w.max_triangles).step_by(997).chain([30_121, w.max_triangles]) {
+            assert!(
+                sbvh::gpu_bytes(n, &o) + crate::gpu::staging_bytes_for(16 << 20) <= w.bytes(n, 16 << 20),
+                "n = {n}"
+            );
+        }
         // Large budgets: blocks stop where the SBVH's buffers reach one binding.
         let big = w.capacity(4 << 30);
         assert_eq!(big, w.max_triangles);

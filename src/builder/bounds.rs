@@ -1,37 +1,23 @@
 //! Stage 1 (paper §2.1): bounds of the triangle centroids, which the Morton
 //! codes are quantised in. GPU: `shaders/bounds.wgsl`; CPU twin below.
 //! Min and max are exact and order-independent, so both agree bit for bit.
+//!
+//! The box is a [`bvh::Aabb`](crate::bvh::Aabb), the crate's one box type.
+//! The reductions start from [`EMPTY`] rather than `Aabb::EMPTY`: WGSL has
+//! no infinity literal, so `bounds.wgsl` starts from `±F32_MAX`, and the
+//! CPU twin does the same so that even an empty scene gives equal bits.
 
+use super::GpuPlan;
+use crate::bvh::Aabb;
 use crate::error::Result;
 use crate::gpu::{GpuBuffer, GpuContext};
+use crate::progress::Progress;
 use crate::scene::{Triangle, TriangleSource};
 use glam::Vec3;
 
-/// An axis-aligned box. The empty box has `min = +MAX`, `max = -MAX`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Bounds {
-    pub min: Vec3,
-    pub max: Vec3,
-}
-
-impl Bounds {
-    pub const EMPTY: Bounds = Bounds { min: Vec3::splat(f32::MAX), max: Vec3::splat(-f32::MAX) };
-    pub fn is_empty(&self) -> bool {
-        self.min.cmpgt(self.max).any()
-    }
-    pub fn grow(&mut self, p: Vec3) {
-        self.min = self.min.min(p);
-        self.max = self.max.max(p);
-    }
-    pub fn union(&self, o: &Bounds) -> Bounds {
-        Bounds { min: self.min.min(o.min), max: self.max.max(o.max) }
-    }
-    /// The six floats as bits, for exact comparison.
-    pub fn to_bits(&self) -> [u32; 6] {
-        let (a, b) = (self.min.to_array(), self.max.to_array());
-        [a[0], a[1], a[2], b[0], b[1], b[2]].map(f32::to_bits)
-    }
-}
+/// The empty box the centroid reductions start from: `min = +f32::MAX`,
+/// `max = -f32::MAX` (see the module doc). Empty by [`Aabb::is_empty`].
+pub const EMPTY: Aabb = Aabb { min: Vec3::splat(f32::MAX), max: Vec3::splat(-f32::MAX) };
 
 /// The centroid mlbvh uses for a triangle: its AABB centre, clamped to
 /// finite, with magnitudes below `f32::MIN_POSITIVE` flushed to +0 (a GPU
@@ -46,12 +32,10 @@ pub fn centroid(t: &Triangle) -> Vec3 {
 }
 
 /// CPU twin: centroid bounds of every triangle of `source`.
-pub fn cpu(source: &dyn TriangleSource) -> Result<Bounds> {
-    let mut b = Bounds::EMPTY;
+pub fn cpu(source: &dyn TriangleSource) -> Result<Aabb> {
+    let mut b = EMPTY;
     source.for_each_chunk(&mut |chunk| {
-        for t in chunk.triangles {
-            b.grow(centroid(t));
-        }
+        b = chunk.triangles.iter().fold(b, |b, t| b.grow(centroid(t)));
         Ok(())
     })?;
     Ok(b)
@@ -69,18 +53,20 @@ struct Params {
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 
+/// GPU bytes the stage holds beside its uploads: the accumulator's.
+pub(crate) const GPU_BYTES: u64 = GROUPS as u64 * 32 + 32;
+
 /// GPU accumulator: the result buffer carries over between chunks.
-pub(crate) struct GpuBounds {
+struct GpuBounds {
     partials: GpuBuffer,
     result: GpuBuffer,
 }
 
 impl GpuBounds {
-    pub(crate) const BYTES: u64 = GROUPS as u64 * 32 + 32;
-
-    pub(crate) fn new(ctx: &GpuContext) -> Result<Self> {
+    fn new(ctx: &GpuContext) -> Result<Self> {
+        // Two vec4 a workgroup, and the running result (32 B).
         let partials = ctx.buffer("bounds", GROUPS as u64 * 32)?;
-        let e = Bounds::EMPTY;
+        let e = EMPTY;
         let init: [f32; 8] = [e.min.x, e.min.y, e.min.z, 0.0, e.max.x, e.max.y, e.max.z, 0.0];
         let result = ctx.buffer("bounds", 32)?;
         ctx.write("bounds", &result, 0, bytemuck::cast_slice(&init))?;
@@ -88,7 +74,7 @@ impl GpuBounds {
     }
 
     /// Folds `count` triangles in `tris` into the running bounds.
-    pub(crate) fn add(&self, ctx: &GpuContext, tris: &GpuBuffer, count: u64) -> Result<()> {
+    fn add(&self, ctx: &GpuContext, tris: &GpuBuffer, count: u64) -> Result<()> {
         if count == 0 {
             return Ok(());
         }
@@ -101,21 +87,29 @@ impl GpuBounds {
         ctx.run("bounds", enc)
     }
 
-    pub(crate) fn finish(self, ctx: &GpuContext) -> Result<Bounds> {
+    fn finish(self, ctx: &GpuContext) -> Result<Aabb> {
         let r: Vec<f32> = ctx.read_pod("bounds", &self.result, 8)?;
-        Ok(Bounds { min: Vec3::new(r[0], r[1], r[2]), max: Vec3::new(r[4], r[5], r[6]) })
+        Ok(Aabb { min: Vec3::new(r[0], r[1], r[2]), max: Vec3::new(r[4], r[5], r[6]) })
     }
 }
 
-/// GPU stage on host triangles (tests and tools): uploads in chunks of at
-/// most one binding.
-pub fn gpu(ctx: &GpuContext, source: &dyn TriangleSource) -> Result<Bounds> {
+/// GPU stage: centroid bounds of every triangle of `source`, uploaded
+/// `plan.upload` triangles at a time.
+pub fn gpu(
+    ctx: &GpuContext,
+    source: &dyn TriangleSource,
+    plan: &GpuPlan,
+    progress: &dyn Progress,
+) -> Result<Aabb> {
     let acc = GpuBounds::new(ctx)?;
-    let per = (ctx.max_binding_bytes() / 36).max(1) as usize;
+    let total = source.len();
+    let mut done = 0u64;
     source.for_each_chunk(&mut |chunk| {
-        for part in chunk.triangles.chunks(per) {
+        for part in chunk.triangles.chunks(plan.upload as usize) {
             let buf = ctx.upload("bounds", bytemuck::cast_slice(part))?;
             acc.add(ctx, &buf, part.len() as u64)?;
+            done += part.len() as u64;
+            progress.update("bounds", done, total);
         }
         Ok(())
     })?;

@@ -1,15 +1,16 @@
-//! The whole build (paper Algorithm 2): blocking, one SBVH per block
-//! streamed to the file by a writer thread while the next block builds,
-//! the top-level LBVH over the block roots, and the atomic commit.
+//! The whole build (paper Algorithm 2): blocking, the blocks' triangles
+//! distributed, one SBVH per block streamed to the file by a writer thread
+//! while the next block builds, the top-level LBVH over the block roots,
+//! and the atomic commit.
 
 use super::sbvh::{self, SbvhOptions};
-use super::{BlockOptions, block_scene_with, top};
+use super::{BlockOptions, block_scene_with, distribute, top};
 use crate::bvh::{self, Aabb};
 use crate::device::Device;
 use crate::error::{Error, Result};
 use crate::format::{self, Header, Writer};
 use crate::progress::Progress;
-use crate::scene::{Triangle, TriangleSource};
+use crate::scene::TriangleSource;
 use std::path::Path;
 use std::time::Instant;
 
@@ -58,7 +59,8 @@ pub struct BuildSeconds {
 /// use mlbvh::Device; use mlbvh::builder::file::{build_file, BuildOptions};
 /// let scene = mlbvh::scene::synthetic::Soup::new(20_000, 3);
 /// let out = std::env::temp_dir().join("doc-example.mlbvh");
-/// let report = build_file(&Device::Cpu, &scene, &BuildOptions::default(), &out, &mlbvh::NoProgress)?;
+/// // Blocks sized for a 64 MiB GPU, built on the CPU.
+/// let report = build_file(&Device::cpu(64 << 20), &scene, &BuildOptions::default(), &out, &mlbvh::NoProgress)?;
 /// assert_eq!(report.triangles, 20_000);
 /// mlbvh::format::MlbvhFile::open(&out)?.verify()?;
 /// # std::fs::remove_file(out).ok();
@@ -105,29 +107,9 @@ pub fn build_file(
         ..Default::default()
     };
 
-    // Each block's triangles, in id order, from one pass over the source.
     let t = Instant::now();
     let nblocks = blocked.blocks().len();
-    let max_id = blocked.ids.iter().copied().max().unwrap_or(0) as usize;
-    let mut block_of = vec![u32::MAX; max_id + 1];
-    for b in 0..nblocks {
-        for &id in blocked.block_ids(b) {
-            block_of[id as usize] = b as u32;
-        }
-    }
-    let mut tris: Vec<Vec<Triangle>> =
-        blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
-    let mut ids: Vec<Vec<u32>> =
-        blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
-    source.for_each_chunk(&mut |c| {
-        for (t, &id) in c.triangles.iter().zip(c.ids) {
-            let b = block_of[id as usize] as usize;
-            tris[b].push(*t);
-            ids[b].push(id);
-        }
-        Ok(())
-    })?;
-    drop(block_of);
+    let distribute::Distributed { mut tris, ids, max_id } = distribute::run(&blocked, source)?;
     s.distribute = t.elapsed().as_secs_f64();
 
     // Build block k while the writer thread writes block k-1.
@@ -150,10 +132,7 @@ pub fn build_file(
         });
         for b in 0..nblocks {
             let tb = Instant::now();
-            let tree = match device {
-                Device::Gpu(ctx) => sbvh::build_gpu(ctx, &tris[b], &ids[b], o)?,
-                Device::Cpu => sbvh::build_cpu(&tris[b], &ids[b], o),
-            };
+            let tree = sbvh::build(device, &tris[b], &ids[b], o)?;
             build_secs += tb.elapsed().as_secs_f64();
             roots.push(tree.nodes.first().map_or(Aabb::EMPTY, |n| n.aabb()));
             sums.push(bvh::sah_sums(&tree.nodes));
@@ -166,7 +145,10 @@ pub fn build_file(
             }
         }
         drop(tx);
-        w.join().map_err(|_| Error::io(out, std::io::Error::other("writer thread panicked")))?
+        w.join().map_err(|_| Error::Internal {
+            stage: "write",
+            what: format!("{}: the writer thread panicked", out.display()),
+        })?
     });
     let (writer, write_secs) = written?;
     s.sbvh = build_secs;
@@ -174,10 +156,7 @@ pub fn build_file(
     s.build_write = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let top_nodes = match device {
-        Device::Gpu(ctx) => top::build_gpu(ctx, &roots)?,
-        Device::Cpu => top::build_cpu(&roots),
-    };
+    let top_nodes = top::build(device, &roots)?;
     s.top = t.elapsed().as_secs_f64();
     let sah = format::mlbvh_sah(&top_nodes, &sums);
     let scene = top_nodes.first().map_or(Aabb::EMPTY, |n| n.aabb());
@@ -190,7 +169,7 @@ pub fn build_file(
         sah,
         leaf_size: o.max_leaf,
         split_budget: o.split_budget,
-        gpu_budget: options.blocks.gpu_budget,
+        gpu_budget: device.budget(),
         ..bytemuck::Zeroable::zeroed()
     };
     let file_bytes = writer.finish(&top_nodes, header)?;

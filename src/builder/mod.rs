@@ -1,44 +1,41 @@
-//! The build stages of the paper, in the order the data flows:
-//! [`bounds`] → [`morton`] → sort ([`crate::gpu::sort`]) → [`blocks`].
+//! The build stages of the paper, one file each, in the order the data
+//! flows: [`bounds`] → [`morton`] → [`sort`] → [`blocks`] → [`distribute`]
+//! → [`sbvh`] → [`top`], and [`mod@file`], the whole build into a `.mlbvh`.
+//! Each stage's file holds its GPU host code, its CPU twin and its
+//! parameters; this module only sequences the first four.
 //!
-//! [`block_scene`] runs them on the chosen [`Backend`](crate::Backend) and returns the
-//! [`Blocked`] scene: triangle ids in Morton order cut into blocks.
-//! On the GPU every buffer stays within [`BlockOptions::gpu_budget`]:
-//! scenes whose keys exceed one binding or the budget are sorted in
-//! segments on the GPU and merged on the host.
+//! [`block_scene`] runs them on the chosen [`Device`] and returns the
+//! [`Blocked`] scene: triangle ids in Morton order cut into blocks sized
+//! for the device's budget ([`Device::budget`]). On the GPU every buffer
+//! stays within that budget: scenes whose keys exceed one binding or the
+//! budget are sorted in segments on the GPU and merged on the host.
 
 pub mod blocks;
 pub mod bounds;
+pub mod distribute;
 pub mod file;
 pub mod morton;
 pub mod sbvh;
+pub mod sort;
 pub mod top;
 
+use crate::bvh::Aabb;
 use crate::device::Device;
-use crate::error::{Error, Result};
-use crate::gpu::budget::MIN_BUDGET_BYTES;
-use crate::gpu::{GpuContext, sort};
+use crate::error::Result;
+use crate::gpu::GpuContext;
+use crate::gpu::budget::check_limit;
 use crate::progress::{NoProgress, Progress};
 use crate::scene::TriangleSource;
-use blocks::{Block, Blocking, CpuBoundaries, GpuBoundaries, WorkingSet};
-use bounds::Bounds;
+use blocks::{Block, Blocking, WorkingSet};
 use morton::Quantizer;
 use std::time::Instant;
 
-/// Options of [`block_scene`].
-#[derive(Clone, Copy, Debug)]
+/// Options of [`block_scene`]. The budget is the device's
+/// ([`Device::budget`]).
+#[derive(Clone, Copy, Debug, Default)]
 pub struct BlockOptions {
-    /// GPU memory budget in bytes: the cap on what mlbvh allocates at once,
-    /// and what each block's build working set must fit.
-    pub gpu_budget: u64,
     /// Estimate of a block's build working set.
     pub working_set: WorkingSet,
-}
-
-impl Default for BlockOptions {
-    fn default() -> Self {
-        BlockOptions { gpu_budget: 256 << 20, working_set: WorkingSet::default() }
-    }
 }
 
 /// Seconds per stage.
@@ -54,7 +51,7 @@ pub struct StageSeconds {
 #[derive(Clone, Debug)]
 pub struct Blocked {
     /// Centroid bounds.
-    pub bounds: Bounds,
+    pub bounds: Aabb,
     /// Morton codes in sorted order.
     pub keys: Vec<u64>,
     /// Triangle ids in sorted order; block `b` is `ids[b.start..][..b.len]`.
@@ -105,12 +102,13 @@ impl Fnv {
     }
 }
 
-/// Runs bounds, Morton codes, sort and blocking on `device`.
+/// Runs bounds, Morton codes, sort and blocking on `device`, with blocks
+/// sized for its budget.
 ///
 /// ```
 /// use mlbvh::Device; use mlbvh::builder::{block_scene, BlockOptions};
 /// let scene = mlbvh::scene::synthetic::Soup::new(10_000, 1);
-/// let blocked = block_scene(&Device::Cpu, &scene, &BlockOptions { gpu_budget: 4 << 20, ..Default::default() })?;
+/// let blocked = block_scene(&Device::cpu(4 << 20), &scene, &BlockOptions::default())?;
 /// assert_eq!(blocked.ids.len(), 10_000);
 /// assert!(blocked.blocks().len() >= 1);
 /// # Ok::<(), mlbvh::Error>(())
@@ -126,15 +124,12 @@ pub fn block_scene_with(
     options: &BlockOptions,
     progress: &dyn Progress,
 ) -> Result<Blocked> {
-    if options.gpu_budget < MIN_BUDGET_BYTES {
-        return Err(Error::InvalidOption {
-            name: "gpu budget",
-            what: format!("{} bytes is below the minimum of {MIN_BUDGET_BYTES} bytes", options.gpu_budget),
-        });
-    }
-    let cap = options.working_set.capacity(options.gpu_budget);
+    // A GPU context checked its budget when it was made; the CPU device's
+    // is checked here, by the same rule.
+    check_limit(device.budget())?;
+    let cap = options.working_set.capacity(device.budget());
     match device {
-        Device::Cpu => block_cpu(source, cap, progress),
+        Device::Cpu { .. } => block_cpu(source, cap, progress),
         Device::Gpu(ctx) => block_gpu(ctx, source, cap, progress),
     }
 }
@@ -156,7 +151,7 @@ fn block_cpu(source: &dyn TriangleSource, cap: u64, progress: &dyn Progress) -> 
     s.sort = t.elapsed().as_secs_f64();
     let t = Instant::now();
     progress.update("blocking", 0, n);
-    let blocking = blocks::plan(keys.len() as u64, &mut CpuBoundaries(&keys), cap)?;
+    let blocking = blocks::cpu(&keys, cap)?;
     progress.update("blocking", n, n);
     s.blocking = t.elapsed().as_secs_f64();
     Ok(Blocked { bounds, keys, ids, blocking, segments: 1, seconds: s, peak_gpu_bytes: 0 })
@@ -171,9 +166,10 @@ pub struct GpuPlan {
 }
 
 impl GpuPlan {
+    /// The plan for `ctx`'s budget and bindings.
     pub fn new(ctx: &GpuContext) -> GpuPlan {
         let budget = ctx.budget().limit();
-        let fixed = ctx.staging_bytes() + bounds::GpuBounds::BYTES + (64 << 10);
+        let fixed = ctx.staging_bytes() + bounds::GPU_BYTES + (64 << 10);
         // Triangles (36 B) and ids (4 B) of one upload: an eighth of the budget.
         let upload = (budget / 8 / 40)
             .min(ctx.max_binding_bytes() / 36)
@@ -193,81 +189,27 @@ fn block_gpu(
     budget.reset_peak();
     let plan = GpuPlan::new(ctx);
     let mut s = StageSeconds::default();
-
     let t = Instant::now();
-    let acc = bounds::GpuBounds::new(ctx)?;
-    let total = source.len();
-    let mut done = 0u64;
-    source.for_each_chunk(&mut |chunk| {
-        for part in chunk.triangles.chunks(plan.upload as usize) {
-            let buf = ctx.upload("bounds", bytemuck::cast_slice(part))?;
-            acc.add(ctx, &buf, part.len() as u64)?;
-            done += part.len() as u64;
-            progress.update("bounds", done, total);
-        }
-        Ok(())
-    })?;
-    let bounds = acc.finish(ctx)?;
+    let bounds = bounds::gpu(ctx, source, &plan, progress)?;
     s.bounds = t.elapsed().as_secs_f64();
-    let q = Quantizer::new(&bounds);
-
-    // Segments: codes for `plan.segment` triangles at a time go straight
-    // into the segment's key buffers, are sorted there and read back.
-    let mut segments: Vec<(Vec<u64>, Vec<u32>)> = Vec::new();
-    let mut seg: Option<(crate::gpu::GpuBuffer, crate::gpu::GpuBuffer, u64)> = None;
-    let mut flush = |seg: &mut Option<(crate::gpu::GpuBuffer, crate::gpu::GpuBuffer, u64)>,
-                     s: &mut StageSeconds|
-     -> Result<()> {
-        if let Some((kb, vb, n)) = seg.take() {
-            let t = Instant::now();
-            let (kb, vb) = sort::record_sort(ctx, kb, vb, n)?;
-            let keys = ctx.read_pod::<u64>("sort", &kb, n as usize)?;
-            let vals = ctx.read_pod::<u32>("sort", &vb, n as usize)?;
-            segments.push((keys, vals));
-            s.sort += t.elapsed().as_secs_f64();
-            progress.update("sort", segments.iter().map(|s| s.0.len() as u64).sum(), total);
-        }
-        Ok(())
-    };
-    let mut done = 0u64;
-    progress.update("morton", 0, total);
-    source.for_each_chunk(&mut |chunk| {
-        let mut off = 0usize;
-        while off < chunk.triangles.len() {
-            if seg.is_none() {
-                let n = plan.segment.min(total - done);
-                seg = Some((ctx.buffer("sort", n * 8)?, ctx.buffer("sort", n * 4)?, n));
-            }
-            let (kb, vb, n) = seg.as_ref().expect("segment allocated");
-            let filled = done % plan.segment;
-            let take = (chunk.triangles.len() - off).min((n - filled) as usize).min(plan.upload as usize);
-            let t = Instant::now();
-            let tb = ctx.upload("morton", bytemuck::cast_slice(&chunk.triangles[off..off + take]))?;
-            let ib = ctx.upload("morton", bytemuck::cast_slice(&chunk.ids[off..off + take]))?;
-            let mut keep = Vec::new();
-            let mut enc = ctx.encoder();
-            morton::record(ctx, &mut enc, &q, &tb, &ib, take as u64, kb, vb, filled, &mut keep)?;
-            ctx.run("morton", enc)?;
-            s.morton += t.elapsed().as_secs_f64();
-            off += take;
-            done += take as u64;
-            progress.update("morton", done, total);
-            if filled + take as u64 == *n {
-                flush(&mut seg, &mut s)?;
-            }
-        }
-        Ok(())
-    })?;
-    flush(&mut seg, &mut s)?;
+    let mut segments = sort::Segments::new(ctx, plan.segment, source.len(), progress);
+    s.morton = morton::gpu_into(ctx, source, &Quantizer::new(&bounds), &plan, &mut segments, progress)?;
+    let sorted = segments.finish()?;
+    s.sort = sorted.seconds;
+    let (keys, ids) = (sorted.keys, sorted.ids);
     let t = Instant::now();
-    let nseg = segments.len().max(1);
-    let (keys, ids) = if segments.is_empty() { (Vec::new(), Vec::new()) } else { sort::merge(segments) };
-    s.sort += t.elapsed().as_secs_f64();
-
-    let t = Instant::now();
+    let total = source.len();
     progress.update("blocking", 0, total);
-    let blocking = blocks::plan(keys.len() as u64, &mut GpuBoundaries { ctx, keys: &keys }, cap)?;
+    let blocking = blocks::gpu(ctx, &keys, cap)?;
     progress.update("blocking", total, total);
     s.blocking = t.elapsed().as_secs_f64();
-    Ok(Blocked { bounds, keys, ids, blocking, segments: nseg, seconds: s, peak_gpu_bytes: budget.peak() })
+    Ok(Blocked {
+        bounds,
+        keys,
+        ids,
+        blocking,
+        segments: sorted.segments,
+        seconds: s,
+        peak_gpu_bytes: budget.peak(),
+    })
 }

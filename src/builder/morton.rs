@@ -16,11 +16,16 @@
 //! cannot overflow; a flat axis gets `scale = 0`. Written as `(a - b) * s`,
 //! the expression leaves no room for an FMA contraction to change bits.
 
-use super::bounds::{Bounds, centroid};
+use super::GpuPlan;
+use super::bounds::centroid;
+use super::sort::Segments;
+use crate::bvh::Aabb;
 use crate::error::Result;
 use crate::gpu::{GpuBuffer, GpuContext};
+use crate::progress::Progress;
 use crate::scene::TriangleSource;
 use glam::Vec3;
+use std::time::Instant;
 
 /// Bits of a code per axis.
 pub const AXIS_BITS: u32 = 21;
@@ -36,7 +41,7 @@ pub struct Quantizer {
 }
 
 impl Quantizer {
-    pub fn new(b: &Bounds) -> Quantizer {
+    pub fn new(b: &Aabb) -> Quantizer {
         if b.is_empty() {
             return Quantizer { pre: 1.0, lo: Vec3::ZERO, scale: Vec3::ZERO };
         }
@@ -131,8 +136,48 @@ pub(crate) fn record(
     Ok(())
 }
 
+/// GPU stage in the pipeline: codes for every triangle of `source`,
+/// uploaded `plan.upload` triangles at a time and written straight into
+/// the sort's open segment. Returns the seconds it took.
+pub(crate) fn gpu_into(
+    ctx: &GpuContext,
+    source: &dyn TriangleSource,
+    q: &Quantizer,
+    plan: &GpuPlan,
+    segments: &mut Segments<'_>,
+    progress: &dyn Progress,
+) -> Result<f64> {
+    let total = source.len();
+    let mut seconds = 0.0;
+    let mut done = 0u64;
+    progress.update("morton", 0, total);
+    source.for_each_chunk(&mut |chunk| {
+        let mut off = 0usize;
+        while off < chunk.triangles.len() {
+            let (keys, vals, filled, room) = segments.open()?;
+            let take = (chunk.triangles.len() - off).min(room as usize).min(plan.upload as usize);
+            let t = Instant::now();
+            let tb = ctx.upload("morton", bytemuck::cast_slice(&chunk.triangles[off..off + take]))?;
+            let ib = ctx.upload("morton", bytemuck::cast_slice(&chunk.ids[off..off + take]))?;
+            let mut keep = Vec::new();
+            let mut enc = ctx.encoder();
+            record(ctx, &mut enc, q, &tb, &ib, take as u64, keys, vals, filled, &mut keep)?;
+            ctx.run("morton", enc)?;
+            seconds += t.elapsed().as_secs_f64();
+            off += take;
+            done += take as u64;
+            progress.update("morton", done, total);
+            // A full segment is sorted here, while this piece's uploads
+            // are still held: the plan counts them.
+            segments.wrote(take as u64)?;
+        }
+        Ok(())
+    })?;
+    Ok(seconds)
+}
+
 /// GPU stage on host triangles (tests and tools): codes for every
-/// triangle, uploaded in chunks of at most one binding.
+/// triangle in input order, uploaded in chunks of at most one binding.
 pub fn gpu(ctx: &GpuContext, source: &dyn TriangleSource, q: &Quantizer) -> Result<(Vec<u64>, Vec<u32>)> {
     let per = (ctx.max_binding_bytes() / 36).max(1) as usize;
     let mut keys = Vec::with_capacity(source.len() as usize);
@@ -173,7 +218,7 @@ mod tests {
 
     #[test]
     fn codes_cover_the_grid_corners() {
-        let b = Bounds { min: Vec3::ZERO, max: Vec3::ONE };
+        let b = Aabb { min: Vec3::ZERO, max: Vec3::ONE };
         let q = Quantizer::new(&b);
         assert_eq!(q.code(Vec3::ZERO), 0);
         assert_eq!(q.code(Vec3::ONE), (1u64 << CODE_BITS) - 1);
@@ -182,7 +227,7 @@ mod tests {
 
     #[test]
     fn overflowing_extent_uses_half_scale() {
-        let b = Bounds { min: Vec3::splat(-3e38), max: Vec3::splat(3e38) };
+        let b = Aabb { min: Vec3::splat(-3e38), max: Vec3::splat(3e38) };
         let q = Quantizer::new(&b);
         assert_eq!(q.pre, 0.5);
         assert!(q.scale.is_finite());
@@ -192,9 +237,10 @@ mod tests {
 
     #[test]
     fn flat_and_empty_bounds_give_zero_scale() {
-        let q = Quantizer::new(&Bounds { min: Vec3::ONE, max: Vec3::new(1.0, 2.0, 1.0) });
+        let q = Quantizer::new(&Aabb { min: Vec3::ONE, max: Vec3::new(1.0, 2.0, 1.0) });
         assert_eq!(q.scale.x, 0.0);
         assert!(q.scale.y > 0.0);
-        assert_eq!(Quantizer::new(&Bounds::EMPTY).scale, Vec3::ZERO);
+        assert_eq!(Quantizer::new(&crate::builder::bounds::EMPTY).scale, Vec3::ZERO);
+        assert_eq!(Quantizer::new(&Aabb::EMPTY).scale, Vec3::ZERO);
     }
 }

@@ -13,6 +13,9 @@
 //! and nodes are emitted in task order, so the output is deterministic.
 
 use crate::bvh::{Aabb, BlockTriangle, Node};
+use crate::device::Device;
+use crate::error::{Error, Result};
+use crate::gpu::{GpuContext, scan};
 use crate::scene::Triangle;
 use glam::Vec3;
 
@@ -102,6 +105,14 @@ impl Area {
         }
         let d = b.max * self.0 - b.min * self.0;
         d.x * d.y + d.y * d.z + d.z * d.x
+    }
+}
+
+/// Builds the SBVH of one block on `device`: [`build_gpu`] or [`build_cpu`].
+pub fn build(device: &Device, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> Result<BlockTree> {
+    match device {
+        Device::Gpu(ctx) => build_gpu(ctx, tris, ids, opt),
+        Device::Cpu { .. } => Ok(build_cpu(tris, ids, opt)),
     }
 }
 
@@ -464,24 +475,98 @@ fn partition_spatial(r: &[Ref], verts: &[[Vec3; 3]], s: &Split, area: Area) -> (
     (l, rr)
 }
 
-/// GPU bytes [`build_gpu`] allocates for a block of `n` triangles.
+/// Bytes of one task's decision record in `sbvh.wgsl`.
+const DECISION_BYTES: u64 = 144;
+/// Bytes of one task record in `sbvh.wgsl` (node, first reference, count, pad).
+const TASK_BYTES: u64 = 16;
+/// Bytes beside the buffers of [`GpuBuffers`]: the scans' scratch and the
+/// level's parameters.
+const SCRATCH_BYTES: u64 = 4096;
+/// Bytes a triangle is charged for the scans' scratch in the blocking's
+/// linear working set ([`gpu_bytes_per_triangle`]); the scratch is about
+/// 1/128 of the scanned bytes, so this covers it at any block size.
+const SCAN_BYTES_PER_TRIANGLE: u64 = 4;
+
+/// The buffers [`build_gpu`] allocates for `n` triangles with room for `r`
+/// references: the one declaration behind its allocations, [`gpu_bytes`]
+/// and the blocking's working set ([`super::blocks::WorkingSet`]).
+#[derive(Clone, Copy, Debug)]
+struct GpuBuffers {
+    /// The triangles in leaf-row layout.
+    tris: u64,
+    /// References, double-buffered by level.
+    refs: u64,
+    /// Tasks, double-buffered by level (at most one task per reference).
+    tasks: u64,
+    /// One decision per task: the largest buffer, which must fit one binding.
+    decisions: u64,
+    /// Two side flags per reference and a total, for the partition's scan.
+    flags: u64,
+    /// Four counts per task and a total each, for the per-task scans.
+    counts: u64,
+    /// The references of finished leaves.
+    leaf_refs: u64,
+    /// Nodes, at most two per reference.
+    nodes: u64,
+}
+
+impl GpuBuffers {
+    const fn new(n: u64, r: u64) -> GpuBuffers {
+        let reference = std::mem::size_of::<GpuRef>() as u64;
+        GpuBuffers {
+            tris: n * std::mem::size_of::<BlockTriangle>() as u64,
+            refs: 2 * r * reference,
+            tasks: 2 * r * TASK_BYTES,
+            decisions: r * DECISION_BYTES,
+            flags: 8 * (r + 1),
+            counts: 4 * (4 * (r + 1) + 4),
+            leaf_refs: r * reference,
+            nodes: 2 * r * std::mem::size_of::<Node>() as u64,
+        }
+    }
+    const fn total(&self) -> u64 {
+        self.tris
+            + self.refs
+            + self.tasks
+            + self.decisions
+            + self.flags
+            + self.counts
+            + self.leaf_refs
+            + self.nodes
+    }
+}
+
+/// GPU bytes [`build_gpu`] allocates for a block of `n` triangles: its
+/// buffers and the scans' scratch. At most a fixed 4 KiB plus
+/// [`gpu_bytes_per_triangle`] a triangle.
 pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
-    let r = max_refs(n as usize, opt) as u64;
-    48 * n + r * (2 * 32 + 2 * 16 + DECISION_BYTES + 32 + 2 * 32) + 8 * (r + 1) + 4 * (4 * (r + 1) + 4) + 4096
+    GpuBuffers::new(n, max_refs(n as usize, opt) as u64).total() + SCRATCH_BYTES
+}
+
+/// The part of [`gpu_bytes`] that does not grow with the block.
+pub(crate) const GPU_FIXED_BYTES: u64 = GpuBuffers::new(0, 0).total() + SCRATCH_BYTES;
+
+/// GPU bytes a triangle costs [`build_gpu`] at `opt`'s split budget, for
+/// the blocking's linear working set: its leaf row, `split_budget`
+/// references' worth of every per-reference buffer (rounded up), and
+/// 4 B for the scans' scratch. 520 at the default split budget of 1.3.
+pub fn gpu_bytes_per_triangle(opt: &SbvhOptions) -> u64 {
+    let none = GpuBuffers::new(0, 0).total();
+    let per_triangle = GpuBuffers::new(1, 0).total() - none;
+    let per_reference = GpuBuffers::new(0, 1).total() - none;
+    let references = (per_reference as f64 * opt.split_budget.max(1.0) as f64).ceil() as u64;
+    per_triangle + references + SCAN_BYTES_PER_TRIANGLE
 }
 
 /// Most triangles a block may have for [`build_gpu`]'s largest buffer (the
 /// decisions, one per possible task) to fit a `binding`-byte binding.
 pub fn max_block_triangles(binding: u64, opt: &SbvhOptions) -> u64 {
     let mut n = (binding as f64 / (DECISION_BYTES as f64 * opt.split_budget.max(1.0) as f64)) as u64;
-    while n > 1 && max_refs(n as usize, opt) as u64 * DECISION_BYTES > binding {
+    while n > 1 && GpuBuffers::new(0, max_refs(n as usize, opt) as u64).decisions > binding {
         n -= 1;
     }
     n
 }
-
-/// Bytes of one task's decision record in `sbvh.wgsl`.
-const DECISION_BYTES: u64 = 144;
 
 pub(crate) fn max_refs(n: usize, opt: &SbvhOptions) -> usize {
     ((n as f64 * opt.split_budget.max(1.0) as f64) as usize).max(n)
@@ -523,49 +608,42 @@ const _: () = assert!(std::mem::size_of::<GpuRef>() == 32);
 /// Builds the SBVH of one block with the `sbvh.wgsl` passes: one round of
 /// passes per tree level, the host only sizing and dispatching them.
 /// Same algorithm as [`build_cpu`]; deterministic run to run.
-pub fn build_gpu(
-    ctx: &crate::gpu::GpuContext,
-    tris: &[Triangle],
-    ids: &[u32],
-    opt: &SbvhOptions,
-) -> crate::Result<BlockTree> {
-    use crate::gpu::{GpuContext, scan};
+pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> Result<BlockTree> {
     let n = tris.len();
     if n == 0 {
         return Ok(BlockTree::default());
     }
     if !(2..=32).contains(&opt.bins) || !(2..=32).contains(&opt.spatial_bins) {
-        return Err(crate::Error::InvalidOption {
+        return Err(Error::InvalidOption {
             name: "bins",
             what: "the GPU SBVH supports 2..=32 object and spatial bins".into(),
         });
     }
     let r = max_refs(n, opt) as u64;
     let stage = "sbvh";
-    if r * DECISION_BYTES > ctx.max_binding_bytes() {
-        return Err(crate::Error::InvalidOption {
-            name: "block size",
-            what: format!(
-                "a block of {n} triangles needs {} bytes in one binding, over this adapter's {} (at most {} triangles)",
-                r * DECISION_BYTES,
-                ctx.max_binding_bytes(),
-                max_block_triangles(ctx.max_binding_bytes(), opt)
-            ),
+    let size = GpuBuffers::new(n as u64, r);
+    if size.decisions > ctx.max_binding_bytes() {
+        return Err(Error::BlockTooLarge {
+            triangles: n as u64,
+            bytes: size.decisions,
+            max_binding: ctx.max_binding_bytes(),
+            max_triangles: max_block_triangles(ctx.max_binding_bytes(), opt),
         });
     }
     let rows: Vec<BlockTriangle> = tris.iter().zip(ids).map(|(t, &id)| BlockTriangle::new(t, id)).collect();
+    // `size.tris` bytes.
     let tri_buf = ctx.upload(stage, bytemuck::cast_slice(&rows))?;
-    let refs = ctx.buffer(stage, 2 * r * 32)?;
+    let refs = ctx.buffer(stage, size.refs)?;
     let root_bounds = tris
         .iter()
         .fold(Aabb::EMPTY, |a, t| a.union(Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)])));
-    let tasks = ctx.buffer(stage, 2 * r * 16)?;
+    let tasks = ctx.buffer(stage, size.tasks)?;
     ctx.write(stage, &tasks, 0, bytemuck::cast_slice(&[0u32, n as u32, 0, 0]))?;
-    let decisions = ctx.buffer(stage, r * DECISION_BYTES)?;
-    let flags = ctx.buffer(stage, 8 * (r + 1))?;
-    let tcount = ctx.buffer(stage, 4 * (4 * (r + 1) + 4))?;
-    let leaf_out = ctx.buffer(stage, r * 32)?;
-    let nodes = ctx.buffer(stage, 2 * r * 32)?;
+    let decisions = ctx.buffer(stage, size.decisions)?;
+    let flags = ctx.buffer(stage, size.flags)?;
+    let tcount = ctx.buffer(stage, size.counts)?;
+    let leaf_out = ctx.buffer(stage, size.leaf_refs)?;
+    let nodes = ctx.buffer(stage, size.nodes)?;
     let k = ctx.kernel("sbvh")?;
     let area = Area::of_block(&root_bounds);
     let min_overlap = opt.alpha * area.of(&root_bounds);
@@ -629,7 +707,7 @@ pub fn build_gpu(
         flip = !flip;
         level += 1;
         if leaf_total + n_refs > r || node_total > 2 * r {
-            return Err(crate::Error::Gpu {
+            return Err(Error::Internal {
                 stage,
                 what: format!("level {level}: {} references over the budget of {r}", leaf_total + n_refs),
             });

@@ -15,19 +15,25 @@
 //!    min/max on order-preserving integer encodings of the floats, which
 //!    needs no ordering between threads and is exact.
 
-use super::bounds::Bounds;
+use super::bounds;
 use super::morton::Quantizer;
 use crate::bvh::{Aabb, Node};
+use crate::device::Device;
 use crate::error::Result;
 use crate::gpu::{GpuContext, sort};
 
-/// The quantiser for the block centres.
+/// The quantiser for the block centres, in their bounds (reduced from
+/// [`bounds::EMPTY`], as the centroid bounds are).
 fn quantizer(boxes: &[Aabb]) -> Quantizer {
-    let mut cb = Bounds::EMPTY;
-    for b in boxes {
-        cb.grow(b.centroid());
+    Quantizer::new(&boxes.iter().fold(bounds::EMPTY, |cb, b| cb.grow(b.centroid())))
+}
+
+/// Builds the top-level tree on `device`: [`build_gpu`] or [`build_cpu`].
+pub fn build(device: &Device, boxes: &[Aabb]) -> Result<Vec<Node>> {
+    match device {
+        Device::Gpu(ctx) => build_gpu(ctx, boxes),
+        Device::Cpu { .. } => Ok(build_cpu(boxes)),
     }
-    Quantizer::new(&cb)
 }
 
 /// Common prefix of sorted keys i and j, extended by the indices on equal

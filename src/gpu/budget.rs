@@ -8,6 +8,22 @@ use std::sync::Mutex;
 /// Smallest GPU budget mlbvh accepts.
 pub const MIN_BUDGET_BYTES: u64 = 4 << 20;
 
+/// The GPU budget of [`super::GpuOptions::default`], and the one the tests
+/// and tools use when nothing else is asked for.
+pub const DEFAULT_BUDGET_BYTES: u64 = 256 << 20;
+
+/// Rejects a budget below [`MIN_BUDGET_BYTES`]: the one check, for a GPU
+/// context and for the CPU device alike.
+pub(crate) fn check_limit(bytes: u64) -> Result<()> {
+    if bytes < MIN_BUDGET_BYTES {
+        return Err(Error::InvalidOption {
+            name: "gpu budget",
+            what: format!("{bytes} bytes is below the minimum of {MIN_BUDGET_BYTES} bytes"),
+        });
+    }
+    Ok(())
+}
+
 #[derive(Debug, Default)]
 struct State {
     in_use: u64,

@@ -11,6 +11,8 @@ use std::sync::{Arc, Mutex};
 #[derive(Clone, Debug)]
 pub struct GpuOptions {
     /// Bytes of GPU memory mlbvh may hold at one time, all buffers together.
+    /// The one budget of a run: the builder sizes blocks for it and every
+    /// buffer is charged to it (`Device::budget`).
     pub budget_bytes: u64,
     /// Caps the bytes of one storage binding below the adapter's own limit.
     /// Tests use this to force chunking on small inputs; `None` uses the
@@ -24,7 +26,11 @@ pub struct GpuOptions {
 
 impl Default for GpuOptions {
     fn default() -> Self {
-        GpuOptions { budget_bytes: 256 << 20, max_binding_bytes: None, subgroups: true }
+        GpuOptions {
+            budget_bytes: super::budget::DEFAULT_BUDGET_BYTES,
+            max_binding_bytes: None,
+            subgroups: true,
+        }
     }
 }
 
@@ -122,16 +128,7 @@ impl GpuContext {
         options: GpuOptions,
         errors: Arc<Mutex<Vec<String>>>,
     ) -> Result<GpuContext> {
-        if options.budget_bytes < super::budget::MIN_BUDGET_BYTES {
-            return Err(Error::InvalidOption {
-                name: "gpu budget",
-                what: format!(
-                    "{} bytes is below the minimum of {} bytes",
-                    options.budget_bytes,
-                    super::budget::MIN_BUDGET_BYTES
-                ),
-            });
-        }
+        super::budget::check_limit(options.budget_bytes)?;
         let limits = device.limits();
         let mut max_binding = limits.max_storage_buffer_binding_size;
         if let Some(cap) = options.max_binding_bytes {

@@ -43,9 +43,9 @@ impl Default for TraceOptions {
 /// use mlbvh::trace::{Query, Ray, TraceOptions, Tracer};
 /// let scene = mlbvh::scene::synthetic::Soup::new(5_000, 2);
 /// let path = std::env::temp_dir().join(format!("tracer-doc-{}.mlbvh", std::process::id()));
-/// build_file(&Device::Cpu, &scene, &BuildOptions::default(), &path, &NoProgress)?;
+/// build_file(&Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), &scene, &BuildOptions::default(), &path, &NoProgress)?;
 /// let file = mlbvh::format::MlbvhFile::open(&path)?;
-/// let device = Device::Cpu; // or Device::open(Backend::Auto, GpuOptions::default())?.0
+/// let device = Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES); // or Device::open(Backend::Auto, GpuOptions::default())?.0
 /// let mut tracer = Tracer::new(&file, &device, TraceOptions::default())?;
 /// let ray = Ray::new(glam::Vec3::new(0.5, 0.5, -5.0), glam::Vec3::Z, 0.0, f32::INFINITY);
 /// let (hits, stats) = tracer.trace(&[ray], Query::Closest)?;
@@ -81,7 +81,7 @@ impl<'a> Tracer<'a> {
         let top = thread_top(file.top());
         let gpu = match device {
             Device::Gpu(ctx) => Some(GpuTracer::new(ctx, file, &top, options.gpu_cache)?),
-            Device::Cpu => None,
+            Device::Cpu { .. } => None,
         };
         Ok(Tracer {
             file,
@@ -162,7 +162,7 @@ impl<'a> Tracer<'a> {
     /// # use mlbvh::trace::{Query, Ray, TraceOptions, Tracer};
     /// # let scene = mlbvh::scene::synthetic::Soup::new(5_000, 2);
     /// # let path = std::env::temp_dir().join(format!("tracer-buf-doc-{}.mlbvh", std::process::id()));
-    /// # build_file(&Device::Cpu, &scene, &BuildOptions::default(), &path, &NoProgress)?;
+    /// # build_file(&Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), &scene, &BuildOptions::default(), &path, &NoProgress)?;
     /// # let file = mlbvh::format::MlbvhFile::open(&path)?;
     /// // A renderer's own device; here one mlbvh opens (skipped without an adapter).
     /// let Ok(ctx) = GpuContext::new(GpuOptions::default()) else { return Ok(()) };

@@ -128,10 +128,7 @@ pub fn same_hits(a: &[mlbvh::trace::Hit], b: &[mlbvh::trace::Hit]) -> f64 {
 pub fn build_temp(scene: &mlbvh::Scene, name: &str, gpu_budget: u64) -> mlbvh::format::MlbvhFile {
     use mlbvh::builder::file::{BuildOptions, build_file};
     let out = std::env::temp_dir().join(format!("mlbvh-test-{}-{name}.mlbvh", std::process::id()));
-    let options = BuildOptions {
-        blocks: mlbvh::builder::BlockOptions { gpu_budget, ..Default::default() },
-        ..Default::default()
-    };
-    build_file(&mlbvh::Device::Cpu, scene, &options, &out, &mlbvh::NoProgress).unwrap();
+    build_file(&mlbvh::Device::cpu(gpu_budget), scene, &BuildOptions::default(), &out, &mlbvh::NoProgress)
+        .unwrap();
     mlbvh::format::MlbvhFile::open(&out).unwrap()
 }
