@@ -484,7 +484,8 @@ const TASK_BYTES: u64 = 16;
 const SCRATCH_BYTES: u64 = 4096;
 /// Bytes a triangle is charged for the scans' scratch in the blocking's
 /// linear working set ([`gpu_bytes_per_triangle`]); the scratch is about
-/// 1/128 of the scanned bytes, so this covers it at any block size.
+/// 1/1024 of the scanned bytes (some 30 B a triangle), so this covers it at
+/// any block size.
 const SCAN_BYTES_PER_TRIANGLE: u64 = 4;
 
 /// The buffers [`build_gpu`] allocates for `n` triangles with room for `r`
@@ -537,7 +538,7 @@ impl GpuBuffers {
 }
 
 /// GPU bytes [`build_gpu`] allocates for a block of `n` triangles: its
-/// buffers and the scans' scratch. At most a fixed 4 KiB plus
+/// buffers and the scans' scratch. At most 4,136 bytes plus
 /// [`gpu_bytes_per_triangle`] a triangle.
 pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
     GpuBuffers::new(n, max_refs(n as usize, opt) as u64).total() + SCRATCH_BYTES
