@@ -57,7 +57,7 @@ pub enum Error {
     /// An option is out of range.
     #[error("invalid option {name}: {what}")]
     InvalidOption { name: &'static str, what: String },
-    // Tracer variants (kept together).
+    // The tracer's.
     /// A ray file that cannot be read as rays: not a whole number of
     /// 32-byte rays, or a path that is no file or pipe.
     #[error("{path}: {what}")]
@@ -66,8 +66,17 @@ pub enum Error {
     /// block deeper than its traversal stack (the CPU tracer can).
     #[error("block {block} is {depth} levels deep; the GPU traversal walks at most {max}")]
     BlockTooDeep { block: u32, depth: u32, max: u32 },
-    /// An invariant of mlbvh itself failed (a bug, not bad input): `what`
-    /// says which.
+
+    // The builder's.
+    /// A block too large for this adapter: its SBVH's largest buffer (one
+    /// decision record per possible reference) must fit one storage binding.
+    #[error(
+        "a block of {triangles} triangles needs {bytes} bytes in one binding, over this adapter's {max_binding} (at most {max_triangles} triangles)"
+    )]
+    BlockTooLarge { triangles: u64, bytes: u64, max_binding: u64, max_triangles: u64 },
+
+    /// An invariant of mlbvh's own failed: a bug, or a GPU that computed
+    /// wrongly. Never the input's fault.
     #[error("internal error in {stage}: {what}")]
     Internal { stage: &'static str, what: String },
 }
