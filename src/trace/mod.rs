@@ -520,10 +520,7 @@ impl Iterator for RandomRays {
 /// vertical field of view of `fov_deg`, `width × height` pixels in row
 /// order from the top left, one ray through each pixel centre.
 pub fn pinhole_rays(width: usize, height: usize, eye: Vec3, at: Vec3, fov_deg: f32) -> Vec<Ray> {
-    let fw = (at - eye).normalize_or(Vec3::NEG_Z);
-    let up0 = if fw.cross(Vec3::Y).length() < 1e-3 { Vec3::Z } else { Vec3::Y };
-    let right = fw.cross(up0).normalize();
-    let up = right.cross(fw);
+    let CameraBasis { forward: fw, right, up } = CameraBasis::look_at(eye, at);
     let tan = (fov_deg.to_radians() * 0.5).tan();
     let aspect = width as f32 / height.max(1) as f32;
     let mut rays = Vec::with_capacity(width * height);
@@ -535,6 +532,28 @@ pub fn pinhole_rays(width: usize, height: usize, eye: Vec3, at: Vec3, fov_deg: f
         }
     }
     rays
+}
+
+/// The orthonormal frame of [`pinhole_rays`]' camera at `eye` looking at
+/// `at`: `up` is as near +Y as `forward` allows (+Z when looking along Y).
+/// Shading that must agree with the rays' screen axes uses this.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct CameraBasis {
+    /// Unit view direction (-Z where `at` is `eye`).
+    pub forward: Vec3,
+    /// Unit screen x, to the right.
+    pub right: Vec3,
+    /// Unit screen y, up.
+    pub up: Vec3,
+}
+
+impl CameraBasis {
+    pub fn look_at(eye: Vec3, at: Vec3) -> CameraBasis {
+        let forward = (at - eye).normalize_or(Vec3::NEG_Z);
+        let up0 = if forward.cross(Vec3::Y).length() < 1e-3 { Vec3::Z } else { Vec3::Y };
+        let right = forward.cross(up0).normalize();
+        CameraBasis { forward, right, up: right.cross(forward) }
+    }
 }
 
 /// A camera position framing the box `[lo, hi]`: looking at its centre
