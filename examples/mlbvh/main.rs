@@ -1,0 +1,514 @@
+//! The mlbvh command line.
+//!
+//! ```text
+//! cargo run --release --example mlbvh -- blocks SCENE [--gpu-budget 64MiB] [--backend auto|gpu|cpu] [--json]
+//! ```
+//!
+//! SCENE is an `.obj`, `.gltf`, `.glb` or `.ply` file (optionally `.gz`),
+//! or `synthetic:N[:SEED]` for a generated scene of N triangles.
+//! Human-readable output goes to stderr; `--json` prints one JSON object as
+//! the last line of stdout. Any error exits non-zero with one line.
+//!
+//! This file holds the arguments and one function a verb; `render` has its
+//! own module, and every verb's result is a [`report`] type.
+
+mod files;
+mod progress;
+mod render;
+mod report;
+mod scene;
+mod sizes;
+
+use clap::{Args, CommandFactory, Parser, Subcommand};
+use files::{notice_removed, refuse_input};
+use mlbvh::builder::BlockOptions;
+use mlbvh::{Backend, Device, GpuOptions};
+use progress::{Bar, Overall};
+use report::Report;
+use scene::{Cap, Input, parse_max_triangles};
+use sizes::{parse_budget, parse_size};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+#[derive(Parser)]
+#[command(name = "mlbvh", version, about = "Out-of-core multi-level BVH builder")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Sort a scene along the Morton curve and cut it into GPU-sized blocks.
+    Blocks(BlocksArgs),
+    /// Build a scene into a .mlbvh file.
+    Build(BuildArgs),
+    /// Print a .mlbvh file's header, block table summary, SAH and depths.
+    Info(InfoArgs),
+    /// Trace rays through a .mlbvh file (two-phase traversal) into a hit file.
+    Trace(TraceArgs),
+    /// Render a picture through the tracer: primary rays, then normal,
+    /// depth or ambient-occlusion shading (AO by any-hit rays). A scene
+    /// file is first built into STEM.mlbvh beside the image (refused if
+    /// that exists: render it, or give --mlbvh), or into --mlbvh PATH.
+    Render(render::RenderArgs),
+    /// Check every checksum and every field of a .mlbvh file against the
+    /// others (docs/FORMAT.md lists the checks).
+    Verify(VerifyArgs),
+}
+
+#[derive(Args)]
+struct BlocksArgs {
+    /// Scene file (.obj, .gltf, .glb, .ply, optionally .gz) or synthetic:N[:SEED].
+    scene: String,
+    /// GPU memory budget, e.g. 16MiB, 1GiB, or bytes.
+    #[arg(long, default_value = "256MiB", value_parser = parse_budget)]
+    gpu_budget: u64,
+    /// Where the stages run.
+    #[arg(long, default_value = "auto")]
+    backend: Backend,
+    /// Most input triangles the scene may have (default: what physical
+    /// memory holds through a build, at 128 bytes a triangle).
+    #[arg(long, value_parser = parse_max_triangles)]
+    max_triangles: Option<u64>,
+    /// Print one JSON object as the last line of stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct BuildArgs {
+    /// Scene file (.obj, .gltf, .glb, .ply, optionally .gz) or synthetic:N[:SEED].
+    scene: String,
+    /// Output file.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// GPU memory budget each block's build must fit, e.g. 16MiB.
+    #[arg(long, default_value = "256MiB", value_parser = parse_budget)]
+    gpu_budget: u64,
+    /// Most triangle references per leaf (1..=255).
+    #[arg(long, default_value_t = 4, value_parser = clap::value_parser!(u32).range(1..=255))]
+    leaf_size: u32,
+    /// Where the stages run.
+    #[arg(long, default_value = "auto")]
+    backend: Backend,
+    /// Most input triangles the scene may have (default: what physical
+    /// memory holds through a build, at 128 bytes a triangle).
+    #[arg(long, value_parser = parse_max_triangles)]
+    max_triangles: Option<u64>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct InfoArgs {
+    file: PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct TraceArgs {
+    file: PathBuf,
+    /// Ray file: 32 bytes a ray, ox oy oz tmin dx dy dz tmax as f32.
+    #[arg(long, conflicts_with = "random")]
+    rays: Option<PathBuf>,
+    /// N random rays: origin uniform in the scene box, direction uniform on the sphere.
+    #[arg(long)]
+    random: Option<usize>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Hit file: 16 bytes a ray, t tri u v.
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Any hit (occlusion) instead of closest hit.
+    #[arg(long)]
+    any: bool,
+    /// RAM for cached blocks.
+    #[arg(long, default_value = "1GiB", value_parser = parse_size)]
+    ram_budget: u64,
+    /// GPU memory for everything the tracer holds: rays, records, hits
+    /// and the blocks it keeps.
+    #[arg(long, default_value = "256MiB", value_parser = parse_budget)]
+    gpu_budget: u64,
+    /// Most GPU memory for blocks kept between beams (default: as much
+    /// as the GPU budget leaves).
+    #[arg(long, value_parser = parse_size)]
+    gpu_cache: Option<u64>,
+    /// Rays traced together (smaller where the GPU budget needs it),
+    /// 1..=16777216; rays are read or made, and hits written, a batch
+    /// at a time.
+    #[arg(long, default_value_t = 1 << 20)]
+    batch: usize,
+    /// Where the tracer runs.
+    #[arg(long, default_value = "auto")]
+    backend: Backend,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct VerifyArgs {
+    file: PathBuf,
+    #[arg(long)]
+    json: bool,
+}
+
+/// Most rays a trace batch may hold (512 MiB of rays, 256 MiB of hits).
+const MAX_BATCH: usize = 1 << 24;
+
+fn run(cli: Cli) -> mlbvh::Result<()> {
+    match cli.command {
+        Command::Blocks(a) => {
+            let json = a.json;
+            blocks(a)?.print(json)
+        }
+        Command::Build(a) => {
+            let json = a.json;
+            build(a)?.print(json)
+        }
+        Command::Info(a) => info(&a.file)?.print(a.json),
+        Command::Trace(a) => {
+            let json = a.json;
+            trace(a)?.print(json)
+        }
+        Command::Render(a) => {
+            let json = a.json;
+            render::render(a)?.print(json)
+        }
+        Command::Verify(a) => verify(&a.file)?.print(a.json),
+    }
+    Ok(())
+}
+
+/// The device for `backend` within `gpu_budget`; where it is not the
+/// one asked for (auto without a GPU), a notice line says why.
+fn open_device(backend: Backend, gpu_budget: u64) -> mlbvh::Result<Device> {
+    let (device, notice) =
+        Device::open(backend, GpuOptions { budget_bytes: gpu_budget, ..Default::default() })?;
+    if let Some(n) = notice {
+        eprintln!("notice: {n}");
+    }
+    Ok(device)
+}
+
+/// Smallest and largest of `v`, 0 for none.
+fn min_max<T: Ord + Copy + Default>(v: impl Iterator<Item = T> + Clone) -> report::MinMax<T> {
+    report::MinMax { min: v.clone().min().unwrap_or_default(), max: v.max().unwrap_or_default() }
+}
+
+fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
+    let t = Instant::now();
+    let input = Input::load(Path::new(&a.scene), Cap::new(a.max_triangles))?;
+    let load = t.elapsed().as_secs_f64();
+    let src = input.source();
+    let dropped = input.dropped();
+    eprintln!(
+        "loaded {}: {} triangles ({} dropped: {} non-finite, {} degenerate) in {load:.2} s",
+        a.scene,
+        src.len(),
+        dropped.total(),
+        dropped.non_finite,
+        dropped.degenerate
+    );
+    let options = BlockOptions { gpu_budget: a.gpu_budget, ..Default::default() };
+    let device = open_device(a.backend, a.gpu_budget)?;
+    eprintln!("backend {} on {}", device.name(), device.adapter());
+    let bar = Bar::new();
+    let r = mlbvh::builder::block_scene_with(&device, src, &options, &bar)?;
+    bar.clear();
+    let sizes = min_max(r.blocks().iter().map(|b| b.len));
+    let n = r.blocks().len();
+    let mean = if n == 0 { 0.0 } else { r.blocks().iter().map(|b| b.len).sum::<u64>() as f64 / n as f64 };
+    let s = r.seconds;
+    Ok(report::Blocks {
+        scene: a.scene,
+        triangles: src.len(),
+        dropped: dropped.into(),
+        blocks: n,
+        level: r.blocking.level,
+        blocks_at_level: r.blocking.blocks_at_level,
+        forced_splits: r.blocking.forced_splits,
+        max_block_bytes: if n == 0 { 0 } else { options.working_set.bytes(sizes.max, a.gpu_budget) },
+        block_triangles: report::MinMaxMean { min: sizes.min, max: sizes.max, mean },
+        budget_bytes: a.gpu_budget,
+        peak_gpu_bytes: r.peak_gpu_bytes,
+        sort_segments: r.segments,
+        backend: device.name(),
+        adapter: device.adapter(),
+        bounds: report::MinMax { min: r.bounds.min.to_array(), max: r.bounds.max.to_array() },
+        seconds: report::BlocksSeconds {
+            load,
+            bounds: s.bounds,
+            morton: s.morton,
+            sort: s.sort,
+            blocking: s.blocking,
+        },
+        digest: format!("{:016x}", r.digest()),
+    })
+}
+
+fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
+    mlbvh::format::check_output(&a.output)?;
+    // Before any work, the file the user named; after the load (nothing
+    // is written before it), every file the load read, such as a glTF's
+    // buffers, as the loader resolved them.
+    if !a.scene.starts_with("synthetic:") {
+        refuse_input(&a.output, "-o", &[PathBuf::from(&a.scene)])?;
+    }
+    let t = Instant::now();
+    let input = Input::load(Path::new(&a.scene), Cap::new(a.max_triangles))?;
+    refuse_input(&a.output, "-o", input.files())?;
+    let load = t.elapsed().as_secs_f64();
+    let src = input.source();
+    let dropped = input.dropped();
+    eprintln!("loaded {}: {} triangles ({} dropped) in {load:.2} s", a.scene, src.len(), dropped.total());
+    let device = open_device(a.backend, a.gpu_budget)?;
+    eprintln!("backend {} on {}", device.name(), device.adapter());
+    let options = mlbvh::builder::file::BuildOptions {
+        blocks: BlockOptions { gpu_budget: a.gpu_budget, ..Default::default() },
+        sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: a.leaf_size, ..Default::default() },
+    };
+    notice_removed(&mlbvh::format::remove_stale_temporaries(&a.output));
+    let bar = Bar::new();
+    let r = mlbvh::builder::file::build_file(&device, src, &options, &a.output, &bar)?;
+    bar.clear();
+    let s = r.seconds;
+    Ok(report::Build {
+        scene: a.scene,
+        output: a.output,
+        triangles: r.triangles,
+        dropped: dropped.into(),
+        blocks: r.blocks,
+        references: r.references,
+        nodes: r.nodes,
+        sah: r.sah,
+        file_bytes: r.file_bytes,
+        peak_gpu_bytes: r.peak_gpu_bytes,
+        budget_bytes: a.gpu_budget,
+        backend: device.name(),
+        adapter: device.adapter(),
+        seconds: report::BuildSeconds {
+            load,
+            bounds: s.bounds,
+            morton: s.morton,
+            sort: s.sort,
+            blocking: s.blocking,
+            distribute: s.distribute,
+            sbvh: s.sbvh,
+            write: s.write,
+            sbvh_and_write_wall: s.build_write,
+            top: s.top,
+            total: s.total + load,
+        },
+        write_overlap_seconds: (s.sbvh + s.write - s.build_write).max(0.0),
+    })
+}
+
+fn info(file: &Path) -> mlbvh::Result<report::Info> {
+    let f = mlbvh::format::MlbvhFile::open(file)?;
+    // open() accepts a cut file (a tracer can name the missing block);
+    // info refuses it rather than describe what is not there.
+    f.check_complete()?;
+    let h = *f.header();
+    let b = f.blocks();
+    let top_depth = mlbvh::bvh::depth(f.top());
+    let depths = min_max(b.iter().map(|e| e.depth));
+    let mean = b.iter().map(|e| e.depth as f64).sum::<f64>() / b.len().max(1) as f64;
+    Ok(report::Info {
+        file: file.to_path_buf(),
+        version: h.version,
+        file_bytes: h.file_len,
+        triangles: h.triangles,
+        input_triangles: h.input_triangles,
+        references: h.references,
+        blocks: h.blocks,
+        top_nodes: h.top_nodes,
+        top_depth,
+        block_triangles: min_max(b.iter().map(|e| e.triangles)),
+        block_bytes: min_max(b.iter().map(|e| e.length)),
+        max_depth: top_depth as u64 + depths.max as u64,
+        block_depth: report::MinMaxMean { min: depths.min, max: depths.max, mean },
+        scene: report::MinMax { min: h.scene_min, max: h.scene_max },
+        sah: h.sah,
+        leaf_size: h.leaf_size,
+        split_budget: h.split_budget,
+        gpu_budget: h.gpu_budget,
+    })
+}
+
+/// Where a trace's rays come from, a batch at a time: a ray file, or the
+/// generator (whose sequence does not depend on the batching).
+enum RaySource {
+    File(mlbvh::trace::RayReader),
+    Random { rays: mlbvh::trace::RandomRays, left: u64 },
+}
+
+impl RaySource {
+    fn open(a: &TraceArgs, h: &mlbvh::format::Header) -> mlbvh::Result<RaySource> {
+        match (&a.rays, a.random) {
+            (Some(p), None) => Ok(RaySource::File(mlbvh::trace::RayReader::open(p)?)),
+            (None, Some(n)) => Ok(RaySource::Random {
+                rays: mlbvh::trace::RandomRays::new(
+                    glam::Vec3::from_array(h.scene_min),
+                    glam::Vec3::from_array(h.scene_max),
+                    a.seed,
+                ),
+                left: n as u64,
+            }),
+            _ => Err(mlbvh::Error::InvalidOption {
+                name: "rays",
+                what: "give --rays FILE or --random N".into(),
+            }),
+        }
+    }
+    /// Rays to come, where the file says (0 where it does not).
+    fn total(&self) -> u64 {
+        match self {
+            RaySource::File(r) => r.rays().unwrap_or(0),
+            RaySource::Random { left, .. } => *left,
+        }
+    }
+    /// The next at most `batch` rays into `out` (cleared first); none at the end.
+    fn next_batch(&mut self, batch: usize, out: &mut Vec<mlbvh::trace::Ray>) -> mlbvh::Result<()> {
+        out.clear();
+        match self {
+            RaySource::File(r) => {
+                r.read(batch, out)?;
+            }
+            RaySource::Random { rays, left } => {
+                let n = (*left).min(batch as u64) as usize;
+                out.extend(rays.by_ref().take(n));
+                *left -= n as u64;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn trace(a: TraceArgs) -> mlbvh::Result<report::Trace> {
+    let batch = a.batch;
+    if !(1..=MAX_BATCH).contains(&batch) {
+        return Err(mlbvh::Error::InvalidOption {
+            name: "batch",
+            what: format!("{batch} rays is not in 1..={MAX_BATCH}"),
+        });
+    }
+    let mut inputs = vec![a.file.clone()];
+    inputs.extend(a.rays.clone());
+    refuse_input(&a.output, "-o", &inputs)?;
+    let f = mlbvh::format::MlbvhFile::open(&a.file)?;
+    f.check_complete()?;
+    let h = *f.header();
+    let mut source = RaySource::open(&a, &h)?;
+    let total = source.total();
+    let query = if a.any { mlbvh::trace::Query::Any } else { mlbvh::trace::Query::Closest };
+    // Refused up front rather than after hours of tracing.
+    let need = total.saturating_mul(16);
+    if let Some(free) = files::free_bytes(&a.output).filter(|&f| f < need) {
+        return Err(mlbvh::Error::Output {
+            path: a.output.clone(),
+            what: format!("{total} hits need {need} bytes, and its file system has {free} free"),
+        });
+    }
+    // Opened first: an unwritable output fails before any work.
+    let out = mlbvh::format::AtomicFile::create(&a.output)?;
+    notice_removed(out.removed_stale());
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, out);
+    let io_err = |e| mlbvh::Error::Io { path: a.output.clone(), source: e };
+    let device = open_device(a.backend, a.gpu_budget)?;
+    let options = mlbvh::trace::TraceOptions {
+        ram_budget: a.ram_budget,
+        batch,
+        gpu_cache: a.gpu_cache.unwrap_or(u64::MAX),
+    };
+    let t = Instant::now();
+    let bar = Bar::new();
+    let overall = Overall::new(&bar, total);
+    let mut tracer = mlbvh::trace::Tracer::new(&f, &device, options)?.with_progress(&overall);
+    // Tracing time only: not reading, generating or writing.
+    let mut secs = t.elapsed().as_secs_f64();
+    let mut st = mlbvh::trace::TraceStats::default();
+    let mut chunk = Vec::with_capacity(batch.min(total.max(1) as usize));
+    loop {
+        source.next_batch(batch, &mut chunk)?;
+        if chunk.is_empty() {
+            break;
+        }
+        let t = Instant::now();
+        let (hits, s) = tracer.trace(&chunk, query)?;
+        secs += t.elapsed().as_secs_f64();
+        st.add(&s);
+        overall.advance(chunk.len() as u64);
+        out.write_all(bytemuck::cast_slice::<mlbvh::trace::Hit, u8>(&hits)).map_err(io_err)?;
+    }
+    bar.clear();
+    out.into_inner().map_err(|e| io_err(e.into_error()))?.commit()?;
+    Ok(report::Trace::new(a.file, &h, &st, secs, &device, a.gpu_budget, a.ram_budget))
+}
+
+fn verify(file: &Path) -> mlbvh::Result<report::Verify> {
+    let f = mlbvh::format::MlbvhFile::open(file)?;
+    f.verify()?;
+    Ok(report::Verify { file: file.to_path_buf(), ok: true, blocks: f.header().blocks })
+}
+
+/// A usage error as one line (clap's first paragraph, without its tips
+/// and usage block), exit code 2; help and version print whole, exit 0.
+fn usage_error(e: clap::Error) -> ExitCode {
+    use clap::error::ErrorKind;
+    if matches!(e.kind(), ErrorKind::DisplayHelp | ErrorKind::DisplayVersion) {
+        let _ = e.print();
+        return ExitCode::SUCCESS;
+    }
+    let text = e.render().to_string();
+    let mut line = text
+        .lines()
+        .skip_while(|l| l.trim().is_empty())
+        .take_while(|l| !l.trim().is_empty())
+        .map(str::trim)
+        .collect::<Vec<_>>()
+        .join(" ");
+    if e.kind() == ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand || line.is_empty() {
+        let names: Vec<String> = Cli::command().get_subcommands().map(|c| c.get_name().to_string()).collect();
+        line = format!("no command given (one of {})", names.join(", "));
+    }
+    let line = line.strip_prefix("error: ").unwrap_or(&line);
+    let sub = std::env::args_os().skip(1).find_map(|a| {
+        let a = a.to_str()?.to_string();
+        Cli::command().get_subcommands().any(|c| c.get_name() == a).then_some(a)
+    });
+    match sub {
+        Some(sub) => match line.strip_suffix(" found") {
+            Some(arg) if e.kind() == ErrorKind::UnknownArgument => {
+                eprintln!("mlbvh: error: {arg} for '{sub}' (see mlbvh {sub} --help)")
+            }
+            _ => eprintln!("mlbvh: error: {line} (see mlbvh {sub} --help)"),
+        },
+        None => eprintln!("mlbvh: error: {line} (see mlbvh --help)"),
+    }
+    ExitCode::from(2)
+}
+
+fn main() -> ExitCode {
+    // A bug must still end as one line, not a backtrace.
+    std::panic::set_hook(Box::new(|info| {
+        eprintln!("mlbvh: internal error: {info}");
+    }));
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        Err(e) => return usage_error(e),
+    };
+    #[cfg(unix)]
+    files::clean_up_on_signals();
+    match std::panic::catch_unwind(|| run(cli)) {
+        Ok(Ok(())) => ExitCode::SUCCESS,
+        Ok(Err(e)) => {
+            eprintln!("mlbvh: error: {e}");
+            ExitCode::FAILURE
+        }
+        Err(_) => ExitCode::from(101),
+    }
+}
