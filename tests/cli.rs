@@ -1093,7 +1093,7 @@ fn clearcoat_json(uri: &str) -> Vec<u8> {
 /// A `.glb` of one JSON chunk (no BIN chunk): every buffer is external.
 fn glb_of(json: &[u8]) -> Vec<u8> {
     let mut chunk = json.to_vec();
-    while chunk.len() % 4 != 0 {
+    while !chunk.len().is_multiple_of(4) {
         chunk.push(b' ');
     }
     let mut v = Vec::new();

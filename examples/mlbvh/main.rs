@@ -10,7 +10,7 @@
 //! the last line of stdout. Any error exits non-zero with one line.
 //!
 //! This file holds the arguments and one function a verb; `render` has its
-//! own module, and every verb's result is a [`report`] type.
+//! own module, and every verb's result is a `report` type.
 
 mod files;
 mod progress;
