@@ -222,11 +222,10 @@ fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
     let sizes = min_max(r.blocks().iter().map(|b| b.len));
     let n = r.blocks().len();
     let mean = if n == 0 { 0.0 } else { r.blocks().iter().map(|b| b.len).sum::<u64>() as f64 / n as f64 };
-    let s = r.seconds;
     Ok(report::Blocks {
         scene: a.scene,
         triangles: src.len(),
-        dropped: dropped.into(),
+        dropped,
         blocks: n,
         level: r.blocking.level,
         blocks_at_level: r.blocking.blocks_at_level,
@@ -239,13 +238,7 @@ fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
         backend: device.name(),
         adapter: device.adapter(),
         bounds: report::MinMax { min: r.bounds.min.to_array(), max: r.bounds.max.to_array() },
-        seconds: report::BlocksSeconds {
-            load,
-            bounds: s.bounds,
-            morton: s.morton,
-            sort: s.sort,
-            blocking: s.blocking,
-        },
+        seconds: report::BlocksSeconds { load, stages: r.seconds },
         digest: format!("{:016x}", r.digest()),
     })
 }
@@ -280,7 +273,7 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
         scene: a.scene,
         output: a.output,
         triangles: r.triangles,
-        dropped: dropped.into(),
+        dropped,
         blocks: r.blocks,
         references: r.references,
         nodes: r.nodes,

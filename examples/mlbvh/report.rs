@@ -2,6 +2,10 @@
 //! stderr and, with `--json`, as one JSON object on stdout. The JSON
 //! keys are the CLI's interface (scripts and tests read them); they come
 //! from these types' field names, so a rename here is a breaking change.
+//! Library types are used as they serialise (the library's `serde`
+//! feature) where their shape is the CLI's: `DropStats`, `StageSeconds`.
+//! `TraceStats` and `BuildSeconds` are not: the CLI nests their seconds
+//! under other keys and adds the load to the total.
 
 use crate::sizes::mib;
 use serde::Serialize;
@@ -38,26 +42,12 @@ pub struct MinMaxMean<T> {
     pub mean: f64,
 }
 
-/// Input triangles a load dropped, as `mlbvh::DropStats` counts them.
-#[derive(Serialize)]
-pub struct Dropped {
-    pub non_finite: u64,
-    pub degenerate: u64,
-    pub skipped_faces: u64,
-}
-
-impl From<mlbvh::DropStats> for Dropped {
-    fn from(d: mlbvh::DropStats) -> Dropped {
-        Dropped { non_finite: d.non_finite, degenerate: d.degenerate, skipped_faces: d.skipped_faces }
-    }
-}
-
 /// `blocks`: the scene sorted and cut into blocks.
 #[derive(Serialize)]
 pub struct Blocks {
     pub scene: String,
     pub triangles: u64,
-    pub dropped: Dropped,
+    pub dropped: mlbvh::DropStats,
     pub blocks: usize,
     pub level: u32,
     pub blocks_at_level: u64,
@@ -77,18 +67,17 @@ pub struct Blocks {
     pub digest: String,
 }
 
+/// The load, and the library's stages beside it.
 #[derive(Serialize)]
 pub struct BlocksSeconds {
     pub load: f64,
-    pub bounds: f64,
-    pub morton: f64,
-    pub sort: f64,
-    pub blocking: f64,
+    #[serde(flatten)]
+    pub stages: mlbvh::builder::StageSeconds,
 }
 
 impl Report for Blocks {
     fn human(&self) -> String {
-        let (t, s) = (&self.block_triangles, &self.seconds);
+        let (t, load, s) = (&self.block_triangles, self.seconds.load, &self.seconds.stages);
         format!(
             "{} blocks at level {} ({} cells before merging, {} forced splits); \
              triangles per block {}..{}, mean {:.0}\n\
@@ -106,7 +95,7 @@ impl Report for Blocks {
             mib(self.budget_bytes),
             mib(self.peak_gpu_bytes),
             self.sort_segments,
-            s.load,
+            load,
             s.bounds,
             s.morton,
             s.sort,
@@ -122,7 +111,7 @@ pub struct Build {
     pub scene: String,
     pub output: PathBuf,
     pub triangles: u64,
-    pub dropped: Dropped,
+    pub dropped: mlbvh::DropStats,
     pub blocks: u32,
     pub references: u64,
     pub nodes: u64,

@@ -22,6 +22,7 @@ pub struct BuildOptions {
 
 /// What a build did.
 #[derive(Clone, Debug, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct BuildReport {
     pub triangles: u64,
     pub blocks: u32,
@@ -39,6 +40,7 @@ pub struct BuildReport {
 /// `sbvh + write - build_write` is the time the overlap saved. `total` is
 /// wall time.
 #[derive(Clone, Copy, Debug, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct BuildSeconds {
     pub bounds: f64,
     pub morton: f64,

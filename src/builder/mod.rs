@@ -43,6 +43,7 @@ impl Default for BlockOptions {
 
 /// Seconds per stage.
 #[derive(Clone, Copy, Debug, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct StageSeconds {
     pub bounds: f64,
     pub morton: f64,

@@ -170,6 +170,7 @@ pub enum Defect {
 
 /// Counts of dropped triangles, and of faces that made no triangle.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct DropStats {
     /// Triangles with a NaN or infinite vertex coordinate.
     pub non_finite: u64,

@@ -192,6 +192,7 @@ pub(crate) fn entry_key(t: f32) -> u32 {
 
 /// What a trace did.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct TraceStats {
     pub rays: u64,
     pub hits: u64,
