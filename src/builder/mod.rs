@@ -40,6 +40,7 @@ pub struct BlockOptions {
 
 /// Seconds per stage.
 #[derive(Clone, Copy, Debug, Default)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct StageSeconds {
     pub bounds: f64,
     pub morton: f64,

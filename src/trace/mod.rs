@@ -55,7 +55,7 @@ pub(crate) mod top;
 mod tracer;
 
 pub use cluster::Record;
-pub use generate::{RandomRays, framing_eye, pinhole_rays, random_rays};
+pub use generate::{CameraBasis, RandomRays, framing_eye, pinhole_rays, random_rays};
 pub use intersect::{RaySlabs, RayTriangles, SLAB_PAD, ray_box, ray_triangle, within};
 pub use oracle::agreement;
 pub use ray::{Hit, MAX_DIR, Query, Ray};

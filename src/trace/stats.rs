@@ -2,6 +2,7 @@
 
 /// What a trace did.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct TraceStats {
     pub rays: u64,
     pub hits: u64,
