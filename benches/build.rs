@@ -12,40 +12,14 @@
 //! `cargo bench --bench build`
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use glam::Vec3A;
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::scene::synthetic::Soup;
 use mlbvh::{Device, NoProgress};
 use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
 use std::time::{Duration, Instant};
-
-fn obvhs_tris(s: &dyn TriangleSource) -> Vec<obvhs::triangle::Triangle> {
-    let mut v = Vec::new();
-    s.for_each_chunk(&mut |c| {
-        v.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
-            v0: Vec3A::from_array(t.v[0]),
-            v1: Vec3A::from_array(t.v[1]),
-            v2: Vec3A::from_array(t.v[2]),
-        }));
-        Ok(())
-    })
-    .unwrap();
-    v
-}
-
-fn obvhs_sah(b: &obvhs::bvh2::Bvh2) -> f64 {
-    let nodes: Vec<mlbvh::bvh::Node> = b
-        .nodes
-        .iter()
-        .map(|n| mlbvh::bvh::Node {
-            min: n.aabb.min.to_array(),
-            first: 0,
-            max: n.aabb.max.to_array(),
-            count: n.prim_count,
-        })
-        .collect();
-    mlbvh::bvh::sah(&nodes)
-}
 
 fn build(c: &mut Criterion) {
     let dragon =
@@ -67,7 +41,7 @@ fn build(c: &mut Criterion) {
     for (name, scene) in [("dragon-202k", &dragon), ("soup-1M", &soup)] {
         let n = scene.len_kept();
         let options = BuildOptions::default();
-        let tris = obvhs_tris(scene);
+        let (tris, _) = common::obvhs::triangles(scene);
         let mut rows = Vec::new();
         let mut timed = |label: &str, f: &mut dyn FnMut() -> f64| {
             let t = Instant::now();
@@ -81,14 +55,14 @@ fn build(c: &mut Criterion) {
             build_file(&Device::cpu(16 << 20), scene, &options, &out, &NoProgress).unwrap().sah
         });
         timed("obvhs medium", &mut || {
-            obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
+            common::obvhs::sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
                 &tris,
                 obvhs::BvhBuildParams::medium_build(),
                 &mut Duration::default(),
             ))
         });
         timed("obvhs slow", &mut || {
-            obvhs_sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
+            common::obvhs::sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
                 &tris,
                 obvhs::BvhBuildParams::slow_build(),
                 &mut Duration::default(),

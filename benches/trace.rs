@@ -11,6 +11,9 @@
 //!
 //! `cargo bench --bench trace`
 
+#[path = "../tests/common/mod.rs"]
+mod common;
+
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use glam::{Vec3, Vec3A};
 use mlbvh::builder::file::{BuildOptions, build_file};
@@ -21,9 +24,7 @@ use mlbvh::{GpuContext, GpuOptions, Scene, SceneBuilder, TriangleSource};
 use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
-fn camera_rays(w: usize, h: usize, lo: Vec3, hi: Vec3) -> Vec<Ray> {
-    mlbvh::trace::pinhole_rays(w, h, mlbvh::trace::framing_eye(lo, hi), (lo + hi) * 0.5, 45.0)
-}
+use common::camera_rays;
 
 struct Obvhs {
     bvh: obvhs::cwbvh::CwBvh,
@@ -33,18 +34,7 @@ struct Obvhs {
 
 impl Obvhs {
     fn new(scene: &Scene) -> Obvhs {
-        let (mut tris, mut ids) = (Vec::new(), Vec::new());
-        scene
-            .for_each_chunk(&mut |c| {
-                tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
-                    v0: Vec3A::from_array(t.v[0]),
-                    v1: Vec3A::from_array(t.v[1]),
-                    v2: Vec3A::from_array(t.v[2]),
-                }));
-                ids.extend_from_slice(c.ids);
-                Ok(())
-            })
-            .unwrap();
+        let (tris, ids) = common::obvhs::triangles(scene);
         let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(
             &tris,
             obvhs::BvhBuildParams::medium_build(),

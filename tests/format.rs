@@ -7,7 +7,7 @@ use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::scene::synthetic::Soup;
 use mlbvh::{Device, NoProgress};
-use mlbvh::{Error, Scene, TriangleSource};
+use mlbvh::{Error, Scene};
 use std::path::PathBuf;
 
 fn tmp(name: &str) -> PathBuf {
@@ -146,30 +146,8 @@ fn mlbvh_sah_beats_obvhs_medium_on_the_dragon() {
     let out = tmp("dragon.mlbvh");
     let r = build_file(&Device::cpu(4 << 20), &scene, &options, &out, &NoProgress).unwrap();
     assert!(r.blocks >= 8, "{} blocks", r.blocks);
-    let mut tris = Vec::new();
-    scene
-        .for_each_chunk(&mut |c| {
-            tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
-                v0: glam::Vec3A::from_array(t.v[0]),
-                v1: glam::Vec3A::from_array(t.v[1]),
-                v2: glam::Vec3A::from_array(t.v[2]),
-            }));
-            Ok(())
-        })
-        .unwrap();
-    let mut d = std::time::Duration::ZERO;
-    let b = obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut d);
-    let nodes: Vec<mlbvh::bvh::Node> = b
-        .nodes
-        .iter()
-        .map(|n| mlbvh::bvh::Node {
-            min: n.aabb.min.to_array(),
-            first: 0,
-            max: n.aabb.max.to_array(),
-            count: n.prim_count,
-        })
-        .collect();
-    let theirs = mlbvh::bvh::sah(&nodes);
+    let (tris, _) = common::obvhs::triangles(&scene);
+    let theirs = common::obvhs::sah(&common::obvhs::medium_bvh2(&tris));
     assert!(r.sah <= theirs, "MLBVH SAH {} vs obvhs medium {theirs}", r.sah);
     std::fs::remove_file(out).ok();
 }

@@ -4,11 +4,11 @@
 mod common;
 
 use glam::{Vec3, Vec3A};
+use mlbvh::Scene;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::bvh::Node;
 use mlbvh::format::{BlockData, MlbvhFile};
 use mlbvh::{Device, NoProgress};
-use mlbvh::{Scene, TriangleSource};
 use obvhs::ray::Ray;
 use obvhs::triangle::Triangle as OTri;
 
@@ -71,27 +71,13 @@ fn closest_hits_equal_obvhs_for_100k_random_rays() {
     let blocks: Vec<BlockData> = (0..f.header().blocks).map(|i| f.read_block(i).unwrap()).collect();
     assert!(blocks.len() >= 8);
 
-    let (mut tris, mut ids) = (Vec::new(), Vec::new());
-    scene
-        .for_each_chunk(&mut |c| {
-            tris.extend(c.triangles.iter().map(|t| otri([t.vertex(0), t.vertex(1), t.vertex(2)])));
-            ids.extend_from_slice(c.ids);
-            Ok(())
-        })
-        .unwrap();
-    let mut d = std::time::Duration::ZERO;
-    let bvh =
-        obvhs::bvh2::builder::build_bvh2_from_tris(&tris, obvhs::BvhBuildParams::medium_build(), &mut d);
+    let (tris, ids) = common::obvhs::triangles(&scene);
+    let bvh = common::obvhs::medium_bvh2(&tris);
 
     let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
     let ext = hi - lo;
-    let mut x = 0x2545_f491_4f6c_dd1du64;
-    let mut r = || {
-        x ^= x << 13;
-        x ^= x >> 7;
-        x ^= x << 17;
-        (x >> 40) as f32 / (1u64 << 24) as f32
-    };
+    let mut rng = common::XorShift(0x2545_f491_4f6c_dd1d);
+    let mut r = || rng.f();
     let (mut hits, mut ties) = (0, 0);
     for _ in 0..100_000 {
         let o = lo - ext * 0.5 + Vec3::new(r(), r(), r()) * ext * 2.0;

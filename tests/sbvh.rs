@@ -3,7 +3,7 @@
 
 mod common;
 
-use glam::{Vec3, Vec3A};
+use glam::Vec3;
 use mlbvh::builder::sbvh::{SbvhOptions, build_cpu};
 use mlbvh::bvh::{self, Node};
 use mlbvh::{Scene, Triangle, TriangleSource};
@@ -23,27 +23,8 @@ fn load(file: &str) -> (Vec<Triangle>, Vec<u32>) {
 /// SAH of obvhs's `medium_build()` BVH2 over the same triangles, with
 /// mlbvh's SAH definition.
 fn obvhs_sah(tris: &[Triangle]) -> f64 {
-    let o: Vec<obvhs::triangle::Triangle> = tris
-        .iter()
-        .map(|t| obvhs::triangle::Triangle {
-            v0: Vec3A::from_array(t.v[0]),
-            v1: Vec3A::from_array(t.v[1]),
-            v2: Vec3A::from_array(t.v[2]),
-        })
-        .collect();
-    let mut d = std::time::Duration::ZERO;
-    let b = obvhs::bvh2::builder::build_bvh2_from_tris(&o, obvhs::BvhBuildParams::medium_build(), &mut d);
-    let nodes: Vec<Node> = b
-        .nodes
-        .iter()
-        .map(|n| Node {
-            min: n.aabb.min.to_array(),
-            first: 0,
-            max: n.aabb.max.to_array(),
-            count: n.prim_count,
-        })
-        .collect();
-    bvh::sah(&nodes)
+    let o: Vec<_> = tris.iter().map(common::obvhs::triangle).collect();
+    common::obvhs::sah(&common::obvhs::medium_bvh2(&o))
 }
 
 #[test]

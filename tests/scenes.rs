@@ -1102,10 +1102,8 @@ fn gltf_sparse_accessors_substitute_by_index() {
         r#"{"mesh":0}"#,
         "0",
         r#","indices":1"#,
-        &format!(
-            r#"{{"bufferView":0,"componentType":5126,"count":8,"type":"VEC3","sparse":{{"count":3,"indices":{{"bufferView":1,"componentType":5123}},"values":{{"bufferView":1,"byteOffset":8}}}}}},
-            {{"bufferView":2,"componentType":5123,"count":9,"type":"SCALAR"}}"#
-        ),
+        r#"{"bufferView":0,"componentType":5126,"count":8,"type":"VEC3","sparse":{"count":3,"indices":{"bufferView":1,"componentType":5123},"values":{"bufferView":1,"byteOffset":8}}},
+            {"bufferView":2,"componentType":5123,"count":9,"type":"SCALAR"}"#,
         &format!(
             r#"{{"buffer":0,"byteLength":96}},{{"buffer":0,"byteOffset":96,"byteLength":44}},{{"buffer":0,"byteOffset":{idx_at},"byteLength":18}}"#
         ),

@@ -12,15 +12,8 @@ use mlbvh::{GpuOptions, NoProgress, TriangleSource};
 const SIZES: &[u64] = &[0, 1, 2, 3_001, 1 << 20];
 
 fn rand_u64(n: usize, seed: u64, mask: u64) -> Vec<u64> {
-    let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    (0..n)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            x & mask
-        })
-        .collect()
+    let mut rng = common::XorShift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    (0..n).map(|_| rng.next() & mask).collect()
 }
 
 #[test]
@@ -219,13 +212,8 @@ fn top_level_lbvh_matches_cpu() {
     let Some(ctx) = common::gpu() else { return };
     use mlbvh::builder::top;
     use mlbvh::bvh::Aabb;
-    let mut x = 7u64;
-    let mut r = || {
-        x ^= x << 13;
-        x ^= x >> 7;
-        x ^= x << 17;
-        (x >> 40) as f32 / (1u64 << 24) as f32
-    };
+    let mut rng = common::XorShift(7);
+    let mut r = || rng.f();
     let mut cases: Vec<Vec<Aabb>> = Vec::new();
     for n in [1usize, 2, 3, 100, 5000] {
         cases.push(

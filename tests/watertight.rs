@@ -341,10 +341,11 @@ fn check_clipped_boxes(f: &MlbvhFile) -> usize {
     let mut checked = 0;
     for b in 0..f.header().blocks {
         let block = f.read_block(b).unwrap();
-        let mut boxes: std::collections::HashMap<u32, Vec<([f64; 3], [f64; 3])>> = Default::default();
+        // Every leaf box (min, max) each triangle id is referenced from.
+        let mut boxes: std::collections::HashMap<u32, Vec<[[f64; 3]; 2]>> = Default::default();
         for n in block.nodes.iter().filter(|n| n.count > 0) {
             for t in &block.tris[n.first as usize..(n.first + n.count) as usize] {
-                boxes.entry(t.id).or_default().push((n.min.map(f64::from), n.max.map(f64::from)));
+                boxes.entry(t.id).or_default().push([n.min.map(f64::from), n.max.map(f64::from)]);
             }
         }
         let mut done = std::collections::HashSet::new();
@@ -356,11 +357,11 @@ fn check_clipped_boxes(f: &MlbvhFile) -> usize {
             checked += 1;
             let v = t.vertices().map(|p| p.as_dvec3());
             let inside = |x: glam::DVec3| {
-                leaves.iter().any(|(lo, hi)| {
+                leaves.iter().any(|[lo, hi]| {
                     (0..3).all(|k| x[k] >= lo[k] - 1e-12 * lo[k].abs() && x[k] <= hi[k] + 1e-12 * hi[k].abs())
                 })
             };
-            for (lo, hi) in leaves {
+            for [lo, hi] in leaves {
                 for (k, c) in (0..3).flat_map(|k| [(k, lo[k]), (k, hi[k])]) {
                     for e in 0..3 {
                         let (p, q) = (v[e], v[(e + 1) % 3]);

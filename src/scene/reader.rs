@@ -72,16 +72,16 @@ pub(crate) fn open(path: &Path, max_ratio: u64) -> Result<Box<dyn BufRead>> {
     }
 }
 
+/// Given a file's first bytes: the most bytes it may have and what sets
+/// that number, or why it is not the format.
+pub(crate) type SizeLimit = dyn Fn(&[u8]) -> std::result::Result<(u64, &'static str), String>;
+
 /// Reads a whole (possibly gzipped) file into memory. `limit` sees the
 /// first (up to) 12 bytes and says how many bytes the file may have in all
 /// and what sets that number, or why it cannot be this format; nothing
 /// past the limit is read, so a file without end (`/dev/zero`) costs at
 /// most that many bytes.
-pub(crate) fn read_all(
-    path: &Path,
-    max_ratio: u64,
-    limit: &dyn Fn(&[u8]) -> std::result::Result<(u64, &'static str), String>,
-) -> Result<Vec<u8>> {
+pub(crate) fn read_all(path: &Path, max_ratio: u64, limit: &SizeLimit) -> Result<Vec<u8>> {
     let mut r = open(path, max_ratio)?;
     let mut v = Vec::new();
     (&mut r).take(12).read_to_end(&mut v).map_err(|e| Error::io(path, e))?;

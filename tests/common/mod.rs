@@ -1,6 +1,8 @@
 //! Shared by the integration tests: the GPU context, or a reported skip.
 #![allow(dead_code)]
 
+pub mod obvhs;
+
 use mlbvh::{Error, GpuContext, GpuOptions};
 
 /// A GPU context with `options`, or `None` (test skipped, with a line on
@@ -60,24 +62,8 @@ pub fn camera_rays(w: usize, h: usize, lo: glam::Vec3, hi: glam::Vec3) -> Vec<ml
 /// miss), from its BVH2 built with `medium_build()`, on all cores.
 pub fn obvhs_hits(scene: &mlbvh::Scene, rays: &[mlbvh::trace::Ray]) -> Vec<(f32, u32)> {
     use glam::Vec3A;
-    use mlbvh::TriangleSource;
-    let (mut tris, mut ids) = (Vec::new(), Vec::new());
-    scene
-        .for_each_chunk(&mut |c| {
-            tris.extend(c.triangles.iter().map(|t| obvhs::triangle::Triangle {
-                v0: Vec3A::from_array(t.v[0]),
-                v1: Vec3A::from_array(t.v[1]),
-                v2: Vec3A::from_array(t.v[2]),
-            }));
-            ids.extend_from_slice(c.ids);
-            Ok(())
-        })
-        .unwrap();
-    let bvh = obvhs::bvh2::builder::build_bvh2_from_tris(
-        &tris,
-        obvhs::BvhBuildParams::medium_build(),
-        &mut Default::default(),
-    );
+    let (tris, ids) = obvhs::triangles(scene);
+    let bvh = obvhs::medium_bvh2(&tris);
     let per = rays.len().div_ceil(std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
     let (bvh, tris, ids) = (&bvh, &tris, &ids);
     std::thread::scope(|s| {
@@ -88,8 +74,8 @@ pub fn obvhs_hits(scene: &mlbvh::Scene, rays: &[mlbvh::trace::Ray]) -> Vec<(f32,
                     chunk
                         .iter()
                         .map(|r| {
-                            let mut hit = obvhs::ray::RayHit::none();
-                            let ray = obvhs::ray::Ray::new(
+                            let mut hit = ::obvhs::ray::RayHit::none();
+                            let ray = ::obvhs::ray::Ray::new(
                                 Vec3A::from(r.origin()),
                                 Vec3A::from(r.dir()),
                                 r.tmin,
