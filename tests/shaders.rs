@@ -37,19 +37,13 @@ fn entry_points_match_the_handles() {
         for e in shader.entries {
             assert_eq!(e.shader, shader.name, "{e} is listed under {}", shader.name);
             assert!(e.wg.is_none() || has_wg, "{e}: {}.wgsl has no override WG", shader.name);
-            // The string form the old call sites use resolves to the handle.
-            let key = match e.wg {
-                Some(wg) => format!("{}@{wg}", e.name),
-                None => e.name.to_string(),
-            };
-            assert_eq!(shader.entry(&key), Some(*e), "{}: {key}", shader.name);
         }
-        assert_eq!(Shader::by_name(shader.name), Some(*shader));
+        // One pipeline per entry, keyed by the handle: no two alike.
+        let distinct: BTreeSet<String> = shader.entries.iter().map(|e| e.to_string()).collect();
+        assert_eq!(distinct.len(), shader.entries.len(), "{}: an entry is listed twice", shader.name);
     }
-    assert_eq!(shaders::SBVH.entry("decide@8"), Some(shaders::sbvh::DECIDE_8));
-    assert_eq!(shaders::SBVH.entry("decide@9"), None);
-    assert_eq!(shaders::SBVH.entry("no_such_entry"), None);
-    assert_eq!(Shader::by_name("no_such_shader"), None);
+    let names: BTreeSet<&str> = shaders::ALL.iter().map(|s| s.name).collect();
+    assert_eq!(names.len(), shaders::ALL.len(), "two shaders share a name (the kernel cache's key)");
 }
 
 #[test]

@@ -46,6 +46,7 @@
 
 use super::sbvh::{self, SbvhOptions};
 use crate::error::Result;
+use crate::gpu::shaders::{self, blocks};
 use crate::gpu::{GpuBuffer, GpuContext, scan};
 
 /// Bytes of a block's working set that do not grow with it (the SBVH's
@@ -196,7 +197,7 @@ impl GpuBoundaries<'_> {
     /// Runs `split_levels` over each chunk and hands `f` the result.
     fn for_each_chunk(&self, level: u32, f: &mut dyn FnMut(ChunkLevels<'_>) -> Result<()>) -> Result<()> {
         let ctx = self.ctx;
-        let k = ctx.kernel("blocks")?;
+        let k = ctx.kernel(shaders::BLOCKS)?;
         let pairs = (self.keys.len() as u64).saturating_sub(1);
         let per = self.chunk_pairs();
         let mut base = 0u64;
@@ -213,7 +214,7 @@ impl GpuBoundaries<'_> {
             let (unused_a, unused_b) = (ctx.buffer("blocks", 16)?, ctx.buffer("blocks", 16)?);
             let mut enc = ctx.encoder();
             let bufs = [&params, &keys, &split, &hist, &unused_a, &unused_b];
-            ctx.dispatch(&mut enc, &k, "split_levels", &bufs, GpuContext::groups(n, 256))?;
+            ctx.dispatch(&mut enc, &k, blocks::SPLIT_LEVELS, &bufs, GpuContext::groups(n, 256))?;
             ctx.run("blocking", enc)?;
             let h: Vec<u32> = ctx.read_pod("blocking", &hist, 64)?;
             f(ChunkLevels { keys: &keys, split: &split, base, n, hist: h.try_into().expect("64 counters") })?;
@@ -248,7 +249,7 @@ impl BoundarySource for GpuBoundaries<'_> {
 
     fn boundaries(&mut self, level: u32) -> Result<Vec<Boundary>> {
         let ctx = self.ctx;
-        let k = ctx.kernel("blocks")?;
+        let k = ctx.kernel(shaders::BLOCKS)?;
         let mut out = Vec::new();
         self.for_each_chunk(level, &mut |c| {
             let ChunkLevels { keys, split, base, n, hist } = c;
@@ -265,9 +266,9 @@ impl BoundarySource for GpuBoundaries<'_> {
             let mut enc = ctx.encoder();
             let groups = GpuContext::groups(n, 256);
             let bufs = [&params, keys, split, &unused, &offsets, &found];
-            ctx.dispatch(&mut enc, &k, "flag", &bufs, groups)?;
+            ctx.dispatch(&mut enc, &k, blocks::FLAG, &bufs, groups)?;
             scan::record(ctx, &mut enc, &offsets, n, &mut keep)?;
-            ctx.dispatch(&mut enc, &k, "compact", &bufs, groups)?;
+            ctx.dispatch(&mut enc, &k, blocks::COMPACT, &bufs, groups)?;
             ctx.run("blocking", enc)?;
             out.extend(ctx.read_pod::<Boundary>("blocking", &found, count as usize)?);
             Ok(())

@@ -10,6 +10,7 @@
 use super::GpuPlan;
 use crate::bvh::Aabb;
 use crate::error::Result;
+use crate::gpu::shaders::{self, bounds};
 use crate::gpu::{GpuBuffer, GpuContext};
 use crate::progress::Progress;
 use crate::scene::{Triangle, TriangleSource};
@@ -78,12 +79,12 @@ impl GpuBounds {
         if count == 0 {
             return Ok(());
         }
-        let k = ctx.kernel("bounds")?;
+        let k = ctx.kernel(shaders::BOUNDS)?;
         let params = ctx.uniform("bounds", &Params { count: count as u32, groups: GROUPS, _pad: [0; 2] })?;
         let mut enc = ctx.encoder();
         let bufs = [&params, tris, &self.partials, &self.result];
-        ctx.dispatch(&mut enc, &k, "partial", &bufs, GROUPS)?;
-        ctx.dispatch(&mut enc, &k, "finish", &bufs, 1)?;
+        ctx.dispatch(&mut enc, &k, bounds::PARTIAL, &bufs, GROUPS)?;
+        ctx.dispatch(&mut enc, &k, bounds::FINISH, &bufs, 1)?;
         ctx.run("bounds", enc)
     }
 

@@ -21,6 +21,7 @@ use super::bounds::centroid;
 use super::sort::Segments;
 use crate::bvh::Aabb;
 use crate::error::Result;
+use crate::gpu::shaders::{self, morton};
 use crate::gpu::{GpuBuffer, GpuContext};
 use crate::progress::Progress;
 use crate::scene::TriangleSource;
@@ -119,7 +120,7 @@ pub(crate) fn record(
     dst_offset: u64,
     keep: &mut Vec<GpuBuffer>,
 ) -> Result<()> {
-    let k = ctx.kernel("morton")?;
+    let k = ctx.kernel(shaders::MORTON)?;
     let params = ctx.uniform(
         "morton",
         &Params {
@@ -131,7 +132,7 @@ pub(crate) fn record(
             scale: q.scale.extend(0.0).to_array(),
         },
     )?;
-    ctx.dispatch(enc, &k, "main", &[&params, tris, ids, keys, vals], GpuContext::groups(count, 256))?;
+    ctx.dispatch(enc, &k, morton::MAIN, &[&params, tris, ids, keys, vals], GpuContext::groups(count, 256))?;
     keep.push(params);
     Ok(())
 }

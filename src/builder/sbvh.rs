@@ -15,6 +15,7 @@
 use crate::bvh::{Aabb, BlockTriangle, Node};
 use crate::device::Device;
 use crate::error::{Error, Result};
+use crate::gpu::shaders::{self, sbvh};
 use crate::gpu::{GpuContext, scan};
 use crate::scene::Triangle;
 use glam::Vec3;
@@ -695,10 +696,10 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
     let tcount = ctx.buffer(stage, size.counts)?;
     let leaf_out = ctx.buffer(stage, size.leaf_refs)?;
     let nodes = ctx.buffer(stage, size.nodes)?;
-    let k = ctx.kernel("sbvh")?;
+    let k = ctx.kernel(shaders::SBVH)?;
     let area = Area::of_block(&root_bounds);
     let min_overlap = opt.alpha * area.of(&root_bounds);
-    let narrow = if ctx.subgroup_size().unwrap_or(32) <= 8 { "decide@8" } else { "decide@32" };
+    let narrow = if ctx.subgroup_size().unwrap_or(32) <= 8 { sbvh::DECIDE_8 } else { sbvh::DECIDE_32 };
     let (mut n_tasks, mut n_refs) = (1u64, n as u64);
     let (mut leaf_total, mut node_total) = (0u64, 1u64);
     let mut level = 0u32;
@@ -731,22 +732,22 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         let mut keep = Vec::new();
         let mut enc = ctx.encoder();
         if level == 0 {
-            ctx.dispatch(&mut enc, &k, "init_refs", &b, GpuContext::groups(n as u64, 256))?;
+            ctx.dispatch(&mut enc, &k, sbvh::INIT_REFS, &b, GpuContext::groups(n as u64, 256))?;
         }
         let per_task = GpuContext::groups(n_tasks, 256);
         let per_ref = GpuContext::groups(n_refs, 256);
         // Levels of small tasks (under 256 references on average) use
         // workgroups one subgroup wide; the result is the same.
-        let decide = if n_refs < 256 * n_tasks { narrow } else { "decide" };
+        let decide = if n_refs < 256 * n_tasks { narrow } else { sbvh::DECIDE };
         ctx.dispatch(&mut enc, &k, decide, &b, n_tasks as u32)?;
         scan::record_at(ctx, &mut enc, &tcount, 0, n_tasks + 1, &mut keep)?;
-        ctx.dispatch(&mut enc, &k, "choose", &b, per_task)?;
-        ctx.dispatch(&mut enc, &k, "mark", &b, per_ref)?;
+        ctx.dispatch(&mut enc, &k, sbvh::CHOOSE, &b, per_task)?;
+        ctx.dispatch(&mut enc, &k, sbvh::MARK, &b, per_ref)?;
         scan::record_at(ctx, &mut enc, &flags, 0, 2 * (n_refs + 1), &mut keep)?;
-        ctx.dispatch(&mut enc, &k, "finalize", &b, per_task)?;
+        ctx.dispatch(&mut enc, &k, sbvh::FINALIZE, &b, per_task)?;
         scan::record_at(ctx, &mut enc, &tcount, n_tasks + 1, 3 * (n_tasks + 1), &mut keep)?;
-        ctx.dispatch(&mut enc, &k, "emit", &b, per_task)?;
-        ctx.dispatch(&mut enc, &k, "scatter", &b, per_ref)?;
+        ctx.dispatch(&mut enc, &k, sbvh::EMIT, &b, per_task)?;
+        ctx.dispatch(&mut enc, &k, sbvh::SCATTER, &b, per_ref)?;
         ctx.run(stage, enc)?;
         let totals: Vec<u32> =
             bytemuck::pod_collect_to_vec(&ctx.read(stage, &tcount, 16 * (n_tasks + 1), 12)?);

@@ -20,6 +20,7 @@ use super::morton::Quantizer;
 use crate::bvh::{Aabb, Node};
 use crate::device::Device;
 use crate::error::Result;
+use crate::gpu::shaders::{self, top};
 use crate::gpu::{GpuContext, sort};
 
 /// The quantiser for the block centres, in their bounds (reduced from
@@ -155,7 +156,7 @@ pub fn build_gpu(ctx: &GpuContext, boxes: &[Aabb]) -> Result<Vec<Node>> {
         return Ok(build_cpu(boxes));
     }
     let q = quantizer(boxes);
-    let k = ctx.kernel("top")?;
+    let k = ctx.kernel(shaders::TOP)?;
     let params = ctx.uniform(
         "top",
         &Params {
@@ -179,14 +180,20 @@ pub fn build_gpu(ctx: &GpuContext, boxes: &[Aabb]) -> Result<Vec<Node>> {
     let acc = ctx.upload("top", bytemuck::cast_slice(&init))?;
     let mut enc = ctx.encoder();
     let groups = GpuContext::groups(n as u64, 256);
-    ctx.dispatch(&mut enc, &k, "codes", &[&params, &boxes_buf, &keys, &vals, &nodes, &slots, &acc], groups)?;
+    ctx.dispatch(
+        &mut enc,
+        &k,
+        top::CODES,
+        &[&params, &boxes_buf, &keys, &vals, &nodes, &slots, &acc],
+        groups,
+    )?;
     ctx.run("top", enc)?;
     let (keys, vals) = sort::record_sort(ctx, keys, vals, n as u64)?;
     let mut enc = ctx.encoder();
     let b = [&params, &boxes_buf, &keys, &vals, &nodes, &slots, &acc];
-    ctx.dispatch(&mut enc, &k, "radix", &b, GpuContext::groups(n as u64 - 1, 256))?;
-    ctx.dispatch(&mut enc, &k, "refit", &b, GpuContext::groups(2 * n as u64 - 1, 256))?;
-    ctx.dispatch(&mut enc, &k, "finish", &b, GpuContext::groups(2 * n as u64 - 1, 256))?;
+    ctx.dispatch(&mut enc, &k, top::RADIX, &b, GpuContext::groups(n as u64 - 1, 256))?;
+    ctx.dispatch(&mut enc, &k, top::REFIT, &b, GpuContext::groups(2 * n as u64 - 1, 256))?;
+    ctx.dispatch(&mut enc, &k, top::FINISH, &b, GpuContext::groups(2 * n as u64 - 1, 256))?;
     ctx.run("top", enc)?;
     ctx.read_pod("top", &nodes, 2 * n - 1)
 }

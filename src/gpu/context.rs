@@ -2,7 +2,8 @@
 //! budget, kernel cache, upload/readback, dispatch and error capture.
 
 use super::budget::{Budget, GpuBuffer};
-use super::kernel::{EntryRef, Kernel, ShaderRef};
+use super::kernel::Kernel;
+use super::shaders::{Entry, Shader};
 use crate::error::{Error, Result};
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -189,11 +190,9 @@ impl GpuContext {
         Ok(out)
     }
 
-    /// The kernel of `shader` (a [`Shader`](super::shaders::Shader) handle
-    /// such as `shaders::SBVH`; its name still works until the call sites
-    /// move), compiled on first use.
-    pub(crate) fn kernel(&self, shader: impl ShaderRef) -> Result<Arc<Kernel>> {
-        let shader = shader.shader()?;
+    /// The kernel of `shader` (a handle such as `shaders::SBVH`), compiled
+    /// on first use.
+    pub(crate) fn kernel(&self, shader: Shader) -> Result<Arc<Kernel>> {
         let mut k = self.kernels.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(k) = k.get(shader.name) {
             return Ok(k.clone());
@@ -270,20 +269,17 @@ impl GpuContext {
         self.scoped(stage, || self.queue.write_buffer(&dst.buffer, offset, data))
     }
 
-    /// Records one dispatch of `entry` (an [`Entry`](super::shaders::Entry)
-    /// handle of `kernel`'s shader such as `shaders::sbvh::DECIDE`; its name
-    /// still works until the call sites move) with `buffers` bound in slot
-    /// order. `groups` workgroups are laid out 2-D when they exceed one
+    /// Records one dispatch of `entry` (a handle of `kernel`'s shader such
+    /// as `shaders::sbvh::DECIDE`) with `buffers` bound in slot order. `groups` workgroups are laid out 2-D when they exceed one
     /// dimension; shaders flatten them with `flat_group()` (common.wgsl).
     pub(crate) fn dispatch(
         &self,
         encoder: &mut wgpu::CommandEncoder,
         kernel: &Kernel,
-        entry: impl EntryRef,
+        entry: Entry,
         buffers: &[&GpuBuffer],
         groups: u32,
     ) -> Result<()> {
-        let entry = entry.entry(&kernel.shader)?;
         let pipeline = kernel.pipeline(entry)?;
         debug_assert_eq!(buffers.len(), kernel.shader.bindings.len(), "{entry}");
         if groups == 0 {

@@ -21,51 +21,6 @@ pub struct Kernel {
     pub(crate) pipelines: HashMap<Entry, wgpu::ComputePipeline>,
 }
 
-/// What `GpuContext::kernel` takes: a
-/// [`Shader`] handle (`shaders::SBVH`), or, until every call site has moved
-/// to the handles, the shader's name. A name that is no shader is an
-/// [`Error::Gpu`], not a panic.
-pub(crate) trait ShaderRef {
-    fn shader(self) -> Result<Shader>;
-}
-
-impl ShaderRef for Shader {
-    fn shader(self) -> Result<Shader> {
-        Ok(self)
-    }
-}
-
-impl ShaderRef for &str {
-    /// Deprecated: name the [`Shader`] constant instead.
-    fn shader(self) -> Result<Shader> {
-        Shader::by_name(self)
-            .ok_or_else(|| Error::Gpu { stage: "kernel", what: format!("no shader named {self:?}") })
-    }
-}
-
-/// What `GpuContext::dispatch` takes: an
-/// [`Entry`] handle (`shaders::sbvh::DECIDE_8`), or, until every call site
-/// has moved to the handles, its name in the kernel's shader (`"decide@8"`).
-pub(crate) trait EntryRef {
-    fn entry(self, shader: &Shader) -> Result<Entry>;
-}
-
-impl EntryRef for Entry {
-    fn entry(self, _: &Shader) -> Result<Entry> {
-        Ok(self)
-    }
-}
-
-impl EntryRef for &str {
-    /// Deprecated: name the [`Entry`] constant instead.
-    fn entry(self, shader: &Shader) -> Result<Entry> {
-        shader.entry(self).ok_or_else(|| Error::Gpu {
-            stage: shader.name,
-            what: format!("{}.wgsl has no entry point {self:?}", shader.name),
-        })
-    }
-}
-
 impl Kernel {
     pub(crate) fn new(device: &wgpu::Device, shader: Shader) -> Kernel {
         let name = shader.name;
@@ -125,9 +80,12 @@ impl Kernel {
         Kernel { shader, layout, pipelines }
     }
 
-    /// The pipeline of `entry`; an entry of another shader is an error.
+    /// The pipeline of `entry`. Every entry of this kernel's shader has
+    /// one; an entry of another shader is a bug of mlbvh's
+    /// ([`Error::Internal`]): the handles cannot name a missing entry, only
+    /// pair one with the wrong kernel.
     pub(crate) fn pipeline(&self, entry: Entry) -> Result<&wgpu::ComputePipeline> {
-        self.pipelines.get(&entry).ok_or_else(|| Error::Gpu {
+        self.pipelines.get(&entry).ok_or_else(|| Error::Internal {
             stage: self.shader.name,
             what: format!("entry {entry} dispatched on the {} kernel", self.shader.name),
         })
@@ -140,7 +98,7 @@ mod tests {
     use crate::{Error, GpuContext, GpuOptions};
 
     #[test]
-    fn handles_and_names_reach_the_same_kernel_and_typos_are_errors() {
+    fn one_cached_kernel_per_shader_and_entries_of_another_shader_are_refused() {
         let ctx = match GpuContext::new(GpuOptions::default()) {
             Ok(ctx) => ctx,
             Err(e @ (Error::NoAdapter(_) | Error::Device(_))) if !crate::require_gpu() => {
@@ -150,17 +108,18 @@ mod tests {
             Err(e) => panic!("{e}"),
         };
         let k = ctx.kernel(SCAN).unwrap();
-        assert!(std::sync::Arc::ptr_eq(&k, &ctx.kernel("scan").unwrap()), "one cached kernel");
-        assert!(matches!(ctx.kernel("scna"), Err(Error::Gpu { .. })));
+        assert!(std::sync::Arc::ptr_eq(&k, &ctx.kernel(SCAN).unwrap()), "one cached kernel");
+        assert!(!std::sync::Arc::ptr_eq(&k, &ctx.kernel(SBVH).unwrap()));
         assert_eq!(k.pipelines.len(), SCAN.entries.len());
         let buf = ctx.buffer("test", 16).unwrap();
         let params = ctx.uniform("test", &[0u32; 4]).unwrap();
         let mut enc = ctx.encoder();
-        ctx.dispatch(&mut enc, &k, scan::REDUCE, &[&params, &buf, &buf], 0).unwrap();
-        ctx.dispatch(&mut enc, &k, "scan_blocks", &[&params, &buf, &buf], 0).unwrap();
-        // Another shader's entry, or a name the shader lacks, is refused.
-        assert!(ctx.dispatch(&mut enc, &k, sbvh::DECIDE, &[&params, &buf, &buf], 1).is_err());
-        assert!(ctx.dispatch(&mut enc, &k, "scan_block", &[&params, &buf, &buf], 1).is_err());
-        assert_eq!(SBVH.entry("decide@8"), Some(sbvh::DECIDE_8));
+        for &e in SCAN.entries {
+            ctx.dispatch(&mut enc, &k, e, &[&params, &buf, &buf], 0).unwrap();
+        }
+        assert!(k.pipeline(scan::SCAN_BLOCKS).is_ok());
+        // Another shader's entry is a bug of ours, refused (not dispatched).
+        let wrong = ctx.dispatch(&mut enc, &k, sbvh::DECIDE, &[&params, &buf, &buf], 1);
+        assert!(matches!(wrong, Err(Error::Internal { stage: "scan", .. })), "{wrong:?}");
     }
 }

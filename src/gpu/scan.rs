@@ -5,6 +5,7 @@
 //! the block sums scanned recursively with the same two entries, and the
 //! blocks scanned with their offsets added.
 
+use super::shaders::{self, scan};
 use super::{GpuBuffer, GpuContext};
 use crate::error::Result;
 
@@ -54,7 +55,7 @@ pub(crate) fn record_at(
     n: u64,
     keep: &mut Vec<GpuBuffer>,
 ) -> Result<()> {
-    let k = ctx.kernel("scan")?;
+    let k = ctx.kernel(shaders::SCAN)?;
     let groups = n.div_ceil(BLOCK);
     if groups == 0 {
         return Ok(());
@@ -65,10 +66,10 @@ pub(crate) fn record_at(
     )?;
     let sums = ctx.buffer("scan", groups * 4)?;
     if groups > 1 {
-        ctx.dispatch(enc, &k, "reduce", &[&params, data, &sums], groups as u32)?;
+        ctx.dispatch(enc, &k, scan::REDUCE, &[&params, data, &sums], groups as u32)?;
         record(ctx, enc, &sums, groups, keep)?;
     }
-    ctx.dispatch(enc, &k, "scan_blocks", &[&params, data, &sums], groups as u32)?;
+    ctx.dispatch(enc, &k, scan::SCAN_BLOCKS, &[&params, data, &sums], groups as u32)?;
     keep.push(params);
     keep.push(sums);
     Ok(())

@@ -113,21 +113,6 @@ shaders! {
 }
 
 impl Shader {
-    /// The pass shader named `name`, if there is one.
-    pub fn by_name(name: &str) -> Option<Shader> {
-        ALL.iter().find(|s| s.name == name).copied()
-    }
-
-    /// The entry `name` of this shader: `"decide"`, or `"decide@8"` for the
-    /// variant with `WG = 8`; `None` when this shader declares none.
-    pub fn entry(&self, name: &str) -> Option<Entry> {
-        let (name, wg) = match name.split_once('@') {
-            Some((n, w)) => (n, Some(w.parse::<u32>().ok()?)),
-            None => (name, None),
-        };
-        self.entries.iter().find(|e| e.name == name && e.wg == wg).copied()
-    }
-
     /// The full source, includes resolved (each once).
     pub fn source(&self) -> String {
         source(self.name)

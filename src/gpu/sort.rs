@@ -14,6 +14,7 @@
 //! subgroup operations are needed and the order never depends on thread
 //! timing.
 
+use super::shaders::{self, sort};
 use super::{GpuBuffer, GpuContext, scan};
 use crate::error::Result;
 
@@ -62,7 +63,7 @@ pub(crate) fn record_sort_bits(
     if n <= 1 || bits.is_empty() {
         return Ok((keys, vals));
     }
-    let k = ctx.kernel("sort")?;
+    let k = ctx.kernel(shaders::SORT)?;
     let tiles = n.div_ceil(TILE);
     let mut a = (keys, vals);
     let mut b = (ctx.buffer("sort", n * 8)?, ctx.buffer("sort", n * 4)?);
@@ -72,9 +73,9 @@ pub(crate) fn record_sort_bits(
     for pass in bits.start / 8..bits.end.min(KEY_BITS).div_ceil(8) {
         let params =
             ctx.uniform("sort", &Params { n: n as u32, shift: pass * 8, tiles: tiles as u32, _pad: 0 })?;
-        ctx.dispatch(&mut enc, &k, "histogram", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
+        ctx.dispatch(&mut enc, &k, sort::HISTOGRAM, &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
         scan::record(ctx, &mut enc, &hist, tiles * 256, &mut keep)?;
-        ctx.dispatch(&mut enc, &k, "scatter", &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
+        ctx.dispatch(&mut enc, &k, sort::SCATTER, &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
         keep.push(params);
         std::mem::swap(&mut a, &mut b);
     }

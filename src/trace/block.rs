@@ -16,6 +16,7 @@ use super::ray::{Hit, Query, Ray};
 use super::stats::{IoTimes, TraceStats};
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
+use crate::gpu::shaders::{self, trace_block};
 use crate::gpu::{GpuBuffer, GpuContext, Kernel};
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -249,13 +250,13 @@ impl BatchBuffers {
     /// pass).
     pub(super) fn clear(gpu: &mut GpuTracer<'_>, rays: GpuBuffer, hits: GpuBuffer, n: u64) -> Result<Self> {
         let ctx = gpu.ctx;
-        let kb = ctx.kernel("trace_block")?;
+        let kb = ctx.kernel(shaders::TRACE_BLOCK)?;
         let counters = gpu.buffer(16)?;
         let ph = gpu.buffer(16)?;
         let all = ctx.uniform("trace", &BlockParams { start: 0, len: n as u32, any_hit: 0, _pad: 0 })?;
         let b = BatchBuffers { kernel: kb, rays, hits, counters, all, placeholder: ph, n };
         let mut enc = ctx.encoder();
-        ctx.dispatch(&mut enc, &b.kernel, "clear", &b.whole(), GpuContext::groups(n.max(4), 64))?;
+        ctx.dispatch(&mut enc, &b.kernel, trace_block::CLEAR, &b.whole(), GpuContext::groups(n.max(4), 64))?;
         ctx.submit("trace", enc)?;
         Ok(b)
     }
@@ -323,7 +324,13 @@ impl BlockPass for GpuBlockPass<'_, '_> {
             &bufs.hits,
             &bufs.counters,
         ];
-        ctx.dispatch(&mut enc, &bufs.kernel, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
+        ctx.dispatch(
+            &mut enc,
+            &bufs.kernel,
+            trace_block::INTERSECT,
+            &bind,
+            GpuContext::groups(len as u64, 64),
+        )?;
         ctx.submit("trace", enc)?;
         self.gpu.pending = true;
         self.gpu.leave_beam();
@@ -339,7 +346,13 @@ impl BlockPass for GpuBlockPass<'_, '_> {
         let GpuBlockPass { gpu, bufs, sorted, uniforms, out, .. } = self;
         let ctx = gpu.ctx;
         let mut enc = ctx.encoder();
-        ctx.dispatch(&mut enc, &bufs.kernel, "tally", &bufs.whole(), GpuContext::groups(bufs.n, 64))?;
+        ctx.dispatch(
+            &mut enc,
+            &bufs.kernel,
+            trace_block::TALLY,
+            &bufs.whole(),
+            GpuContext::groups(bufs.n, 64),
+        )?;
         ctx.run("trace", enc)?;
         gpu.pending = false;
         drop(uniforms);
@@ -382,7 +395,7 @@ impl<'p, 'a> ClusteredBlockPass<'p, 'a> {
         let start = super::cluster::beam_starts(count);
         let any_hit = (query == Query::Any) as u32;
         let ctx = gpu.ctx;
-        let kb = ctx.kernel("trace_block")?;
+        let kb = ctx.kernel(shaders::TRACE_BLOCK)?;
         let counters = gpu.buffer(16)?;
         ctx.write("trace", &counters, 0, &[0u8; 16])?;
         Ok(ClusteredBlockPass { gpu, rays, hits, records, start, any_hit, kernel: kb, counters })
@@ -428,7 +441,13 @@ impl BlockPass for ClusteredBlockPass<'_, '_> {
             let slot = self.gpu.slot(b)?;
             let mut enc = ctx.encoder();
             let bind = [&bp, &ray_buf, &key_buf, &t_buf, &slot.nodes, &slot.tris, &hit_buf, &self.counters];
-            ctx.dispatch(&mut enc, &self.kernel, "intersect", &bind, GpuContext::groups(len as u64, 64))?;
+            ctx.dispatch(
+                &mut enc,
+                &self.kernel,
+                trace_block::INTERSECT,
+                &bind,
+                GpuContext::groups(len as u64, 64),
+            )?;
             ctx.run("trace", enc)?;
             drop((ray_buf, key_buf, t_buf));
             let back: Vec<Hit> = ctx.read_pod("trace", &hit_buf, len)?;

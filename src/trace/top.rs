@@ -9,6 +9,7 @@ use super::intersect::RaySlabs;
 use super::ray::Ray;
 use super::stats::TraceStats;
 use crate::error::Result;
+use crate::gpu::shaders::{self, trace_top};
 use crate::gpu::{GpuBuffer, GpuContext, sort};
 
 /// A top-level node in depth-first order with its escape index: the
@@ -170,7 +171,7 @@ impl GpuTracer<'_> {
     ) -> std::result::Result<TopRecords, BatchError> {
         let ctx = self.ctx;
         let nblocks = self.file.blocks().len() as u64;
-        let kt = ctx.kernel("trace_top")?;
+        let kt = ctx.kernel(shaders::TRACE_TOP)?;
         let params = ctx.uniform(
             "trace",
             &TopParams {
@@ -192,7 +193,7 @@ impl GpuTracer<'_> {
         ctx.dispatch(
             &mut enc,
             &kt,
-            "count",
+            trace_top::COUNT,
             &[&params, &self.top, ray_buf, &counts, &ph[0], &ph[1], &per_block],
             groups,
         )?;
@@ -221,7 +222,7 @@ impl GpuTracer<'_> {
         ctx.dispatch(
             &mut enc,
             &kt,
-            "write",
+            trace_top::WRITE,
             &[&params, &self.top, ray_buf, &counts, &keys, &vals, &per_block],
             groups,
         )?;
