@@ -2,7 +2,8 @@
 //! agrees with the host: the entry points and bindings of its
 //! `gpu::shaders` handle, and the layouts of `gpu::layout` (size, member
 //! names in order, offsets, sizes and scalar kinds), for every struct that
-//! crosses the boundary.
+//! crosses the boundary (bound, or registered as written into a `u32`
+//! array member by member).
 
 use mlbvh::gpu::layout::{self, Scalar};
 use mlbvh::gpu::{Binding, Shader, shaders};
@@ -121,6 +122,45 @@ fn scalar_of(inner: &TypeInner, m: &Module) -> Option<Scalar> {
     }
 }
 
+/// Compares the WGSL struct `ty` with its registered Rust twin `l`.
+fn compare(shader: &Shader, m: &Module, name: &str, ty: Handle<Type>, l: &layout::Layout) -> Vec<String> {
+    let mut failures = Vec::new();
+    let TypeInner::Struct { members, span } = &m.types[ty].inner else {
+        return vec![format!("{}.wgsl {name} is no struct", shader.name)];
+    };
+    let at = format!("{}.wgsl {name} / {}", shader.name, l.rust);
+    if *span as usize != l.size {
+        failures.push(format!("{at}: {span} bytes in WGSL, {} in Rust", l.size));
+    }
+    let wgsl: Vec<&str> = members.iter().map(|x| x.name.as_deref().unwrap_or("?")).collect();
+    let rust: Vec<&str> = l.members.iter().map(|x| x.name).collect();
+    if wgsl != rust {
+        failures.push(format!("{at}: members {wgsl:?} in WGSL, {rust:?} registered"));
+        return failures;
+    }
+    for (w, r) in members.iter().zip(l.members) {
+        let inner = &m.types[w.ty].inner;
+        let size = inner.size(m.to_ctx()) as usize;
+        let scalar = scalar_of(inner, m);
+        if (w.offset as usize, size, scalar) != (r.offset, r.size, Some(r.scalar)) {
+            let scalar = scalar.map_or("no 4-byte scalar".to_string(), |s| format!("{s:?}"));
+            failures.push(format!(
+                "{at}: member {}: offset {}, {size} bytes of {scalar} in WGSL; offset {}, {} bytes of {:?} in Rust",
+                r.name, w.offset, r.offset, r.size, r.scalar
+            ));
+        }
+    }
+    failures
+}
+
+/// The struct named `name` among the types of `m`, bound or not.
+fn declared_struct(m: &Module, name: &str) -> Option<Handle<Type>> {
+    m.types
+        .iter()
+        .find(|(_, t)| t.name.as_deref() == Some(name) && matches!(t.inner, TypeInner::Struct { .. }))
+        .map(|(h, _)| h)
+}
+
 #[test]
 fn every_struct_crossing_the_boundary_matches_its_rust_twin() {
     let mut failures = Vec::new();
@@ -128,43 +168,32 @@ fn every_struct_crossing_the_boundary_matches_its_rust_twin() {
         let m = module(shader);
         let bound = bound_structs(&m);
         for (name, &ty) in &bound {
-            let Some(l) = layout::find(shader, name) else {
-                failures.push(format!(
+            match layout::find(shader, name) {
+                Some(l) if l.bound => failures.extend(compare(shader, &m, name, ty, l)),
+                Some(l) => failures.push(format!(
+                    "{}.wgsl binds struct {name}, which gpu::layout registers ({}) as unbound",
+                    shader.name, l.rust
+                )),
+                None => failures.push(format!(
                     "{}.wgsl binds struct {name}, which is not in gpu::layout::ALL for {}",
                     shader.name, shader.name
-                ));
-                continue;
-            };
-            let TypeInner::Struct { members, span } = &m.types[ty].inner else { unreachable!() };
-            let at = format!("{}.wgsl {name} / {}", shader.name, l.rust);
-            if *span as usize != l.size {
-                failures.push(format!("{at}: {span} bytes in WGSL, {} in Rust", l.size));
-            }
-            let wgsl: Vec<&str> = members.iter().map(|x| x.name.as_deref().unwrap_or("?")).collect();
-            let rust: Vec<&str> = l.members.iter().map(|x| x.name).collect();
-            if wgsl != rust {
-                failures.push(format!("{at}: members {wgsl:?} in WGSL, {rust:?} registered"));
-                continue;
-            }
-            for (w, r) in members.iter().zip(l.members) {
-                let inner = &m.types[w.ty].inner;
-                let size = inner.size(m.to_ctx()) as usize;
-                let scalar = scalar_of(inner, &m);
-                if (w.offset as usize, size, scalar) != (r.offset, r.size, Some(r.scalar)) {
-                    let scalar = scalar.map_or("no 4-byte scalar".to_string(), |s| format!("{s:?}"));
-                    failures.push(format!(
-                        "{at}: member {}: offset {}, {size} bytes of {scalar} in WGSL; offset {}, {} bytes of {:?} in Rust",
-                        r.name, w.offset, r.offset, r.size, r.scalar
-                    ));
-                }
+                )),
             }
         }
         for l in layout::ALL.iter().filter(|l| l.shaders.contains(shader)) {
-            if !bound.contains_key(l.wgsl) {
+            if l.bound && !bound.contains_key(l.wgsl) {
                 failures.push(format!(
                     "gpu::layout registers {} ({}) for {}.wgsl, which binds no such struct",
                     l.wgsl, l.rust, shader.name
                 ));
+            } else if !l.bound {
+                match declared_struct(&m, l.wgsl) {
+                    Some(ty) => failures.extend(compare(shader, &m, l.wgsl, ty, l)),
+                    None => failures.push(format!(
+                        "gpu::layout registers {} ({}) for {}.wgsl, which declares no such struct",
+                        l.wgsl, l.rust, shader.name
+                    )),
+                }
             }
         }
     }

@@ -185,13 +185,27 @@ pub struct GpuBoundaries<'a> {
     pub keys: &'a [u64],
 }
 
+/// Prefix lengths 0..=63: the level histogram's counters.
+const LEVELS: u64 = 64;
+
+/// Bytes a pair of a chunk costs: its key, level and offset, and a
+/// boundary (worst case); 2 more as a margin.
+const PAIR_BYTES: u64 = (size_of::<u64>() + 2 * size_of::<u32>() + size_of::<Boundary>() + 2) as u64;
+
+/// Bytes a chunk keeps free beside the staging buffer: its parameters,
+/// histogram, placeholders and the scan's scratch.
+const CHUNK_SPARE_BYTES: u64 = 64 << 10;
+
+/// Bytes of a buffer bound in a slot its entry does not use.
+const UNUSED_BYTES: u64 = 16;
+
 impl GpuBoundaries<'_> {
-    /// Pairs per chunk: keys (8 B), levels, flags (4 B each) and boundaries
-    /// (8 B, worst case) each stay within one binding and the budget.
+    /// Pairs per chunk: keys, levels, offsets and boundaries each stay
+    /// within one binding and the budget.
     fn chunk_pairs(&self) -> u64 {
         let ctx = self.ctx;
-        let free = ctx.budget().available().saturating_sub(ctx.staging_bytes() + (64 << 10));
-        (free / 26).min(ctx.max_binding_bytes() / 8 - 1).max(1)
+        let free = ctx.budget().available().saturating_sub(ctx.staging_bytes() + CHUNK_SPARE_BYTES);
+        (free / PAIR_BYTES).min(ctx.max_binding_bytes() / size_of::<u64>() as u64 - 1).max(1)
     }
 
     /// Runs `split_levels` over each chunk and hands `f` the result.
@@ -205,19 +219,20 @@ impl GpuBoundaries<'_> {
             let n = per.min(pairs - base);
             let keys = ctx
                 .upload("blocks", bytemuck::cast_slice(&self.keys[base as usize..(base + n + 1) as usize]))?;
-            let split = ctx.buffer("blocks", n * 4)?;
-            let hist = ctx.buffer("blocks", 64 * 4)?;
-            ctx.write("blocking", &hist, 0, &[0u8; 256])?;
+            let split = ctx.buffer_for::<u32>("blocks", n)?;
+            let hist = ctx.buffer_for::<u32>("blocks", LEVELS)?;
+            ctx.write("blocking", &hist, 0, bytemuck::bytes_of(&[0u32; LEVELS as usize]))?;
             let params = ctx.uniform("blocks", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
             // Slots this entry does not use get their own small buffers:
             // a buffer bound writable twice in one dispatch is an alias.
-            let (unused_a, unused_b) = (ctx.buffer("blocks", 16)?, ctx.buffer("blocks", 16)?);
+            let (unused_a, unused_b) =
+                (ctx.buffer("blocks", UNUSED_BYTES)?, ctx.buffer("blocks", UNUSED_BYTES)?);
             let mut enc = ctx.encoder();
             let bufs = [&params, &keys, &split, &hist, &unused_a, &unused_b];
             ctx.dispatch(&mut enc, &k, blocks::SPLIT_LEVELS, &bufs, GpuContext::groups(n, 256))?;
             ctx.run("blocking", enc)?;
-            let h: Vec<u32> = ctx.read_pod("blocking", &hist, 64)?;
-            f(ChunkLevels { keys: &keys, split: &split, base, n, hist: h.try_into().expect("64 counters") })?;
+            let hist = ctx.read_value::<[u32; LEVELS as usize]>("blocking", &hist, 0)?;
+            f(ChunkLevels { keys: &keys, split: &split, base, n, hist })?;
             base += n;
         }
         Ok(())
@@ -232,7 +247,7 @@ struct ChunkLevels<'a> {
     base: u64,
     /// Pairs in the chunk.
     n: u64,
-    hist: [u32; 64],
+    hist: [u32; LEVELS as usize],
 }
 
 impl BoundarySource for GpuBoundaries<'_> {
@@ -257,11 +272,12 @@ impl BoundarySource for GpuBoundaries<'_> {
             if count == 0 {
                 return Ok(());
             }
-            let offsets = ctx.buffer("blocking", n * 4)?;
-            let found = ctx.buffer("blocking", count * 8)?;
+            let offsets = ctx.buffer_for::<u32>("blocking", n)?;
+            let found = ctx.buffer_for::<Boundary>("blocking", count)?;
             let params =
                 ctx.uniform("blocking", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
-            let unused = ctx.buffer("blocking", 256)?;
+            // In the level histogram's slot, which these entries do not use.
+            let unused = ctx.buffer_for::<u32>("blocking", LEVELS)?;
             let mut keep = Vec::new();
             let mut enc = ctx.encoder();
             let groups = GpuContext::groups(n, 256);

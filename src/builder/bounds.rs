@@ -11,7 +11,7 @@ use super::GpuPlan;
 use crate::bvh::Aabb;
 use crate::error::Result;
 use crate::gpu::shaders::{self, bounds};
-use crate::gpu::{GpuBuffer, GpuContext};
+use crate::gpu::{GpuBuffer, GpuContext, bytes_of};
 use crate::progress::Progress;
 use crate::scene::{Triangle, TriangleSource};
 use glam::Vec3;
@@ -54,8 +54,32 @@ pub(crate) struct Params {
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 
-/// GPU bytes the stage holds beside its uploads: the accumulator's.
-pub(crate) const GPU_BYTES: u64 = GROUPS as u64 * 32 + 32;
+/// A box as `bounds.wgsl` and `top.wgsl` store one: two `vec4<f32>`, the
+/// corners in xyz (w unused, 0). Those shaders bind plain `vec4` arrays,
+/// so there is no WGSL struct to check it against.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct GpuBox {
+    pub(crate) min: [f32; 4],
+    pub(crate) max: [f32; 4],
+}
+const _: () = assert!(std::mem::size_of::<GpuBox>() == 32);
+
+impl From<&Aabb> for GpuBox {
+    fn from(b: &Aabb) -> GpuBox {
+        GpuBox { min: b.min.extend(0.0).to_array(), max: b.max.extend(0.0).to_array() }
+    }
+}
+
+impl From<GpuBox> for Aabb {
+    fn from(b: GpuBox) -> Aabb {
+        Aabb { min: Vec3::from_slice(&b.min[..3]), max: Vec3::from_slice(&b.max[..3]) }
+    }
+}
+
+/// GPU bytes the stage holds beside its uploads: the accumulator's, a box
+/// a workgroup and the running result.
+pub(crate) const GPU_BYTES: u64 = bytes_of::<GpuBox>(GROUPS as u64 + 1);
 
 /// GPU accumulator: the result buffer carries over between chunks.
 struct GpuBounds {
@@ -65,12 +89,10 @@ struct GpuBounds {
 
 impl GpuBounds {
     fn new(ctx: &GpuContext) -> Result<Self> {
-        // Two vec4 a workgroup, and the running result (32 B).
-        let partials = ctx.buffer("bounds", GROUPS as u64 * 32)?;
-        let e = EMPTY;
-        let init: [f32; 8] = [e.min.x, e.min.y, e.min.z, 0.0, e.max.x, e.max.y, e.max.z, 0.0];
-        let result = ctx.buffer("bounds", 32)?;
-        ctx.write("bounds", &result, 0, bytemuck::cast_slice(&init))?;
+        // A box a workgroup, and the running result.
+        let partials = ctx.buffer_for::<GpuBox>("bounds", GROUPS as u64)?;
+        let result = ctx.buffer_for::<GpuBox>("bounds", 1)?;
+        ctx.write("bounds", &result, 0, bytemuck::bytes_of(&GpuBox::from(&EMPTY)))?;
         Ok(GpuBounds { partials, result })
     }
 
@@ -89,8 +111,7 @@ impl GpuBounds {
     }
 
     fn finish(self, ctx: &GpuContext) -> Result<Aabb> {
-        let r: Vec<f32> = ctx.read_pod("bounds", &self.result, 8)?;
-        Ok(Aabb { min: Vec3::new(r[0], r[1], r[2]), max: Vec3::new(r[4], r[5], r[6]) })
+        Ok(ctx.read_value::<GpuBox>("bounds", &self.result, 0)?.into())
     }
 }
 

@@ -25,7 +25,7 @@ use crate::error::Result;
 use crate::gpu::GpuContext;
 use crate::gpu::budget::check_limit;
 use crate::progress::{NoProgress, Progress};
-use crate::scene::TriangleSource;
+use crate::scene::{Triangle, TriangleSource};
 use blocks::{Block, Blocking, WorkingSet};
 use morton::Quantizer;
 use std::time::Instant;
@@ -166,16 +166,24 @@ pub struct GpuPlan {
     pub segment: u64,
 }
 
+/// Bytes of one uploaded triangle: its vertices and its id.
+const UPLOAD_BYTES_PER_TRIANGLE: u64 = (size_of::<Triangle>() + size_of::<u32>()) as u64;
+
+/// Bytes the plan keeps free beside the staging buffer, the bounds'
+/// accumulator and the uploads: room for the passes' parameters and other
+/// small buffers.
+const PLAN_SPARE_BYTES: u64 = 64 << 10;
+
 impl GpuPlan {
     /// The plan for `ctx`'s budget and bindings.
     pub fn new(ctx: &GpuContext) -> GpuPlan {
         let budget = ctx.budget().limit();
-        let fixed = ctx.staging_bytes() + bounds::GPU_BYTES + (64 << 10);
-        // Triangles (36 B) and ids (4 B) of one upload: an eighth of the budget.
-        let upload = (budget / 8 / 40)
-            .min(ctx.max_binding_bytes() / 36)
+        let fixed = ctx.staging_bytes() + bounds::GPU_BYTES + PLAN_SPARE_BYTES;
+        // The triangles and ids of one upload: an eighth of the budget.
+        let upload = (budget / 8 / UPLOAD_BYTES_PER_TRIANGLE)
+            .min(ctx.max_binding_bytes() / size_of::<Triangle>() as u64)
             .clamp(1, crate::scene::CHUNK_TRIANGLES as u64);
-        let room = budget.saturating_sub(fixed + upload * 40);
+        let room = budget.saturating_sub(fixed + upload * UPLOAD_BYTES_PER_TRIANGLE);
         GpuPlan { upload, segment: sort::segment_capacity(room, ctx.max_binding_bytes()) }
     }
 }

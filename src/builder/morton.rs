@@ -24,7 +24,7 @@ use crate::error::Result;
 use crate::gpu::shaders::{self, morton};
 use crate::gpu::{GpuBuffer, GpuContext};
 use crate::progress::Progress;
-use crate::scene::TriangleSource;
+use crate::scene::{Triangle, TriangleSource};
 use glam::Vec3;
 use std::time::Instant;
 
@@ -180,7 +180,7 @@ pub(crate) fn gpu_into(
 /// GPU stage on host triangles (tests and tools): codes for every
 /// triangle in input order, uploaded in chunks of at most one binding.
 pub fn gpu(ctx: &GpuContext, source: &dyn TriangleSource, q: &Quantizer) -> Result<(Vec<u64>, Vec<u32>)> {
-    let per = (ctx.max_binding_bytes() / 36).max(1) as usize;
+    let per = (ctx.max_binding_bytes() / size_of::<Triangle>() as u64).max(1) as usize;
     let mut keys = Vec::with_capacity(source.len() as usize);
     let mut ids = Vec::with_capacity(source.len() as usize);
     source.for_each_chunk(&mut |chunk| {
@@ -188,8 +188,8 @@ pub fn gpu(ctx: &GpuContext, source: &dyn TriangleSource, q: &Quantizer) -> Resu
             let n = t.len() as u64;
             let tb = ctx.upload("morton", bytemuck::cast_slice(t))?;
             let ib = ctx.upload("morton", bytemuck::cast_slice(i))?;
-            let kb = ctx.buffer("morton", n * 8)?;
-            let vb = ctx.buffer("morton", n * 4)?;
+            let kb = ctx.buffer_for::<u64>("morton", n)?;
+            let vb = ctx.buffer_for::<u32>("morton", n)?;
             let mut keep = Vec::new();
             let mut enc = ctx.encoder();
             record(ctx, &mut enc, q, &tb, &ib, n, &kb, &vb, 0, &mut keep)?;

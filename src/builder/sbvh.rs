@@ -16,7 +16,7 @@ use crate::bvh::{Aabb, BlockTriangle, Node};
 use crate::device::Device;
 use crate::error::{Error, Result};
 use crate::gpu::shaders::{self, sbvh};
-use crate::gpu::{GpuContext, scan};
+use crate::gpu::{GpuContext, bytes_of, scan};
 use crate::scene::Triangle;
 use glam::Vec3;
 
@@ -476,8 +476,6 @@ fn partition_spatial(r: &[Ref], verts: &[[Vec3; 3]], s: &Split, area: Area) -> (
     (l, rr)
 }
 
-/// Bytes of one task record in `sbvh.wgsl`.
-const TASK_BYTES: u64 = std::mem::size_of::<GpuTask>() as u64;
 /// Bytes beside the buffers of [`GpuBuffers`]: the scans' scratch and the
 /// level's parameters.
 const SCRATCH_BYTES: u64 = 4096;
@@ -502,7 +500,8 @@ struct GpuBuffers {
     decisions: u64,
     /// Two side flags per reference and a total, for the partition's scan.
     flags: u64,
-    /// Four counts per task and a total each, for the per-task scans.
+    /// Four counts per task and a total each, for the per-task scans, and
+    /// the level's [`LevelTotals`].
     counts: u64,
     /// The references of finished leaves.
     leaf_refs: u64,
@@ -512,16 +511,15 @@ struct GpuBuffers {
 
 impl GpuBuffers {
     const fn new(n: u64, r: u64) -> GpuBuffers {
-        let reference = std::mem::size_of::<GpuRef>() as u64;
         GpuBuffers {
-            tris: n * std::mem::size_of::<BlockTriangle>() as u64,
-            refs: 2 * r * reference,
-            tasks: 2 * r * TASK_BYTES,
-            decisions: r * DECISION_BYTES,
-            flags: 8 * (r + 1),
-            counts: 4 * (4 * (r + 1) + 4),
-            leaf_refs: r * reference,
-            nodes: 2 * r * std::mem::size_of::<Node>() as u64,
+            tris: bytes_of::<BlockTriangle>(n),
+            refs: bytes_of::<GpuRef>(2 * r),
+            tasks: bytes_of::<GpuTask>(2 * r),
+            decisions: bytes_of::<GpuDecision>(r),
+            flags: bytes_of::<[u32; 2]>(r + 1),
+            counts: bytes_of::<u32>(4 * (r + 1) + 4),
+            leaf_refs: bytes_of::<GpuRef>(r),
+            nodes: bytes_of::<Node>(2 * r),
         }
     }
     const fn total(&self) -> u64 {
@@ -561,15 +559,13 @@ pub fn gpu_bytes_per_triangle(opt: &SbvhOptions) -> u64 {
 /// Most triangles a block may have for [`build_gpu`]'s largest buffer (the
 /// decisions, one per possible task) to fit a `binding`-byte binding.
 pub fn max_block_triangles(binding: u64, opt: &SbvhOptions) -> u64 {
-    let mut n = (binding as f64 / (DECISION_BYTES as f64 * opt.split_budget.max(1.0) as f64)) as u64;
+    let decision = size_of::<GpuDecision>() as f64;
+    let mut n = (binding as f64 / (decision * opt.split_budget.max(1.0) as f64)) as u64;
     while n > 1 && GpuBuffers::new(0, max_refs(n as usize, opt) as u64).decisions > binding {
         n -= 1;
     }
     n
 }
-
-/// Bytes of one task's decision record in `sbvh.wgsl`.
-const DECISION_BYTES: u64 = std::mem::size_of::<GpuDecision>() as u64;
 
 /// A task's decision as `sbvh.wgsl` stores it (written by `decide` and
 /// `choose`, read by `mark` and `finalize`; the host only sizes it). `mode`:
@@ -651,6 +647,18 @@ pub(crate) struct GpuTask {
     pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<GpuTask>() == 16);
+
+/// A level's totals as `emit` writes them into the counts buffer, after
+/// its four per-task counts (`Offsets` in `sbvh.wgsl`): references out,
+/// leaf references and splits.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct LevelTotals {
+    pub(crate) out: u32,
+    pub(crate) leaf: u32,
+    pub(crate) split: u32,
+}
+const _: () = assert!(std::mem::size_of::<LevelTotals>() == 12);
 
 /// Builds the SBVH of one block with the `sbvh.wgsl` passes: one round of
 /// passes per tree level, the host only sizing and dispatching them.
@@ -749,9 +757,8 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         ctx.dispatch(&mut enc, &k, sbvh::EMIT, &b, per_task)?;
         ctx.dispatch(&mut enc, &k, sbvh::SCATTER, &b, per_ref)?;
         ctx.run(stage, enc)?;
-        let totals: Vec<u32> =
-            bytemuck::pod_collect_to_vec(&ctx.read(stage, &tcount, 16 * (n_tasks + 1), 12)?);
-        let (out, leaves, splits) = (totals[0] as u64, totals[1] as u64, totals[2] as u64);
+        let totals: LevelTotals = ctx.read_value(stage, &tcount, bytes_of::<u32>(4 * (n_tasks + 1)))?;
+        let (out, leaves, splits) = (totals.out as u64, totals.leaf as u64, totals.split as u64);
         leaf_total += leaves;
         node_total += 2 * splits;
         n_refs = out;

@@ -25,10 +25,15 @@ use std::time::Instant;
 /// CPU twin of the stage: one radix sort of every pair.
 pub use crate::gpu::sort::cpu;
 
+/// Bytes a pair is first guessed to take in a segment's sort: a little
+/// over its two key and value buffers' 24 (see [`footprint`]), so the
+/// search below starts near the answer.
+const FIRST_GUESS_BYTES: u64 = 25;
+
 /// Most pairs one GPU segment may hold: its [`footprint`] fits in `room`
 /// bytes and its keys in one binding of `max_binding` bytes.
 pub fn segment_capacity(room: u64, max_binding: u64) -> u64 {
-    let mut n = (room / 25).min(max_binding / 8);
+    let mut n = (room / FIRST_GUESS_BYTES).min(max_binding / size_of::<u64>() as u64);
     while n > TILE && footprint(n) > room {
         n -= TILE;
     }
@@ -90,7 +95,8 @@ impl<'a> Segments<'a> {
     pub(crate) fn open(&mut self) -> Result<(&GpuBuffer, &GpuBuffer, u64, u64)> {
         if self.open.is_none() {
             let n = self.capacity.min(self.total - self.written);
-            let (keys, vals) = (self.ctx.buffer("sort", n * 8)?, self.ctx.buffer("sort", n * 4)?);
+            let (keys, vals) =
+                (self.ctx.buffer_for::<u64>("sort", n)?, self.ctx.buffer_for::<u32>("sort", n)?);
             self.open = Some(Open { keys, vals, len: n });
         }
         let o = self.open.as_ref().expect("segment allocated");

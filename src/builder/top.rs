@@ -15,7 +15,7 @@
 //!    min/max on order-preserving integer encodings of the floats, which
 //!    needs no ordering between threads and is exact.
 
-use super::bounds;
+use super::bounds::{self, GpuBox};
 use super::morton::Quantizer;
 use crate::bvh::{Aabb, Node};
 use crate::device::Device;
@@ -168,15 +168,16 @@ pub fn build_gpu(ctx: &GpuContext, boxes: &[Aabb]) -> Result<Vec<Node>> {
             _pad2: [0; 3],
         },
     )?;
-    let flat: Vec<[f32; 8]> =
-        boxes.iter().map(|b| [b.min.x, b.min.y, b.min.z, 0.0, b.max.x, b.max.y, b.max.z, 0.0]).collect();
+    let flat: Vec<GpuBox> = boxes.iter().map(GpuBox::from).collect();
     let boxes_buf = ctx.upload("top", bytemuck::cast_slice(&flat))?;
-    let keys = ctx.buffer("top", n as u64 * 8)?;
-    let vals = ctx.buffer("top", n as u64 * 4)?;
-    let nodes = ctx.buffer("top", (2 * n as u64 - 1) * 32)?;
-    let slots = ctx.buffer("top", n as u64 * 4)?;
-    // Box accumulators start empty: min at the largest encoding, max at 0.
-    let init: Vec<u32> = (0..(2 * n - 1) * 8).map(|k| if k % 8 < 4 { u32::MAX } else { 0 }).collect();
+    let keys = ctx.buffer_for::<u64>("top", n as u64)?;
+    let vals = ctx.buffer_for::<u32>("top", n as u64)?;
+    let nodes = ctx.buffer_for::<Node>("top", 2 * n as u64 - 1)?;
+    let slots = ctx.buffer_for::<u32>("top", n as u64)?;
+    // A box accumulator a node (min and max as atomic u32 encodings, each
+    // a vec4) starts empty: min at the largest encoding, max at 0.
+    let empty = [u32::MAX, u32::MAX, u32::MAX, u32::MAX, 0, 0, 0, 0];
+    let init: Vec<[u32; 8]> = vec![empty; 2 * n - 1];
     let acc = ctx.upload("top", bytemuck::cast_slice(&init))?;
     let mut enc = ctx.encoder();
     let groups = GpuContext::groups(n as u64, 256);

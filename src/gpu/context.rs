@@ -202,18 +202,39 @@ impl GpuContext {
         Ok(kernel)
     }
 
+    /// Bytes of `n` values of `T`, for a buffer or a readback; past `u64`
+    /// it is refused, as no adapter holds such a buffer.
+    pub(crate) fn bytes_for<T>(&self, stage: &'static str, n: u64) -> Result<u64> {
+        super::checked_bytes_of::<T>(n).ok_or_else(|| Error::Gpu {
+            stage,
+            what: format!(
+                "a buffer of {n} × {} bytes exceeds the adapter's max_buffer_size {}",
+                size_of::<T>(),
+                self.max_buffer
+            ),
+        })
+    }
+
+    /// A storage buffer of `n` values of `T`, charged to the budget.
+    pub(crate) fn buffer_for<T>(&self, stage: &'static str, n: u64) -> Result<GpuBuffer> {
+        self.buffer(stage, self.bytes_for::<T>(stage, n)?)
+    }
+
     /// A storage buffer of `size` bytes (rounded up to 4), charged to the budget.
     pub(crate) fn buffer(&self, stage: &'static str, size: u64) -> Result<GpuBuffer> {
-        let size = size.max(4).next_multiple_of(4);
-        if size > self.max_buffer {
-            return Err(Error::Gpu {
-                stage,
-                what: format!(
-                    "buffer of {size} bytes exceeds the adapter's max_buffer_size {}",
-                    self.max_buffer
-                ),
-            });
-        }
+        let size = match size.max(4).checked_next_multiple_of(4) {
+            Some(s) if s <= self.max_buffer => s,
+            rounded => {
+                return Err(Error::Gpu {
+                    stage,
+                    what: format!(
+                        "buffer of {} bytes exceeds the adapter's max_buffer_size {}",
+                        rounded.unwrap_or(size),
+                        self.max_buffer
+                    ),
+                });
+            }
+        };
         let charge = self.budget.charge(stage, size)?;
         let buffer = self.scoped(stage, || {
             self.device.create_buffer(&wgpu::BufferDescriptor {
@@ -415,8 +436,20 @@ impl GpuContext {
         src: &GpuBuffer,
         count: usize,
     ) -> Result<Vec<T>> {
-        let bytes = self.read(stage, src, 0, (count * std::mem::size_of::<T>()) as u64)?;
+        let bytes = self.read(stage, src, 0, self.bytes_for::<T>(stage, count as u64)?)?;
         Ok(bytemuck::pod_collect_to_vec(&bytes))
+    }
+
+    /// Reads one Pod value from `offset` bytes into `src` (a multiple of 4).
+    pub(crate) fn read_value<T: bytemuck::Pod>(
+        &self,
+        stage: &'static str,
+        src: &GpuBuffer,
+        offset: u64,
+    ) -> Result<T> {
+        let bytes = self.read(stage, src, offset, size_of::<T>() as u64)?;
+        bytemuck::try_pod_read_unaligned(&bytes)
+            .map_err(|e| Error::Internal { stage, what: format!("readback of {} bytes: {e}", bytes.len()) })
     }
 
     /// Workgroup count for `n` items at `per_group` items each.

@@ -81,8 +81,13 @@ pub struct Layout {
     pub wgsl: &'static str,
     /// The Rust type's path, for messages.
     pub rust: &'static str,
-    /// Every shader that binds it (directly or inside a bound struct).
+    /// Every shader that binds it (directly or inside a bound struct), or
+    /// for an unbound layout, that declares it.
     pub shaders: &'static [Shader],
+    /// Whether the shaders bind the struct. An unbound one is written (or
+    /// read) member by member at fixed positions of a `u32` array, the
+    /// struct naming those values in their order.
+    pub bound: bool,
     /// `size_of` the Rust type.
     pub size: usize,
     /// The WGSL members in order, each with its Rust offset.
@@ -90,15 +95,18 @@ pub struct Layout {
 }
 
 /// `"WgslName" in [SHADER, ...] => RustType { member, ..., wgsl_name = rust_array[i] }`:
-/// one [`Layout`] each, into [`ALL`].
+/// one [`Layout`] each, into [`ALL`]; `in [...] unbound` for one that is
+/// not bound ([`Layout::bound`]).
 macro_rules! layouts {
+    (@bound) => { true };
+    (@bound unbound) => { false };
     (@member $ty:ty, $m:ident) => {
         Member::of(stringify!($m), std::mem::offset_of!($ty, $m), |s: &$ty| &s.$m)
     };
     (@member $ty:ty, $m:ident, $f:ident, $i:literal) => {
         Member::element(stringify!($m), std::mem::offset_of!($ty, $f), $i, |s: &$ty| &s.$f[$i])
     };
-    ($($wgsl:literal in [$($sh:ident),* $(,)?] => $ty:ty {
+    ($($wgsl:literal in [$($sh:ident),* $(,)?] $($unbound:ident)? => $ty:ty {
         $($m:ident $(= $f:ident [$i:literal])?),* $(,)?
     })*) => {
         /// Every struct that crosses the CPU↔GPU boundary.
@@ -106,6 +114,7 @@ macro_rules! layouts {
             wgsl: $wgsl,
             rust: stringify!($ty),
             shaders: &[$($sh),*],
+            bound: layouts!(@bound $($unbound)?),
             size: size_of::<$ty>(),
             members: &[$(layouts!(@member $ty, $m $(, $f, $i)?)),*],
         }),*];
@@ -140,6 +149,7 @@ layouts! {
         bmin, mode, bmax, count, cmin, o_axis, o_scale, o_bin, o_cost, o_valid,
         s_lmin, s_axis, s_lmax, s_valid, s_rmin, s_nl, s_rmax, s_nr, s_plane, s_cost, nl, nr,
     }
+    "Offsets" in [SBVH] unbound => crate::builder::sbvh::LevelTotals { out, leaf, split }
     "Params" in [TRACE_TOP] => crate::trace::top::TopParams { n_rays, n_top, n_blocks, _pad }
     "TopThread" in [TRACE_TOP] => crate::trace::TopThread { min, escape, max, block }
     "Params" in [TRACE_BLOCK] => crate::trace::block::BlockParams { start, len, any_hit, _pad }

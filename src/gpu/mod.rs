@@ -6,6 +6,7 @@
 //!
 //! Stage code never touches raw wgpu plumbing beyond
 //! `GpuContext::dispatch`; every buffer comes from
+//! `GpuContext::buffer_for` (sized by its element type, [`size`]),
 //! `GpuContext::buffer` or `GpuContext::upload` and counts against the
 //! [`Budget`].
 
@@ -15,9 +16,11 @@ mod kernel;
 pub mod layout;
 pub mod scan;
 pub mod shaders;
+pub mod size;
 pub mod sort;
 
 pub use budget::{Budget, GpuBuffer};
 pub use context::{GpuContext, GpuOptions, staging_bytes_for};
 pub use kernel::{Binding, Kernel};
 pub use shaders::{Entry, Shader};
+pub use size::{bytes_of, checked_bytes_of};

@@ -6,7 +6,7 @@
 //! blocks scanned with their offsets added.
 
 use super::shaders::{self, scan};
-use super::{GpuBuffer, GpuContext};
+use super::{GpuBuffer, GpuContext, bytes_of};
 use crate::error::Result;
 
 /// Elements one workgroup scans.
@@ -22,15 +22,19 @@ pub(crate) struct Params {
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 
-/// Bytes of scratch a scan of `n` elements allocates.
+/// Bytes of scratch a scan of `n` elements allocates: per level of the
+/// recursion its parameters and its block sums (one u32 a block of
+/// [`BLOCK`], counted in 16s: an upper bound of what `buffer` rounds to);
+/// the last level has one block.
 pub fn scratch_bytes(n: u64) -> u64 {
+    let level = |blocks: u64| bytes_of::<u32>(blocks).next_multiple_of(16) + bytes_of::<Params>(1);
     let mut total = 0;
     let mut n = n;
     while n > BLOCK {
         n = n.div_ceil(BLOCK);
-        total += (n * 4).next_multiple_of(16) + 16;
+        total += level(n);
     }
-    total + 32
+    total + level(1)
 }
 
 /// Records an in-place exclusive scan of the first `n` u32 of `data` into
@@ -64,7 +68,7 @@ pub(crate) fn record_at(
         "scan",
         &Params { n: n as u32, add_offsets: (groups > 1) as u32, offset: offset as u32, _pad: 0 },
     )?;
-    let sums = ctx.buffer("scan", groups * 4)?;
+    let sums = ctx.buffer_for::<u32>("scan", groups)?;
     if groups > 1 {
         ctx.dispatch(enc, &k, scan::REDUCE, &[&params, data, &sums], groups as u32)?;
         record(ctx, enc, &sums, groups, keep)?;

@@ -15,7 +15,7 @@
 //! timing.
 
 use super::shaders::{self, sort};
-use super::{GpuBuffer, GpuContext, scan};
+use super::{GpuBuffer, GpuContext, bytes_of, scan};
 use crate::error::Result;
 
 /// Elements per tile (one workgroup): 256 threads x 8 rounds.
@@ -33,10 +33,24 @@ pub(crate) struct Params {
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 
-/// GPU bytes a sort of `n` pairs holds at its peak, input included.
+/// Values of one 8-bit digit: each tile has a histogram count per value.
+const DIGITS: u64 = 256;
+/// Passes over a whole key, one uniform block of [`Params`] each.
+const PASSES: u64 = (KEY_BITS / 8) as u64;
+/// Bytes counted beside the buffers [`footprint`] names: a margin.
+const MARGIN_BYTES: u64 = 64;
+
+/// GPU bytes a sort of `n` pairs holds at its peak, input included: two
+/// pairs of key (u64) and value (u32) buffers, the digit histograms and
+/// their scan's scratch, and every pass's parameters.
 pub fn footprint(n: u64) -> u64 {
     let tiles = n.div_ceil(TILE).max(1);
-    2 * (n * 12) + tiles * 256 * 4 + scan::scratch_bytes(tiles * 256) + 16 * 8 + 64
+    let pairs = bytes_of::<u64>(n) + bytes_of::<u32>(n);
+    2 * pairs
+        + bytes_of::<u32>(tiles * DIGITS)
+        + scan::scratch_bytes(tiles * DIGITS)
+        + bytes_of::<Params>(PASSES)
+        + MARGIN_BYTES
 }
 
 /// Sorts the first `n` pairs of `keys`/`vals` on the GPU. Returns the
@@ -66,15 +80,15 @@ pub(crate) fn record_sort_bits(
     let k = ctx.kernel(shaders::SORT)?;
     let tiles = n.div_ceil(TILE);
     let mut a = (keys, vals);
-    let mut b = (ctx.buffer("sort", n * 8)?, ctx.buffer("sort", n * 4)?);
-    let hist = ctx.buffer("sort", tiles * 256 * 4)?;
+    let mut b = (ctx.buffer_for::<u64>("sort", n)?, ctx.buffer_for::<u32>("sort", n)?);
+    let hist = ctx.buffer_for::<u32>("sort", tiles * DIGITS)?;
     let mut keep = Vec::new();
     let mut enc = ctx.encoder();
     for pass in bits.start / 8..bits.end.min(KEY_BITS).div_ceil(8) {
         let params =
             ctx.uniform("sort", &Params { n: n as u32, shift: pass * 8, tiles: tiles as u32, _pad: 0 })?;
         ctx.dispatch(&mut enc, &k, sort::HISTOGRAM, &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
-        scan::record(ctx, &mut enc, &hist, tiles * 256, &mut keep)?;
+        scan::record(ctx, &mut enc, &hist, tiles * DIGITS, &mut keep)?;
         ctx.dispatch(&mut enc, &k, sort::SCATTER, &[&params, &a.0, &a.1, &b.0, &b.1, &hist], tiles as u32)?;
         keep.push(params);
         std::mem::swap(&mut a, &mut b);

@@ -7,9 +7,9 @@
 //! the GPU) and [`ClusteredBlockPass`] (records clustered on the host, each
 //! beam's rays sent up in chunks).
 
-use super::cluster::{Record, Sorted, entry_key};
+use super::cluster::{Record, RecordKey, Sorted, entry_key};
 use super::cpu::split;
-use super::gpu::GpuTracer;
+use super::gpu::{GpuTracer, PLACEHOLDER_BYTES};
 use super::intersect::{RaySlabs, RayTriangles, within};
 use super::paging::{self, Beam, BlockCache, Report};
 use super::ray::{Hit, Query, Ray};
@@ -219,7 +219,7 @@ const _: () = assert!(std::mem::size_of::<BlockCounters>() == 16);
 /// Reads the block pass's counters: adds the skipped records to `stats`
 /// and returns the `tally` of hits; overflows are an error.
 fn read_counters(ctx: &GpuContext, counters: &GpuBuffer, stats: &mut TraceStats) -> Result<u32> {
-    let c: BlockCounters = ctx.read_pod("trace", counters, 1)?[0];
+    let c: BlockCounters = ctx.read_value("trace", counters, 0)?;
     if c.overflows != 0 {
         return Err(Error::Gpu {
             stage: "trace",
@@ -251,8 +251,8 @@ impl BatchBuffers {
     pub(super) fn clear(gpu: &mut GpuTracer<'_>, rays: GpuBuffer, hits: GpuBuffer, n: u64) -> Result<Self> {
         let ctx = gpu.ctx;
         let kb = ctx.kernel(shaders::TRACE_BLOCK)?;
-        let counters = gpu.buffer(16)?;
-        let ph = gpu.buffer(16)?;
+        let counters = gpu.buffer_for::<BlockCounters>(1)?;
+        let ph = gpu.buffer(PLACEHOLDER_BYTES)?;
         let all = ctx.uniform("trace", &BlockParams { start: 0, len: n as u32, any_hit: 0, _pad: 0 })?;
         let b = BatchBuffers { kernel: kb, rays, hits, counters, all, placeholder: ph, n };
         let mut enc = ctx.encoder();
@@ -396,8 +396,9 @@ impl<'p, 'a> ClusteredBlockPass<'p, 'a> {
         let any_hit = (query == Query::Any) as u32;
         let ctx = gpu.ctx;
         let kb = ctx.kernel(shaders::TRACE_BLOCK)?;
-        let counters = gpu.buffer(16)?;
-        ctx.write("trace", &counters, 0, &[0u8; 16])?;
+        let counters = gpu.buffer_for::<BlockCounters>(1)?;
+        let zero: BlockCounters = bytemuck::Zeroable::zeroed();
+        ctx.write("trace", &counters, 0, bytemuck::bytes_of(&zero))?;
         Ok(ClusteredBlockPass { gpu, rays, hits, records, start, any_hit, kernel: kb, counters })
     }
 }
@@ -406,13 +407,14 @@ impl BlockPass for ClusteredBlockPass<'_, '_> {
     fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()> {
         self.gpu.enter_beam(b, data, stats)?;
         let ctx = self.gpu.ctx;
-        let max_chunk = (ctx.max_binding_bytes() / 32) as usize;
+        let max_chunk = (ctx.max_binding_bytes() / size_of::<Ray>() as u64) as usize;
         let (lo, hi) = (self.start[b as usize], self.start[b as usize + 1]);
         let mut i = lo;
         while i < hi {
-            // A chunk of the beam: its rays, hits, keys and t_entry
-            // (60 bytes a record) in what the budget has left.
-            let per = 60u64;
+            // A chunk of the beam: its rays, hits, keys and t_entry in what
+            // the budget has left.
+            let per =
+                (size_of::<Ray>() + size_of::<Hit>() + size_of::<RecordKey>() + size_of::<u32>()) as u64;
             let want = (hi - i).min(max_chunk);
             self.gpu.room(per * want.min(1 << 16) as u64)?;
             let len =
@@ -428,7 +430,7 @@ impl BlockPass for ClusteredBlockPass<'_, '_> {
             let recs = &self.records[i..i + len];
             let chunk_rays: Vec<Ray> = recs.iter().map(|r| self.rays[r.ray as usize]).collect();
             let chunk_hits: Vec<Hit> = recs.iter().map(|r| self.hits[r.ray as usize]).collect();
-            let chunk_keys: Vec<[u32; 2]> = (0..len as u32).map(|k| [k, b]).collect();
+            let chunk_keys: Vec<RecordKey> = (0..len as u32).map(|k| [k, b]).collect();
             let chunk_t: Vec<u32> = recs.iter().map(|r| r.t_entry.to_bits()).collect();
             let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_rays))?;
             let hit_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_hits))?;

@@ -5,7 +5,7 @@
 use super::gpu::GpuTracer;
 use super::top::{BlockCounts, TopRecords};
 use crate::error::Result;
-use crate::gpu::{GpuBuffer, sort};
+use crate::gpu::{GpuBuffer, bytes_of, sort};
 
 /// A top-level record: ray `ray` enters block `block` at `t_entry`.
 #[repr(C)]
@@ -18,12 +18,16 @@ pub struct Record {
 }
 const _: () = assert!(std::mem::size_of::<Record>() == 16);
 
+/// A record as the GPU sorts it: the key `(ray, block)`, sorted by block
+/// (`vec2<u32>` in WGSL), its entry distance's bits in a `u32` beside it.
+pub(crate) type RecordKey = [u32; 2];
+
 /// Records one batch may hold in host RAM: as many as the tracer's RAM
 /// budget holds at 16 bytes a record (at least 16 MiB of them). The CPU
 /// tracer and the GPU's host-clustered batches cut a batch where its
 /// top-level pass passes this (by at most one round of rays).
 pub(crate) fn record_cap(ram_budget: u64) -> usize {
-    usize::try_from(ram_budget.max(16 << 20) / 16).unwrap_or(usize::MAX)
+    usize::try_from(ram_budget.max(16 << 20) / size_of::<Record>() as u64).unwrap_or(usize::MAX)
 }
 
 /// Where each block's beam starts among records grouped by block, from the
@@ -78,7 +82,8 @@ impl GpuTracer<'_> {
         let ctx = self.ctx;
         let nblocks = self.file.blocks().len() as u64;
         let TopRecords { keys, t_entry: vals, records: r, per_block } = top;
-        self.room(sort::footprint(r).saturating_sub(12 * r))?;
+        // The sort's peak, less the keys and entry distances already held.
+        self.room(sort::footprint(r).saturating_sub(bytes_of::<RecordKey>(r) + bytes_of::<u32>(r)))?;
         let block_bits = u32::BITS - (nblocks.max(2) as u32 - 1).leading_zeros();
         let (keys, t_entry) = sort::record_sort_bits(ctx, keys, vals, r, 32..32 + block_bits)?;
         let counts = BlockCounts::read(ctx, &per_block, nblocks as usize)?;

@@ -5,17 +5,18 @@
 //! when the budget needs the room), so resident blocks are traced first and
 //! a block is uploaded again only after it had to go.
 
-use super::block::{self, BatchBuffers, ClusteredBlockPass, GpuBlockPass};
-use super::cluster::{Record, group_by_block, record_cap};
+use super::block::{self, BatchBuffers, BlockCounters, BlockParams, ClusteredBlockPass, GpuBlockPass};
+use super::cluster::{Record, RecordKey, group_by_block, record_cap};
 use super::paging::{self, Beam, BlockCache, Report};
 use super::ray::{Hit, Query, Ray};
 use super::stats::TraceStats;
 use super::top::{BlockCounts, TopThread};
 use super::tracer::{Backend, Rays};
 use crate::Progress;
+use crate::bvh::Node;
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
-use crate::gpu::{GpuBuffer, GpuContext, sort};
+use crate::gpu::{GpuBuffer, GpuContext, bytes_of, sort};
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -61,19 +62,38 @@ pub(crate) struct GpuTracer<'a> {
     evictions: u64,
 }
 
-/// GPU bytes of one block's slot.
+/// GPU bytes of one block's slot: its nodes and its triangles (the rest
+/// of its bytes in the file), each uploaded in 16s.
 fn slot_bytes(e: &crate::format::BlockEntry) -> u64 {
-    let nodes = (e.nodes as u64 * 32).max(16).next_multiple_of(16);
-    let tris = (e.length - e.nodes as u64 * 32).max(16).next_multiple_of(16);
+    let node_bytes = bytes_of::<Node>(e.nodes as u64);
+    let nodes = node_bytes.max(16).next_multiple_of(16);
+    let tris = e.length.saturating_sub(node_bytes).max(16).next_multiple_of(16);
     nodes + tris
 }
 
+/// Bytes of a buffer bound in a slot its entry does not use.
+pub(super) const PLACEHOLDER_BYTES: u64 = 16;
+
+/// Bytes a batch holds for its uniform parameters, with a margin.
+const BATCH_UNIFORM_BYTES: u64 = 64;
+
+/// Bytes the headroom keeps beside readback and the beams' parameters.
+const HEADROOM_SPARE_BYTES: u64 = 256;
+
 /// GPU bytes a batch of `n` rays with `r` records holds at its peak,
 /// besides the top tree, the block slots and the headroom; `host`: the
-/// rays and hits are ours (not the caller's buffers).
+/// rays and hits are ours (not the caller's buffers). Beside those and the
+/// sort: the top pass's counts (one a ray and the total) and per-block
+/// counters, the block pass's counters, and three placeholders (the top
+/// pass's two, the block pass's one).
 fn batch_bytes(n: u64, r: u64, nblocks: u64, host: bool) -> u64 {
-    let io = if host { 48 * n } else { 0 };
-    io + 4 * (n + 1) + 4 * BlockCounts::words(nblocks) + sort::footprint(r.max(1)) + 4 * 16 + 64
+    let io = if host { bytes_of::<Ray>(n) + bytes_of::<Hit>(n) } else { 0 };
+    io + bytes_of::<u32>(n + 1)
+        + bytes_of::<u32>(BlockCounts::words(nblocks))
+        + sort::footprint(r.max(1))
+        + bytes_of::<BlockCounters>(1)
+        + 3 * PLACEHOLDER_BYTES
+        + BATCH_UNIFORM_BYTES
 }
 
 /// A batch whose records would not fit: how many there were.
@@ -104,12 +124,14 @@ impl<'a> GpuTracer<'a> {
             return Err(Error::BlockTooDeep { block: i as u32, depth: e.depth, max: MAX_DEPTH });
         }
         let nblocks = file.blocks().len() as u64;
-        let headroom = ctx.staging_bytes() + 16 * nblocks + 256;
+        // Readback, and each beam's parameters (held until its batch is done).
+        let headroom = ctx.staging_bytes() + bytes_of::<BlockParams>(nblocks) + HEADROOM_SPARE_BYTES;
         let largest = file.blocks().iter().map(slot_bytes).max().unwrap_or(0);
         // The smallest batch: a granule of rays, each entering every block.
         let g = granule(ctx);
-        let minimal =
-            32 * file.top().len().max(1) as u64 + headroom + batch_bytes(g, g * nblocks, nblocks, true);
+        let minimal = bytes_of::<TopThread>(file.top().len().max(1) as u64)
+            + headroom
+            + batch_bytes(g, g * nblocks, nblocks, true);
         if largest + minimal > ctx.budget().limit() {
             return Err(Error::InvalidOption {
                 name: "gpu budget",
@@ -176,6 +198,12 @@ impl<'a> GpuTracer<'a> {
         self.ctx.buffer("trace", bytes)
     }
 
+    /// A buffer of `n` values of `T`, room made for it first.
+    pub(super) fn buffer_for<T>(&mut self, n: u64) -> Result<GpuBuffer> {
+        let bytes = self.ctx.bytes_for::<T>("trace", n)?;
+        self.buffer(bytes)
+    }
+
     /// Notes `records` records from `rays` rays: the next batches are sized
     /// for the most records per ray seen.
     fn note_records(&mut self, records: u64, rays: u64) {
@@ -198,10 +226,10 @@ impl<'a> GpuTracer<'a> {
         let room = self.ctx.budget().limit().saturating_sub(held + self.headroom + self.largest);
         let fits = |n: u64| {
             let r = (n as f64 * rpr * 1.1).ceil() as u64;
-            // The rays (32 B each) and the keys must each fit one binding.
+            // The rays and the record keys must each fit one binding.
             batch_bytes(n, r, nblocks, host) <= room
-                && 8 * r <= self.ctx.max_binding_bytes()
-                && 32 * n <= self.ctx.max_binding_bytes()
+                && bytes_of::<RecordKey>(r) <= self.ctx.max_binding_bytes()
+                && bytes_of::<Ray>(n) <= self.ctx.max_binding_bytes()
         };
         let mut n = cap;
         while n > g && !fits(n) {
@@ -235,7 +263,7 @@ impl<'a> GpuTracer<'a> {
             let nodes = self.ctx.upload("trace", bytemuck::cast_slice(&d.nodes))?;
             let tris = self.ctx.upload("trace", bytemuck::cast_slice(&d.tris))?;
             stats.block_uploads += 1;
-            stats.bytes_uploaded += (d.nodes.len() * 32 + d.tris.len() * 48) as u64;
+            stats.bytes_uploaded += (size_of_val(d.nodes.as_slice()) + size_of_val(d.tris.as_slice())) as u64;
             self.resident_bytes += bytes;
             self.slots.insert(b, Slot { nodes, tris, bytes, used: 0 });
         }
@@ -299,12 +327,13 @@ impl<'a> GpuTracer<'a> {
         let (ray_buf, hit_buf) = match rays {
             Rays::Host(r) => {
                 let r = &r[at as usize..(at + n) as usize];
-                self.room(32 * n + 16 * n)?;
-                (ctx.upload("trace", bytemuck::cast_slice(r))?, ctx.buffer("trace", 16 * n)?)
+                self.room(bytes_of::<Ray>(n) + bytes_of::<Hit>(n))?;
+                (ctx.upload("trace", bytemuck::cast_slice(r))?, ctx.buffer_for::<Hit>("trace", n)?)
             }
-            Rays::Device { rays, hits, .. } => {
-                (GpuBuffer::view(rays, 32 * at, 32 * n), GpuBuffer::view(hits, 16 * at, 16 * n))
-            }
+            Rays::Device { rays, hits, .. } => (
+                GpuBuffer::view(rays, bytes_of::<Ray>(at), bytes_of::<Ray>(n)),
+                GpuBuffer::view(hits, bytes_of::<Hit>(at), bytes_of::<Hit>(n)),
+            ),
         };
         let bufs = BatchBuffers::clear(self, ray_buf, hit_buf, n)?;
         let top = self.top_pass(bufs.rays(), n)?;
@@ -355,12 +384,12 @@ impl<'a> GpuTracer<'a> {
         let cap = record_cap(cache.budget());
         while at < rays.len() && (at == 0 || records.len() < cap) {
             let len = (piece as usize).min(rays.len() - at);
-            self.room(32 * len as u64)?;
+            self.room(bytes_of::<Ray>(len as u64))?;
             let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&rays[at..at + len]))?;
             match self.top_pass(&ray_buf, len as u64) {
                 Ok(top) => {
                     let r = top.records;
-                    let k: Vec<[u32; 2]> = ctx.read_pod("trace", &top.keys, r as usize)?;
+                    let k: Vec<RecordKey> = ctx.read_pod("trace", &top.keys, r as usize)?;
                     let v: Vec<u32> = ctx.read_pod("trace", &top.t_entry, r as usize)?;
                     records.extend(k.iter().zip(v).map(|(&[ray, block], t)| Record {
                         ray: ray + at as u32,
@@ -500,7 +529,7 @@ impl Backend for GpuTracer<'_> {
 }
 
 /// Batches start at multiples of this many rays, so a caller's ray and hit
-/// buffers can be bound from there.
+/// buffers can be bound from there (a granule's hits fill an alignment).
 fn granule(ctx: &GpuContext) -> u64 {
-    (ctx.offset_alignment() / 16).max(1)
+    (ctx.offset_alignment() / size_of::<Hit>() as u64).max(1)
 }

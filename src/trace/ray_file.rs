@@ -3,6 +3,9 @@
 
 use super::{Hit, Ray};
 
+/// Bytes of one ray in a ray file: a [`Ray`] as it is in memory.
+const RAY_BYTES: usize = size_of::<Ray>();
+
 /// Reads a ray file (32 bytes a ray, see [`Ray`]) whole; [`RayReader`]
 /// reads one in batches.
 pub fn read_rays(path: &std::path::Path) -> crate::Result<Vec<Ray>> {
@@ -46,10 +49,10 @@ impl RayReader {
             });
         }
         let len = if m.is_file() {
-            if m.len() % 32 != 0 {
+            if m.len() % RAY_BYTES as u64 != 0 {
                 return Err(Self::not_whole(path, m.len()));
             }
-            Some(m.len() / 32)
+            Some(m.len() / RAY_BYTES as u64)
         } else {
             None
         };
@@ -79,10 +82,10 @@ impl RayReader {
     pub fn read(&mut self, max: usize, out: &mut Vec<Ray>) -> crate::Result<usize> {
         use std::io::Read;
         const PIECE: usize = 2048;
-        let mut buf = vec![0u8; 32 * PIECE];
+        let mut buf = vec![0u8; RAY_BYTES * PIECE];
         let mut n = 0;
         while n < max {
-            let want = 32 * (max - n).min(PIECE);
+            let want = RAY_BYTES * (max - n).min(PIECE);
             let mut have = 0;
             while have < want {
                 match self.file.read(&mut buf[have..want]) {
@@ -93,12 +96,12 @@ impl RayReader {
                 }
             }
             self.bytes += have as u64;
-            if have % 32 != 0 {
+            if have % RAY_BYTES != 0 {
                 // Only a pipe gets here: a file's length was checked.
                 return Err(Self::not_whole(&self.path, self.bytes));
             }
-            out.extend(buf[..have].chunks_exact(32).map(bytemuck::pod_read_unaligned::<Ray>));
-            n += have / 32;
+            out.extend(buf[..have].chunks_exact(RAY_BYTES).map(bytemuck::pod_read_unaligned::<Ray>));
+            n += have / RAY_BYTES;
             if have < want {
                 break;
             }

@@ -2,15 +2,15 @@
 //! emits a [`Record`] for each block box it enters; on the CPU
 //! ([`cpu_pass`]) or the GPU (`GpuTracer::top_pass`, `trace_top.wgsl`).
 
-use super::cluster::Record;
+use super::cluster::{Record, RecordKey};
 use super::cpu::split;
-use super::gpu::{BatchError, GpuTracer, TooBig};
+use super::gpu::{BatchError, GpuTracer, PLACEHOLDER_BYTES, TooBig};
 use super::intersect::RaySlabs;
 use super::ray::Ray;
 use super::stats::TraceStats;
 use crate::error::Result;
 use crate::gpu::shaders::{self, trace_top};
-use crate::gpu::{GpuBuffer, GpuContext, sort};
+use crate::gpu::{GpuBuffer, GpuContext, bytes_of, sort};
 
 /// A top-level node in depth-first order with its escape index: the
 /// top pass walks these without a stack (`i + 1` into a hit inner node,
@@ -145,13 +145,13 @@ impl BlockCounts {
     }
     /// The buffer's starting contents: zero counts, no nearest entry yet.
     fn init(nblocks: usize) -> Vec<u32> {
-        let mut init = vec![0u32; 2 * nblocks + 2];
+        let mut init = vec![0u32; Self::words(nblocks as u64) as usize];
         init[nblocks + 1..2 * nblocks + 1].fill(u32::MAX);
         init
     }
     /// The counters of `nblocks` blocks read back from `per_block`.
     pub(super) fn read(ctx: &GpuContext, per_block: &GpuBuffer, nblocks: usize) -> Result<Self> {
-        let per: Vec<u32> = ctx.read_pod("trace", per_block, 2 * nblocks + 2)?;
+        let per: Vec<u32> = ctx.read_pod("trace", per_block, Self::words(nblocks as u64) as usize)?;
         Ok(BlockCounts {
             records: per[..nblocks].to_vec(),
             invalid: per[nblocks],
@@ -181,12 +181,12 @@ impl GpuTracer<'_> {
                 _pad: 0,
             },
         )?;
-        let counts = self.buffer(4 * (n + 1))?;
-        let per_block = self.buffer(4 * BlockCounts::words(nblocks))?;
+        let counts = self.buffer_for::<u32>(n + 1)?;
+        let per_block = self.buffer_for::<u32>(BlockCounts::words(nblocks))?;
         let init = BlockCounts::init(nblocks as usize);
         ctx.write("trace", &per_block, 0, bytemuck::cast_slice(&init))?;
         // Count; scan; then the records can be sized exactly.
-        let ph = [self.buffer(16)?, self.buffer(16)?];
+        let ph = [self.buffer(PLACEHOLDER_BYTES)?, self.buffer(PLACEHOLDER_BYTES)?];
         let mut keep = Vec::new();
         let mut enc = ctx.encoder();
         let groups = GpuContext::groups(n, 256);
@@ -211,13 +211,13 @@ impl GpuTracer<'_> {
         // The sort's peak beside what is held now and the largest block
         // must fit, and the keys must fit one binding.
         let held = ctx.budget().in_use() - self.resident_bytes;
-        if 8 * r > ctx.max_binding_bytes()
+        if bytes_of::<RecordKey>(r) > ctx.max_binding_bytes()
             || held + sort::footprint(r) + self.largest + self.headroom > ctx.budget().limit()
         {
             return Err(BatchError::TooBig(TooBig { records: r }));
         }
-        let keys = self.buffer(8 * r.max(1))?;
-        let vals = self.buffer(4 * r.max(1))?;
+        let keys = self.buffer_for::<RecordKey>(r.max(1))?;
+        let vals = self.buffer_for::<u32>(r.max(1))?;
         let mut enc = ctx.encoder();
         ctx.dispatch(
             &mut enc,
@@ -232,7 +232,6 @@ impl GpuTracer<'_> {
 
     /// One u32 of `buf` at index `i`.
     fn read_u32(&self, buf: &GpuBuffer, i: u64) -> Result<u32> {
-        let b = self.ctx.read("trace", buf, 4 * i, 4)?;
-        Ok(u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        self.ctx.read_value("trace", buf, bytes_of::<u32>(i))
     }
 }

@@ -9,6 +9,7 @@ use super::stats::TraceStats;
 use super::top::thread_top;
 use crate::error::{Error, Result};
 use crate::format::MlbvhFile;
+use crate::gpu::checked_bytes_of;
 use crate::{Device, NoProgress, Progress};
 
 /// Where a trace's rays come from and its hits go.
@@ -231,15 +232,16 @@ impl<'a> Tracer<'a> {
         if self.backend.gpu_budget().is_none() {
             return Err(needs_gpu());
         }
-        for (name, b, per) in [("ray", rays, 32u64), ("hit", hits, 16u64)] {
+        let need = [checked_bytes_of::<Ray>(count), checked_bytes_of::<Hit>(count)];
+        for ((name, b), need) in [("ray", rays), ("hit", hits)].into_iter().zip(need) {
             if !b.usage().contains(wgpu::BufferUsages::STORAGE) {
                 return Err(bad(format!("the {name} buffer lacks STORAGE usage")));
             }
-            if b.size() < count * per {
+            if need.is_none_or(|need| b.size() < need) {
+                let need = need.map_or("more than 2^64".to_string(), |n| n.to_string());
                 return Err(bad(format!(
-                    "the {name} buffer holds {} bytes; {count} rays need {}",
-                    b.size(),
-                    count * per
+                    "the {name} buffer holds {} bytes; {count} rays need {need}",
+                    b.size()
                 )));
             }
         }
