@@ -1,9 +1,10 @@
 // Stage 1: bounds of triangle centroids (a min/max reduction).
 // `partial`: each workgroup reduces a grid-strided share of the chunk into
-// partials[2g], partials[2g+1]. `finish`: one workgroup folds the partials
-// into result[0..2], which carries over from chunk to chunk.
+// partials[g]. `finish`: one workgroup folds the partials into result[0],
+// which carries over from chunk to chunk.
 #include "common.wgsl"
 #include "centroid.wgsl"
+#include "layout.wgsl"
 
 // builder::bounds::Params.
 struct Params {
@@ -15,8 +16,8 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> tris: array<f32>;
-@group(0) @binding(2) var<storage, read_write> partials: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> result: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read_write> partials: array<GpuBox>;
+@group(0) @binding(3) var<storage, read_write> result: array<GpuBox>;
 
 var<workgroup> smin: array<vec3<f32>, 256>;
 var<workgroup> smax: array<vec3<f32>, 256>;
@@ -50,24 +51,22 @@ fn partial(
     smax[lid] = hi;
     reduce_shared(lid);
     if lid == 0u {
-        partials[2u * g] = vec4<f32>(smin[0], 0.0);
-        partials[2u * g + 1u] = vec4<f32>(smax[0], 0.0);
+        partials[g] = GpuBox(vec4<f32>(smin[0], 0.0), vec4<f32>(smax[0], 0.0));
     }
 }
 
 @compute @workgroup_size(256)
 fn finish(@builtin(local_invocation_index) lid: u32) {
-    var lo = result[0].xyz;
-    var hi = result[1].xyz;
+    var lo = result[0].min.xyz;
+    var hi = result[0].max.xyz;
     for (var g = lid; g < params.groups; g = g + 256u) {
-        lo = min(lo, partials[2u * g].xyz);
-        hi = max(hi, partials[2u * g + 1u].xyz);
+        lo = min(lo, partials[g].min.xyz);
+        hi = max(hi, partials[g].max.xyz);
     }
     smin[lid] = lo;
     smax[lid] = hi;
     reduce_shared(lid);
     if lid == 0u {
-        result[0] = vec4<f32>(smin[0], 0.0);
-        result[1] = vec4<f32>(smax[0], 0.0);
+        result[0] = GpuBox(vec4<f32>(smin[0], 0.0), vec4<f32>(smax[0], 0.0));
     }
 }

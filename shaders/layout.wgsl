@@ -24,6 +24,13 @@ struct BlockTriangle {
     _pad2: u32,
 }
 
+// crate::builder::bounds::GpuBox: a box, its corners in xyz (w unused, 0):
+// the centroid bounds (bounds.wgsl) and the block boxes (top.wgsl).
+struct GpuBox {
+    min: vec4<f32>,
+    max: vec4<f32>,
+}
+
 // crate::trace::Ray: the ray file's record.
 struct Ray {
     origin: vec3<f32>,

@@ -25,7 +25,7 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
-@group(0) @binding(1) var<storage, read> boxes: array<vec4<f32>>;
+@group(0) @binding(1) var<storage, read> boxes: array<GpuBox>;
 @group(0) @binding(2) var<storage, read_write> keys: array<vec2<u32>>;
 @group(0) @binding(3) var<storage, read_write> vals: array<u32>;
 @group(0) @binding(4) var<storage, read_write> nodes: array<Node>;
@@ -38,7 +38,7 @@ fn codes(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     if i >= params.n {
         return;
     }
-    let c = (boxes[2u * i].xyz + boxes[2u * i + 1u].xyz) * 0.5;
+    let c = (boxes[i].min.xyz + boxes[i].max.xyz) * 0.5;
     keys[i] = interleave(quantise(c));
     vals[i] = i;
 }
@@ -66,7 +66,7 @@ fn delta(i: i32, j: i32) -> i32 {
 
 fn leaf_node(k: u32) -> Node {
     let b = vals[k];
-    return Node(boxes[2u * b].xyz, b, boxes[2u * b + 1u].xyz, 1u);
+    return Node(boxes[b].min.xyz, b, boxes[b].max.xyz, 1u);
 }
 
 @compute @workgroup_size(256)

@@ -54,9 +54,8 @@ pub(crate) struct Params {
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 16);
 
-/// A box as `bounds.wgsl` and `top.wgsl` store one: two `vec4<f32>`, the
-/// corners in xyz (w unused, 0). Those shaders bind plain `vec4` arrays,
-/// so there is no WGSL struct to check it against.
+/// A box as `bounds.wgsl` and `top.wgsl` store one (`GpuBox` in
+/// `shaders/layout.wgsl`): the corners in xyz, w unused (0).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
 pub(crate) struct GpuBox {

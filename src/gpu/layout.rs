@@ -127,6 +127,7 @@ layouts! {
     "BlockTriangle" in [TRACE_BLOCK] => crate::bvh::BlockTriangle { v0, id, v1, _pad1, v2, _pad2 }
     "Ray" in [TRACE_TOP, TRACE_BLOCK] => crate::trace::Ray { origin, tmin, dir, tmax }
     "Hit" in [TRACE_BLOCK] => crate::trace::Hit { t, tri, u, v }
+    "GpuBox" in [BOUNDS, TOP] => crate::builder::bounds::GpuBox { min, max }
 
     // One pass's own, in its shader.
     "Params" in [BOUNDS] => crate::builder::bounds::Params { count, groups, _pad0 = _pad[0], _pad1 = _pad[1] }
