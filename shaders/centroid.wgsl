@@ -1,4 +1,4 @@
-// Triangle centroids, the same arithmetic as `build::bounds::centroid` on
+// Triangle centroids, the same arithmetic as `builder::bounds::centroid` on
 // the CPU. Needs `tris: array<f32>` (9 floats a triangle) in the including
 // shader.
 

@@ -1,6 +1,6 @@
 // Stage 2: 63-bit Morton codes of triangle centroids, quantised to 21 bits
 // an axis in the scene's centroid bounds; written as (code, triangle id)
-// pairs for the sort. The arithmetic matches `build::morton` exactly.
+// pairs for the sort. The arithmetic matches `builder::morton` exactly.
 #include "common.wgsl"
 #include "centroid.wgsl"
 #include "morton_code.wgsl"
@@ -9,7 +9,7 @@
 struct Params {
     count: u32,
     dst_offset: u32,
-    // 1.0, or 0.5 when the scene's extent overflows f32 (see build::morton).
+    // 1.0, or 0.5 when the scene's extent overflows f32 (see builder::morton).
     pre: f32,
     _pad: u32,
     lo: vec4<f32>,     // bounds minimum, already multiplied by `pre`

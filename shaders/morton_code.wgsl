@@ -1,4 +1,4 @@
-// 63-bit Morton codes, the same arithmetic as build::morton::Quantizer.
+// 63-bit Morton codes, the same arithmetic as builder::morton::Quantizer.
 // Needs `params` with `pre: f32`, `lo: vec4<f32>` and `scale: vec4<f32>`
 // in the including shader.
 

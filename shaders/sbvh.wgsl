@@ -1,5 +1,5 @@
 // Stage 5: one block's SBVH, one tree level per round of these passes; the
-// same algorithm as build::sbvh on the CPU (see its module doc).
+// same algorithm as builder::sbvh on the CPU (see its module doc).
 //   decide    one workgroup per task: bounds, centroid bounds, object bins,
 //             the best object split, the overlap test, spatial bins with
 //             triangles clipped to the planes, the best spatial split.
@@ -34,7 +34,7 @@ struct Params {
     sbins: u32,
     min_overlap: f32,
     spatial_allowed: u32,
-    // sbvh::Area: half areas are of boxes scaled by this power of two.
+    // builder::sbvh::Area: half areas are of boxes scaled by this power of two.
     area_scale: f32,
 }
 
@@ -144,7 +144,7 @@ fn grow_sp(slot: u32, lo: vec3<f32>, hi: vec3<f32>) {
 
 // The parts of triangle t (clipped to [lo, hi]) on either side of the
 // plane p on `axis`: (lmin, lmax, rmin, rmax). Empty parts have min > max.
-// sbvh::CLIP_PAD, 2^-20.
+// builder::sbvh::CLIP_PAD, 2^-20.
 const CLIP_PAD: f32 = 0.00000095367431640625;
 
 fn split_box(t: u32, lo: vec3<f32>, hi: vec3<f32>, axis: u32, p: f32) -> array<vec3<f32>, 4> {
@@ -169,7 +169,7 @@ fn split_box(t: u32, lo: vec3<f32>, hi: vec3<f32>, axis: u32, p: f32) -> array<v
             var x = u + (w - u) * ((p - cu) / (cw - cu));
             x[axis] = p;
             // Widened past its rounding error so the clipped boxes cover
-            // the exact parts (sbvh::split_box).
+            // the exact parts (builder::sbvh::split_box).
             let e = (abs(u) + abs(w)) * CLIP_PAD;
             var xl = x - e;
             var xh = x + e;

@@ -1,5 +1,5 @@
 // Stage 6: the top-level LBVH over block boxes (Karras 2012), the same
-// arithmetic as build::top on the CPU.
+// arithmetic as builder::top on the CPU.
 // `codes`: 63-bit Morton codes of the box centres with the block index as
 // the value (sorted next by sort.wgsl). `radix`: internal node i finds its
 // range and split and writes its two children at slots 2i+1 and 2i+2

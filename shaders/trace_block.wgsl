@@ -9,7 +9,7 @@
 #include "common.wgsl"
 #include "trace_common.wgsl"
 
-// trace::gpu::BlockParams.
+// trace::block::BlockParams.
 struct Params {
     start: u32,
     len: u32,
@@ -17,7 +17,7 @@ struct Params {
     _pad: u32,
 }
 
-// trace::gpu::BlockCounters: the batch's totals, read back by the host.
+// trace::block::BlockCounters: the batch's totals, read back by the host.
 struct Counters {
     // Records whose entry lies beyond the ray's hit (any hit: after one).
     skipped: atomic<u32>,

@@ -156,13 +156,13 @@ fn ray_triangle(r: Ray, v0: vec3<f32>, v1: vec3<f32>, v2: vec3<f32>) -> vec3<f32
     }
     let t_scaled = u * (sz * a[kz]) + vv * (sz * b[kz]) + w * (sz * c[kz]);
     let inv = 1.0 / det;
-    // The distance from the triangle's plane, as trace::plane_distance:
+    // The distance from the triangle's plane, as trace::intersect::plane_distance:
     // precise where the sheared sum cancels.
     let e1 = v1 - v0;
     let e2 = v2 - v0;
     let n0 = vec3<f32>(e1.y * e2.z - e2.y * e1.z, e1.z * e2.x - e2.z * e1.x, e1.x * e2.y - e2.x * e1.y);
     // Scaled by a power of two to about unit length (exact), so a.n does
-    // not overflow or underflow for huge or tiny scenes (trace::pow2_recip).
+    // not overflow or underflow for huge or tiny scenes (bvh::pow2_recip).
     let n = n0 * pow2_recip(max(max(abs(n0.x), abs(n0.y)), abs(n0.z)));
     let tp = (a.x * n.x + a.y * n.y + a.z * n.z) / (d.x * n.x + d.y * n.y + d.z * n.z);
     let t = select(t_scaled * inv, tp, is_finite(tp));

@@ -6,11 +6,11 @@
 // (`per_block[n_blocks + 1 + b]`, bits of t_entry with -0 as +0: the beams
 // go nearest first); `per_block[n_blocks]` counts invalid rays and
 // `per_block[2 n_blocks + 1]` holds the most records of one ray. The
-// same traversal order as trace::cpu.
+// same traversal order as trace::top::cpu_pass.
 #include "common.wgsl"
 #include "trace_common.wgsl"
 
-// trace::gpu::TopParams.
+// trace::top::TopParams.
 struct Params {
     n_rays: u32,
     n_top: u32,
