@@ -89,6 +89,18 @@ struct Decision {
 @group(0) @binding(4) var<storage, read_write> decisions: array<Decision>;
 @group(0) @binding(5) var<storage, read_write> flags: array<u32>;
 @group(0) @binding(6) var<storage, read_write> tcount: array<u32>;
+
+// The counts' layout, as builder::sbvh::{count_section, totals_offset}:
+// section k (0 duplicates, 1 references out, 2 leaf references, 3 splits)
+// holds n_tasks + 1 words, a task's count and then the scanned total; the
+// level's totals (Offsets) follow the four sections.
+fn count_at(k: u32, t: u32) -> u32 {
+    return k * (params.n_tasks + 1u) + t;
+}
+
+fn totals_at() -> u32 {
+    return count_at(4u, 0u);
+}
 @group(0) @binding(7) var<storage, read_write> leaf_out: array<Ref>;
 @group(0) @binding(8) var<storage, read_write> nodes: array<Node>;
 
@@ -497,9 +509,9 @@ fn decide(
             }
         }
         decisions[t] = d;
-        tcount[t] = dups;
+        tcount[count_at(0u, t)] = dups;
         if t == 0u {
-            tcount[params.n_tasks] = 0u;
+            tcount[count_at(0u, params.n_tasks)] = 0u;
         }
     }
 }
@@ -511,7 +523,7 @@ fn choose(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         return;
     }
     var d = decisions[t];
-    let before = tcount[t + 1u];
+    let before = tcount[count_at(0u, t + 1u)];
     var chosen = 0u;
     var cost = 0.0;
     if d.s_valid == 1u && params.total_refs + before <= params.max_refs {
@@ -604,11 +616,10 @@ fn mark(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
 @compute @workgroup_size(256)
 fn finalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let t = flat_group(wid, nwg) * 256u + lid;
-    let t1 = params.n_tasks + 1u;
     if t == 0u {
-        tcount[t1 + params.n_tasks] = 0u;
-        tcount[2u * t1 + params.n_tasks] = 0u;
-        tcount[3u * t1 + params.n_tasks] = 0u;
+        tcount[count_at(1u, params.n_tasks)] = 0u;
+        tcount[count_at(2u, params.n_tasks)] = 0u;
+        tcount[count_at(3u, params.n_tasks)] = 0u;
     }
     if t >= params.n_tasks {
         return;
@@ -628,9 +639,9 @@ fn finalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg:
         d.nr = d.count - d.nl;
     }
     let split = d.mode != 0u;
-    tcount[t1 + t] = select(0u, d.nl + d.nr, split);
-    tcount[2u * t1 + t] = select(d.count, 0u, split);
-    tcount[3u * t1 + t] = select(0u, 1u, split);
+    tcount[count_at(1u, t)] = select(0u, d.nl + d.nr, split);
+    tcount[count_at(2u, t)] = select(d.count, 0u, split);
+    tcount[count_at(3u, t)] = select(0u, 1u, split);
     decisions[t] = d;
 }
 
@@ -640,9 +651,14 @@ struct Offsets {
     split: u32,
 }
 
+// Task t's offsets: sections 1 to 3 are scanned as one array, so each
+// section's first sum is subtracted.
 fn offsets(t: u32) -> Offsets {
-    let t1 = params.n_tasks + 1u;
-    return Offsets(tcount[t1 + t] - tcount[t1], tcount[2u * t1 + t] - tcount[2u * t1], tcount[3u * t1 + t] - tcount[3u * t1]);
+    return Offsets(
+        tcount[count_at(1u, t)] - tcount[count_at(1u, 0u)],
+        tcount[count_at(2u, t)] - tcount[count_at(2u, 0u)],
+        tcount[count_at(3u, t)] - tcount[count_at(3u, 0u)],
+    );
 }
 
 @compute @workgroup_size(256)
@@ -650,7 +666,7 @@ fn emit(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let t = flat_group(wid, nwg) * 256u + lid;
     if t == 0u {
         let all = offsets(params.n_tasks);
-        let base = 4u * (params.n_tasks + 1u);
+        let base = totals_at();
         tcount[base] = all.out;
         tcount[base + 1u] = all.leaf;
         tcount[base + 2u] = all.split;

@@ -485,6 +485,29 @@ const SCRATCH_BYTES: u64 = 4096;
 /// any block size.
 const SCAN_BYTES_PER_TRIANGLE: u64 = 4;
 
+/// Sections of the counts buffer (`tcount` in `sbvh.wgsl`) before the
+/// level's totals: per task duplicates, references out, leaf references and
+/// splits, each `n_tasks + 1` words (a task's count, then the scanned total).
+const COUNT_SECTIONS: u64 = 4;
+
+/// Word offset of counts section `k` (0 duplicates, 1 references out,
+/// 2 leaf references, 3 splits) at a level of `n_tasks` tasks. The same
+/// layout as `count_at` in `sbvh.wgsl`, which writes and reads it.
+const fn count_section(k: u64, n_tasks: u64) -> u64 {
+    k.saturating_mul(n_tasks.saturating_add(1))
+}
+
+/// Byte offset of the level's [`LevelTotals`] in the counts buffer, after
+/// its [`COUNT_SECTIONS`] sections: `totals_at` in `sbvh.wgsl`.
+const fn totals_offset(n_tasks: u64) -> u64 {
+    bytes_of::<u32>(count_section(COUNT_SECTIONS, n_tasks))
+}
+
+/// The totals' slot: a [`LevelTotals`] padded to four words, the room the
+/// budget figures (and so the blocking) have always counted for it.
+const TOTALS_SLOT_BYTES: u64 = bytes_of::<[u32; 4]>(1);
+const _: () = assert!(std::mem::size_of::<LevelTotals>() as u64 <= TOTALS_SLOT_BYTES);
+
 /// The buffers [`build_gpu`] allocates for `n` triangles with room for `r`
 /// references: the one declaration behind its allocations, [`gpu_bytes`]
 /// and the blocking's working set ([`super::blocks::WorkingSet`]).
@@ -517,20 +540,22 @@ impl GpuBuffers {
             tasks: bytes_of::<GpuTask>(2 * r),
             decisions: bytes_of::<GpuDecision>(r),
             flags: bytes_of::<[u32; 2]>(r + 1),
-            counts: bytes_of::<u32>(4 * (r + 1) + 4),
+            counts: totals_offset(r).saturating_add(TOTALS_SLOT_BYTES),
             leaf_refs: bytes_of::<GpuRef>(r),
             nodes: bytes_of::<Node>(2 * r),
         }
     }
+    /// All the buffers' bytes; saturating like [`bytes_of`], so a block too
+    /// large to count is `u64::MAX`, over any budget.
     const fn total(&self) -> u64 {
         self.tris
-            + self.refs
-            + self.tasks
-            + self.decisions
-            + self.flags
-            + self.counts
-            + self.leaf_refs
-            + self.nodes
+            .saturating_add(self.refs)
+            .saturating_add(self.tasks)
+            .saturating_add(self.decisions)
+            .saturating_add(self.flags)
+            .saturating_add(self.counts)
+            .saturating_add(self.leaf_refs)
+            .saturating_add(self.nodes)
     }
 }
 
@@ -748,16 +773,19 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         // workgroups one subgroup wide; the result is the same.
         let decide = if n_refs < 256 * n_tasks { narrow } else { sbvh::DECIDE };
         ctx.dispatch(&mut enc, &k, decide, &b, n_tasks as u32)?;
-        scan::record_at(ctx, &mut enc, &tcount, 0, n_tasks + 1, &mut keep)?;
+        scan::record_at(ctx, &mut enc, &tcount, count_section(0, n_tasks), n_tasks + 1, &mut keep)?;
         ctx.dispatch(&mut enc, &k, sbvh::CHOOSE, &b, per_task)?;
         ctx.dispatch(&mut enc, &k, sbvh::MARK, &b, per_ref)?;
         scan::record_at(ctx, &mut enc, &flags, 0, 2 * (n_refs + 1), &mut keep)?;
         ctx.dispatch(&mut enc, &k, sbvh::FINALIZE, &b, per_task)?;
-        scan::record_at(ctx, &mut enc, &tcount, n_tasks + 1, 3 * (n_tasks + 1), &mut keep)?;
+        // Sections 1 to 3 (references out, leaf references, splits) in one
+        // scan; `offsets` in sbvh.wgsl subtracts each section's first sum.
+        let (first, end) = (count_section(1, n_tasks), count_section(COUNT_SECTIONS, n_tasks));
+        scan::record_at(ctx, &mut enc, &tcount, first, end - first, &mut keep)?;
         ctx.dispatch(&mut enc, &k, sbvh::EMIT, &b, per_task)?;
         ctx.dispatch(&mut enc, &k, sbvh::SCATTER, &b, per_ref)?;
         ctx.run(stage, enc)?;
-        let totals: LevelTotals = ctx.read_value(stage, &tcount, bytes_of::<u32>(4 * (n_tasks + 1)))?;
+        let totals: LevelTotals = ctx.read_value(stage, &tcount, totals_offset(n_tasks))?;
         let (out, leaves, splits) = (totals.out as u64, totals.leaf as u64, totals.split as u64);
         leaf_total += leaves;
         node_total += 2 * splits;
