@@ -18,7 +18,7 @@
 
 use super::GpuPlan;
 use super::bounds::centroid;
-use super::sort::Segments;
+use super::sort::{OpenSegment, Segments};
 use crate::bvh::Aabb;
 use crate::error::Result;
 use crate::gpu::shaders::{self, morton};
@@ -105,34 +105,37 @@ pub(crate) struct Params {
 }
 const _: () = assert!(std::mem::size_of::<Params>() == 48);
 
-/// Records codes for `count` triangles of `tris`/`ids` into `keys`/`vals`
-/// from element `dst_offset` on.
-#[allow(clippy::too_many_arguments)]
+/// Triangles uploaded for [`record`]: `count` of them and their ids.
+pub(crate) struct Uploaded<'a> {
+    pub(crate) tris: &'a GpuBuffer,
+    pub(crate) ids: &'a GpuBuffer,
+    pub(crate) count: u64,
+}
+
+/// Records codes for the `src` triangles into `dst`'s keys and values
+/// from element `dst.filled` on (`dst.room` must hold them).
 pub(crate) fn record(
     ctx: &GpuContext,
     enc: &mut wgpu::CommandEncoder,
     q: &Quantizer,
-    tris: &GpuBuffer,
-    ids: &GpuBuffer,
-    count: u64,
-    keys: &GpuBuffer,
-    vals: &GpuBuffer,
-    dst_offset: u64,
+    src: &Uploaded<'_>,
+    dst: &OpenSegment<'_>,
     keep: &mut Vec<GpuBuffer>,
 ) -> Result<()> {
     let k = ctx.kernel(shaders::MORTON)?;
     let params = ctx.uniform(
         "morton",
         &Params {
-            count: count as u32,
-            dst_offset: dst_offset as u32,
+            count: src.count as u32,
+            dst_offset: dst.filled as u32,
             pre: q.pre,
             _pad: 0,
             lo: q.lo.extend(0.0).to_array(),
             scale: q.scale.extend(0.0).to_array(),
         },
     )?;
-    ctx.dispatch(enc, &k, morton::MAIN, &[&params, tris, ids, keys, vals], GpuContext::groups(count, 256))?;
+    let b = [&params, src.tris, src.ids, dst.keys, dst.vals];
+    ctx.dispatch(enc, &k, morton::MAIN, &b, GpuContext::groups(src.count, 256))?;
     keep.push(params);
     Ok(())
 }
@@ -155,14 +158,14 @@ pub(crate) fn gpu_into(
     source.for_each_chunk(&mut |chunk| {
         let mut off = 0usize;
         while off < chunk.triangles.len() {
-            let (keys, vals, filled, room) = segments.open()?;
-            let take = (chunk.triangles.len() - off).min(room as usize).min(plan.upload as usize);
+            let dst = segments.open()?;
+            let take = (chunk.triangles.len() - off).min(dst.room as usize).min(plan.upload as usize);
             let t = Instant::now();
             let tb = ctx.upload("morton", bytemuck::cast_slice(&chunk.triangles[off..off + take]))?;
             let ib = ctx.upload("morton", bytemuck::cast_slice(&chunk.ids[off..off + take]))?;
             let mut keep = Vec::new();
             let mut enc = ctx.encoder();
-            record(ctx, &mut enc, q, &tb, &ib, take as u64, keys, vals, filled, &mut keep)?;
+            record(ctx, &mut enc, q, &Uploaded { tris: &tb, ids: &ib, count: take as u64 }, &dst, &mut keep)?;
             ctx.run("morton", enc)?;
             seconds += t.elapsed().as_secs_f64();
             off += take;
@@ -192,7 +195,9 @@ pub fn gpu(ctx: &GpuContext, source: &dyn TriangleSource, q: &Quantizer) -> Resu
             let vb = ctx.buffer_for::<u32>("morton", n)?;
             let mut keep = Vec::new();
             let mut enc = ctx.encoder();
-            record(ctx, &mut enc, q, &tb, &ib, n, &kb, &vb, 0, &mut keep)?;
+            // A segment of its own, filled from its start.
+            let dst = OpenSegment { keys: &kb, vals: &vb, filled: 0, room: n };
+            record(ctx, &mut enc, q, &Uploaded { tris: &tb, ids: &ib, count: n }, &dst, &mut keep)?;
             ctx.run("morton", enc)?;
             keys.extend(ctx.read_pod::<u64>("morton", &kb, t.len())?);
             ids.extend(ctx.read_pod::<u32>("morton", &vb, t.len())?);

@@ -59,6 +59,16 @@ struct Open {
     len: u64,
 }
 
+/// The open segment as its writer sees it ([`Segments::open`]): the
+/// segment's key and value buffers, the pairs they hold and the pairs they
+/// still take. The next pair goes to element `filled`.
+pub(crate) struct OpenSegment<'s> {
+    pub(crate) keys: &'s GpuBuffer,
+    pub(crate) vals: &'s GpuBuffer,
+    pub(crate) filled: u64,
+    pub(crate) room: u64,
+}
+
 /// The GPU stage in the pipeline: `total` pairs arrive in order, written
 /// by the caller into the open segment ([`Segments::open`]); a full
 /// segment is sorted on the GPU and read back, and [`Segments::finish`]
@@ -90,9 +100,8 @@ impl<'a> Segments<'a> {
         }
     }
 
-    /// The open segment, allocated when none is: its key and value
-    /// buffers, the pairs it holds and the pairs it still takes.
-    pub(crate) fn open(&mut self) -> Result<(&GpuBuffer, &GpuBuffer, u64, u64)> {
+    /// The open segment, allocated when none is.
+    pub(crate) fn open(&mut self) -> Result<OpenSegment<'_>> {
         if self.open.is_none() {
             let n = self.capacity.min(self.total - self.written);
             let (keys, vals) =
@@ -101,7 +110,7 @@ impl<'a> Segments<'a> {
         }
         let o = self.open.as_ref().expect("segment allocated");
         let filled = self.written % self.capacity;
-        Ok((&o.keys, &o.vals, filled, o.len - filled))
+        Ok(OpenSegment { keys: &o.keys, vals: &o.vals, filled, room: o.len - filled })
     }
 
     /// `n` more pairs were written into the open segment; a full segment
