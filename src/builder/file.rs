@@ -77,18 +77,7 @@ pub fn build_file(
 ) -> Result<BuildReport> {
     let t0 = Instant::now();
     let o = &options.sbvh;
-    if !(1..=255).contains(&o.max_leaf) {
-        return Err(Error::InvalidOption {
-            name: "leaf size",
-            what: format!("{} is not in 1..=255", o.max_leaf),
-        });
-    }
-    if !(o.split_budget >= 1.0 && o.split_budget <= 4.0) {
-        return Err(Error::InvalidOption {
-            name: "split budget",
-            what: format!("{} is not in 1..=4", o.split_budget),
-        });
-    }
+    o.check(device.gpu().is_some())?;
     if source.is_empty() {
         return Err(Error::EmptyScene {
             name: out.display().to_string(),

@@ -42,6 +42,36 @@ pub struct SbvhOptions {
     pub split_budget: f32,
 }
 
+impl SbvhOptions {
+    /// Checks the options for a build on the GPU (`gpu`, [`build_gpu`]) or
+    /// the CPU: a leaf size in 1..=255 and a split budget in 1..=4 on both
+    /// (the ranges a file's header is verified against), and on the GPU
+    /// 2..=32 object and spatial bins (`MAXB`, the size of `sbvh.wgsl`'s
+    /// workgroup bin tables). [`build_file`](super::file::build_file),
+    /// [`build`] and [`build_gpu`] call it.
+    pub fn check(&self, gpu: bool) -> Result<()> {
+        if !(1..=255).contains(&self.max_leaf) {
+            return Err(Error::InvalidOption {
+                name: "leaf size",
+                what: format!("{} is not in 1..=255", self.max_leaf),
+            });
+        }
+        if !(self.split_budget >= 1.0 && self.split_budget <= 4.0) {
+            return Err(Error::InvalidOption {
+                name: "split budget",
+                what: format!("{} is not in 1..=4", self.split_budget),
+            });
+        }
+        if gpu && (!(2..=32).contains(&self.bins) || !(2..=32).contains(&self.spatial_bins)) {
+            return Err(Error::InvalidOption {
+                name: "bins",
+                what: "the GPU SBVH supports 2..=32 object and spatial bins".into(),
+            });
+        }
+        Ok(())
+    }
+}
+
 impl Default for SbvhOptions {
     fn default() -> Self {
         SbvhOptions { max_leaf: 4, bins: 32, spatial_bins: 32, alpha: 1e-4, split_budget: 1.3 }
@@ -111,6 +141,7 @@ impl Area {
 
 /// Builds the SBVH of one block on `device`: [`build_gpu`] or [`build_cpu`].
 pub fn build(device: &Device, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> Result<BlockTree> {
+    opt.check(device.gpu().is_some())?;
     match device {
         Device::Gpu(ctx) => build_gpu(ctx, tris, ids, opt),
         Device::Cpu { .. } => Ok(build_cpu(tris, ids, opt)),
@@ -693,12 +724,7 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
     if n == 0 {
         return Ok(BlockTree::default());
     }
-    if !(2..=32).contains(&opt.bins) || !(2..=32).contains(&opt.spatial_bins) {
-        return Err(Error::InvalidOption {
-            name: "bins",
-            what: "the GPU SBVH supports 2..=32 object and spatial bins".into(),
-        });
-    }
+    opt.check(true)?;
     let r = max_refs(n, opt) as u64;
     let stage = "sbvh";
     let size = GpuBuffers::new(n as u64, r);
@@ -804,4 +830,28 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
     let leaf_refs: Vec<GpuRef> = ctx.read_pod(stage, &leaf_out, leaf_total as usize)?;
     let tris_out = leaf_refs.iter().map(|x| rows[x.tri as usize]).collect();
     Ok(BlockTree { nodes: node_vec, tris: tris_out })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_are_checked_by_range_and_bins_only_for_the_gpu() {
+        let d = SbvhOptions::default();
+        let name = |o: SbvhOptions, gpu| match o.check(gpu) {
+            Err(Error::InvalidOption { name, .. }) => Some(name),
+            _ => None,
+        };
+        assert_eq!(name(d, true), None);
+        assert_eq!(name(SbvhOptions { max_leaf: 0, ..d }, false), Some("leaf size"));
+        assert_eq!(name(SbvhOptions { max_leaf: 256, ..d }, false), Some("leaf size"));
+        assert_eq!(name(SbvhOptions { max_leaf: 255, ..d }, true), None);
+        for b in [0.99, 4.01, f32::NAN] {
+            assert_eq!(name(SbvhOptions { split_budget: b, ..d }, false), Some("split budget"));
+        }
+        assert_eq!(name(SbvhOptions { bins: 64, ..d }, false), None);
+        assert_eq!(name(SbvhOptions { bins: 64, ..d }, true), Some("bins"));
+        assert_eq!(name(SbvhOptions { spatial_bins: 1, ..d }, true), Some("bins"));
+    }
 }
