@@ -125,9 +125,9 @@ pub(crate) fn is_sound_box(min: &[f32; 3], max: &[f32; 3]) -> bool {
 /// SAH of a tree: `(ΣA_inner + ΣN·A_leaf) / A_root` (half areas, Ci = Ct = 1).
 pub fn sah(nodes: &[Node]) -> f64 {
     let Some(root) = nodes.first() else { return 0.0 };
-    let (inner, leaf) = sah_sums(nodes);
+    let sums = sah_sums(nodes);
     let a = half_area_f64(&root.aabb());
-    if a > 0.0 { (inner + leaf) / a } else { 0.0 }
+    if a > 0.0 { (sums.inner + sums.leaf) / a } else { 0.0 }
 }
 
 /// Half area in f64, so scenes near f32's range still get a finite SAH.
@@ -139,14 +139,24 @@ pub fn half_area_f64(b: &Aabb) -> f64 {
     d.x * d.y + d.y * d.z + d.z * d.x
 }
 
-/// `(ΣA_inner, ΣN·A_leaf)` in absolute half areas, for combining trees.
-pub fn sah_sums(nodes: &[Node]) -> (f64, f64) {
-    let (mut inner, mut leaf) = (0.0f64, 0.0f64);
+/// A tree's SAH sums in absolute half areas (not yet over the root's), so
+/// trees can be combined: [`sah_sums`], read by [`crate::format::mlbvh_sah`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SahSums {
+    /// ΣA over inner nodes.
+    pub inner: f64,
+    /// ΣN·A over leaves, N a leaf's reference count.
+    pub leaf: f64,
+}
+
+/// The [`SahSums`] of a tree's nodes.
+pub fn sah_sums(nodes: &[Node]) -> SahSums {
+    let mut s = SahSums::default();
     for n in nodes {
         let a = half_area_f64(&n.aabb());
-        if n.is_leaf() { leaf += a * n.count as f64 } else { inner += a }
+        if n.is_leaf() { s.leaf += a * n.count as f64 } else { s.inner += a }
     }
-    (inner, leaf)
+    s
 }
 
 /// Depth of the deepest leaf reachable from node 0 (root = 0); 0 for an

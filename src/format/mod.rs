@@ -17,7 +17,7 @@ pub use writer::{
     remove_temporaries, same_file, top_nodes,
 };
 
-use crate::bvh::Node;
+use crate::bvh::{Node, SahSums};
 
 pub const MAGIC: [u8; 8] = *b"MLBVH\0\r\n";
 pub const VERSION: u32 = 1;
@@ -120,12 +120,12 @@ pub fn checksum(bytes: &[u8]) -> u64 {
 
 /// SAH of a whole MLBVH (see `docs/FORMAT.md`): top-level inner nodes and
 /// every block's nodes, over the top root's area. `blocks` holds each
-/// block's `(ΣA_inner, ΣN·A_leaf)` from [`crate::bvh::sah_sums`].
-pub fn mlbvh_sah(top: &[Node], blocks: &[(f64, f64)]) -> f64 {
+/// block's sums from [`crate::bvh::sah_sums`].
+pub fn mlbvh_sah(top: &[Node], blocks: &[SahSums]) -> f64 {
     let Some(root) = top.first() else { return 0.0 };
     let a = crate::bvh::half_area_f64(&root.aabb());
     let top_inner: f64 =
         top.iter().filter(|n| !n.is_leaf()).map(|n| crate::bvh::half_area_f64(&n.aabb())).sum();
-    let (inner, leaf) = blocks.iter().fold((0.0, 0.0), |(i, l), b| (i + b.0, l + b.1));
+    let (inner, leaf) = blocks.iter().fold((0.0, 0.0), |(i, l), b| (i + b.inner, l + b.leaf));
     if a > 0.0 { (top_inner + inner + leaf) / a } else { 0.0 }
 }
