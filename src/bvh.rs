@@ -122,6 +122,14 @@ pub(crate) fn is_sound_box(min: &[f32; 3], max: &[f32; 3]) -> bool {
     (0..3).fold(true, |ok, k| ok & min[k].is_finite() & max[k].is_finite() & (min[k] <= max[k]))
 }
 
+/// Most references a block's SBVH of `triangles` triangles holds under a
+/// split budget of `split_budget` (below 1 counts as 1; never fewer than
+/// the triangles). The bound `builder::sbvh` builds within on both
+/// backends, and the one `format`'s verify checks every block against.
+pub(crate) fn max_refs(triangles: usize, split_budget: f32) -> usize {
+    ((triangles as f64 * split_budget.max(1.0) as f64) as usize).max(triangles)
+}
+
 /// SAH of a tree: `(ΣA_inner + ΣN·A_leaf) / A_root` (half areas, Ci = Ct = 1).
 pub fn sah(nodes: &[Node]) -> f64 {
     let Some(root) = nodes.first() else { return 0.0 };

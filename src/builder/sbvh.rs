@@ -12,7 +12,7 @@
 //! same budget state (a prefix sum in task order), partitions are stable,
 //! and nodes are emitted in task order, so the output is deterministic.
 
-use crate::bvh::{Aabb, BlockTriangle, Node};
+use crate::bvh::{self, Aabb, BlockTriangle, Node};
 use crate::device::Device;
 use crate::error::{Error, Result};
 use crate::gpu::shaders::{self, sbvh};
@@ -160,7 +160,7 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
     let root_bounds = refs.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
     let area = Area::of_block(&root_bounds);
     let min_overlap = opt.alpha * area.of(&root_bounds);
-    let max_refs = ((n as f64 * opt.split_budget.max(1.0) as f64) as usize).max(n);
+    let max_refs = bvh::max_refs(n, opt.split_budget);
     let mut total_refs = n;
     let mut nodes = vec![Node::default()];
     let mut leaf_refs: Vec<Ref> = Vec::with_capacity(n);
@@ -594,7 +594,9 @@ impl GpuBuffers {
 /// buffers and the scans' scratch. At most 4,136 bytes plus
 /// [`gpu_bytes_per_triangle`] a triangle.
 pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
-    GpuBuffers::new(n, max_refs(n as usize, opt) as u64).total() + SCRATCH_BYTES
+    GpuBuffers::new(n, bvh::max_refs(n as usize, opt.split_budget) as u64)
+        .total()
+        .saturating_add(SCRATCH_BYTES)
 }
 
 /// The part of [`gpu_bytes`] that does not grow with the block.
@@ -617,7 +619,8 @@ pub fn gpu_bytes_per_triangle(opt: &SbvhOptions) -> u64 {
 pub fn max_block_triangles(binding: u64, opt: &SbvhOptions) -> u64 {
     let decision = size_of::<GpuDecision>() as f64;
     let mut n = (binding as f64 / (decision * opt.split_budget.max(1.0) as f64)) as u64;
-    while n > 1 && GpuBuffers::new(0, max_refs(n as usize, opt) as u64).decisions > binding {
+    while n > 1 && GpuBuffers::new(0, bvh::max_refs(n as usize, opt.split_budget) as u64).decisions > binding
+    {
         n -= 1;
     }
     n
@@ -654,10 +657,6 @@ pub(crate) struct GpuDecision {
     pub(crate) nr: u32,
 }
 const _: () = assert!(std::mem::size_of::<GpuDecision>() == 144);
-
-pub(crate) fn max_refs(n: usize, opt: &SbvhOptions) -> usize {
-    ((n as f64 * opt.split_budget.max(1.0) as f64) as usize).max(n)
-}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -725,7 +724,7 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         return Ok(BlockTree::default());
     }
     opt.check(true)?;
-    let r = max_refs(n, opt) as u64;
+    let r = bvh::max_refs(n, opt.split_budget) as u64;
     let stage = "sbvh";
     let size = GpuBuffers::new(n as u64, r);
     if size.decisions > ctx.max_binding_bytes() {

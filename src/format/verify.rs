@@ -41,13 +41,6 @@ pub(super) fn verify(f: &MlbvhFile) -> Result<()> {
     f.check_complete()
 }
 
-/// Most references the builder writes for a block of `triangles` under
-/// `split_budget` (`builder::sbvh`'s duplication budget).
-fn max_refs(triangles: u32, split_budget: f32) -> u64 {
-    let opt = crate::builder::sbvh::SbvhOptions { split_budget, ..Default::default() };
-    crate::builder::sbvh::max_refs(triangles as usize, &opt) as u64
-}
-
 /// The header's fields on their own and against each other.
 fn check_header(h: &Header) -> std::result::Result<(), String> {
     if h.flags & !FLAG_SPATIAL_SPLITS != 0 {
@@ -121,7 +114,7 @@ fn check_table(h: &Header, table: &[BlockEntry]) -> std::result::Result<(), Stri
                 e.triangles, e.references
             )));
         }
-        let most = max_refs(e.triangles, h.split_budget);
+        let most = bvh::max_refs(e.triangles as usize, h.split_budget) as u64;
         if e.references as u64 > most {
             return Err(bad(format!(
                 "references {} for {} triangles, more than split_budget {} allows ({most})",
