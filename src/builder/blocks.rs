@@ -91,12 +91,12 @@ impl WorkingSet {
     }
     /// Estimated bytes of building a block of `triangles` under `budget`.
     pub fn bytes(&self, triangles: u64, budget: u64) -> u64 {
-        (self.fixed_bytes + crate::gpu::staging_bytes_for(budget))
+        (self.fixed_bytes.saturating_add(crate::gpu::staging_bytes_for(budget)))
             .saturating_add(self.bytes_per_triangle.saturating_mul(triangles))
     }
     /// Most triangles a block may hold within `budget` bytes (at least 1).
     pub fn capacity(&self, budget: u64) -> u64 {
-        let fixed = self.fixed_bytes + crate::gpu::staging_bytes_for(budget);
+        let fixed = self.fixed_bytes.saturating_add(crate::gpu::staging_bytes_for(budget));
         (budget.saturating_sub(fixed) / self.bytes_per_triangle.max(1)).clamp(1, self.max_triangles.max(1))
     }
 }
@@ -185,6 +185,9 @@ pub struct GpuBoundaries<'a> {
     pub keys: &'a [u64],
 }
 
+/// The stage's label in progress, budget and GPU error messages.
+pub(crate) const STAGE: &str = "blocking";
+
 /// Prefix lengths 0..=63: the level histogram's counters.
 const LEVELS: u64 = 64;
 
@@ -217,21 +220,20 @@ impl GpuBoundaries<'_> {
         let mut base = 0u64;
         while base < pairs {
             let n = per.min(pairs - base);
-            let keys = ctx
-                .upload("blocks", bytemuck::cast_slice(&self.keys[base as usize..(base + n + 1) as usize]))?;
-            let split = ctx.buffer_for::<u32>("blocks", n)?;
-            let hist = ctx.buffer_for::<u32>("blocks", LEVELS)?;
-            ctx.write("blocking", &hist, 0, bytemuck::bytes_of(&[0u32; LEVELS as usize]))?;
-            let params = ctx.uniform("blocks", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
+            let keys =
+                ctx.upload(STAGE, bytemuck::cast_slice(&self.keys[base as usize..(base + n + 1) as usize]))?;
+            let split = ctx.buffer_for::<u32>(STAGE, n)?;
+            let hist = ctx.buffer_for::<u32>(STAGE, LEVELS)?;
+            ctx.write(STAGE, &hist, 0, bytemuck::bytes_of(&[0u32; LEVELS as usize]))?;
+            let params = ctx.uniform(STAGE, &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
             // Slots this entry does not use get their own small buffers:
             // a buffer bound writable twice in one dispatch is an alias.
-            let (unused_a, unused_b) =
-                (ctx.buffer("blocks", UNUSED_BYTES)?, ctx.buffer("blocks", UNUSED_BYTES)?);
+            let (unused_a, unused_b) = (ctx.buffer(STAGE, UNUSED_BYTES)?, ctx.buffer(STAGE, UNUSED_BYTES)?);
             let mut enc = ctx.encoder();
             let bufs = [&params, &keys, &split, &hist, &unused_a, &unused_b];
             ctx.dispatch(&mut enc, &k, blocks::SPLIT_LEVELS, &bufs, GpuContext::groups(n, 256))?;
-            ctx.run("blocking", enc)?;
-            let hist = ctx.read_value::<[u32; LEVELS as usize]>("blocking", &hist, 0)?;
+            ctx.run(STAGE, enc)?;
+            let hist = ctx.read_value::<[u32; LEVELS as usize]>(STAGE, &hist, 0)?;
             f(ChunkLevels { keys: &keys, split: &split, base, n, hist })?;
             base += n;
         }
@@ -272,12 +274,11 @@ impl BoundarySource for GpuBoundaries<'_> {
             if count == 0 {
                 return Ok(());
             }
-            let offsets = ctx.buffer_for::<u32>("blocking", n)?;
-            let found = ctx.buffer_for::<Boundary>("blocking", count)?;
-            let params =
-                ctx.uniform("blocking", &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
+            let offsets = ctx.buffer_for::<u32>(STAGE, n)?;
+            let found = ctx.buffer_for::<Boundary>(STAGE, count)?;
+            let params = ctx.uniform(STAGE, &Params { n: n as u32, level, base: base as u32, _pad: 0 })?;
             // In the level histogram's slot, which these entries do not use.
-            let unused = ctx.buffer_for::<u32>("blocking", LEVELS)?;
+            let unused = ctx.buffer_for::<u32>(STAGE, LEVELS)?;
             let mut keep = Vec::new();
             let mut enc = ctx.encoder();
             let groups = GpuContext::groups(n, 256);
@@ -285,8 +286,8 @@ impl BoundarySource for GpuBoundaries<'_> {
             ctx.dispatch(&mut enc, &k, blocks::FLAG, &bufs, groups)?;
             scan::record(ctx, &mut enc, &offsets, n, &mut keep)?;
             ctx.dispatch(&mut enc, &k, blocks::COMPACT, &bufs, groups)?;
-            ctx.run("blocking", enc)?;
-            out.extend(ctx.read_pod::<Boundary>("blocking", &found, count as usize)?);
+            ctx.run(STAGE, enc)?;
+            out.extend(ctx.read_pod::<Boundary>(STAGE, &found, count as usize)?);
             Ok(())
         })?;
         Ok(out)

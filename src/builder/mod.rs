@@ -2,7 +2,10 @@
 //! flows: [`bounds`] → [`morton`] → [`sort`] → [`blocks`] → [`distribute`]
 //! → [`sbvh`] → [`top`], and [`mod@file`], the whole build into a `.mlbvh`.
 //! Each stage's file holds its GPU host code, its CPU twin and its
-//! parameters; this module only sequences the first four.
+//! parameters; this module sequences the first four, and on the GPU plans
+//! how they share the budget ([`GpuPlan`]: the pieces bounds and Morton
+//! upload, the segments the sort takes). The plan stays here, not in
+//! [`sort`], because three stages read it.
 //!
 //! [`block_scene`] runs them on the chosen [`Device`] and returns the
 //! [`Blocked`] scene: triangle ids in Morton order cut into blocks sized
@@ -151,18 +154,21 @@ fn block_cpu(source: &dyn TriangleSource, cap: u64, progress: &dyn Progress) -> 
     sort::cpu(&mut keys, &mut ids);
     s.sort = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    progress.update("blocking", 0, n);
+    progress.update(blocks::STAGE, 0, n);
     let blocking = blocks::cpu(&keys, cap)?;
-    progress.update("blocking", n, n);
+    progress.update(blocks::STAGE, n, n);
     s.blocking = t.elapsed().as_secs_f64();
     Ok(Blocked { bounds, keys, ids, blocking, segments: 1, seconds: s, peak_gpu_bytes: 0 })
 }
 
-/// How the GPU budget is shared while sorting: triangles are uploaded in
-/// pieces of `upload` triangles, and sorted in segments of `segment` keys.
+/// How the GPU budget is shared by bounds, Morton and the sort: triangles
+/// are uploaded in pieces of `upload` triangles, and their keys sorted in
+/// segments of `segment` keys, the rest of the budget.
 #[derive(Clone, Copy, Debug)]
 pub struct GpuPlan {
+    /// Triangles of one upload (bounds and Morton).
     pub upload: u64,
+    /// Keys of one sort segment ([`sort`]).
     pub segment: u64,
 }
 
@@ -208,9 +214,9 @@ fn block_gpu(
     let (keys, ids) = (sorted.keys, sorted.ids);
     let t = Instant::now();
     let total = source.len();
-    progress.update("blocking", 0, total);
+    progress.update(blocks::STAGE, 0, total);
     let blocking = blocks::gpu(ctx, &keys, cap)?;
-    progress.update("blocking", total, total);
+    progress.update(blocks::STAGE, total, total);
     s.blocking = t.elapsed().as_secs_f64();
     Ok(Blocked {
         bounds,
