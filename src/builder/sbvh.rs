@@ -12,7 +12,7 @@
 //! same budget state (a prefix sum in task order), partitions are stable,
 //! and nodes are emitted in task order, so the output is deterministic.
 
-use crate::bvh::{Aabb, BlockTriangle, Node};
+use crate::bvh::{self, Aabb, BlockTriangle, Node};
 use crate::device::Device;
 use crate::error::{Error, Result};
 use crate::gpu::shaders::{self, sbvh};
@@ -40,6 +40,36 @@ pub struct SbvhOptions {
     pub alpha: f32,
     /// References may reach this multiple of the triangle count (≥ 1).
     pub split_budget: f32,
+}
+
+impl SbvhOptions {
+    /// Checks the options for a build on the GPU (`gpu`, [`build_gpu`]) or
+    /// the CPU: a leaf size in 1..=255 and a split budget in 1..=4 on both
+    /// (the ranges a file's header is verified against), and on the GPU
+    /// 2..=32 object and spatial bins (`MAXB`, the size of `sbvh.wgsl`'s
+    /// workgroup bin tables). [`build_file`](super::file::build_file),
+    /// [`build`] and [`build_gpu`] call it.
+    pub fn check(&self, gpu: bool) -> Result<()> {
+        if !(1..=255).contains(&self.max_leaf) {
+            return Err(Error::InvalidOption {
+                name: "leaf size",
+                what: format!("{} is not in 1..=255", self.max_leaf),
+            });
+        }
+        if !(self.split_budget >= 1.0 && self.split_budget <= 4.0) {
+            return Err(Error::InvalidOption {
+                name: "split budget",
+                what: format!("{} is not in 1..=4", self.split_budget),
+            });
+        }
+        if gpu && (!(2..=32).contains(&self.bins) || !(2..=32).contains(&self.spatial_bins)) {
+            return Err(Error::InvalidOption {
+                name: "bins",
+                what: "the GPU SBVH supports 2..=32 object and spatial bins".into(),
+            });
+        }
+        Ok(())
+    }
 }
 
 impl Default for SbvhOptions {
@@ -111,6 +141,7 @@ impl Area {
 
 /// Builds the SBVH of one block on `device`: [`build_gpu`] or [`build_cpu`].
 pub fn build(device: &Device, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> Result<BlockTree> {
+    opt.check(device.gpu().is_some())?;
     match device {
         Device::Gpu(ctx) => build_gpu(ctx, tris, ids, opt),
         Device::Cpu { .. } => Ok(build_cpu(tris, ids, opt)),
@@ -129,7 +160,7 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
     let root_bounds = refs.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
     let area = Area::of_block(&root_bounds);
     let min_overlap = opt.alpha * area.of(&root_bounds);
-    let max_refs = ((n as f64 * opt.split_budget.max(1.0) as f64) as usize).max(n);
+    let max_refs = bvh::max_refs(n, opt.split_budget);
     let mut total_refs = n;
     let mut nodes = vec![Node::default()];
     let mut leaf_refs: Vec<Ref> = Vec::with_capacity(n);
@@ -485,6 +516,29 @@ const SCRATCH_BYTES: u64 = 4096;
 /// any block size.
 const SCAN_BYTES_PER_TRIANGLE: u64 = 4;
 
+/// Sections of the counts buffer (`tcount` in `sbvh.wgsl`) before the
+/// level's totals: per task duplicates, references out, leaf references and
+/// splits, each `n_tasks + 1` words (a task's count, then the scanned total).
+const COUNT_SECTIONS: u64 = 4;
+
+/// Word offset of counts section `k` (0 duplicates, 1 references out,
+/// 2 leaf references, 3 splits) at a level of `n_tasks` tasks. The same
+/// layout as `count_at` in `sbvh.wgsl`, which writes and reads it.
+const fn count_section(k: u64, n_tasks: u64) -> u64 {
+    k.saturating_mul(n_tasks.saturating_add(1))
+}
+
+/// Byte offset of the level's [`LevelTotals`] in the counts buffer, after
+/// its [`COUNT_SECTIONS`] sections: `totals_at` in `sbvh.wgsl`.
+const fn totals_offset(n_tasks: u64) -> u64 {
+    bytes_of::<u32>(count_section(COUNT_SECTIONS, n_tasks))
+}
+
+/// The totals' slot: a [`LevelTotals`] padded to four words, the room the
+/// budget figures (and so the blocking) have always counted for it.
+const TOTALS_SLOT_BYTES: u64 = bytes_of::<[u32; 4]>(1);
+const _: () = assert!(std::mem::size_of::<LevelTotals>() as u64 <= TOTALS_SLOT_BYTES);
+
 /// The buffers [`build_gpu`] allocates for `n` triangles with room for `r`
 /// references: the one declaration behind its allocations, [`gpu_bytes`]
 /// and the blocking's working set ([`super::blocks::WorkingSet`]).
@@ -517,20 +571,22 @@ impl GpuBuffers {
             tasks: bytes_of::<GpuTask>(2 * r),
             decisions: bytes_of::<GpuDecision>(r),
             flags: bytes_of::<[u32; 2]>(r + 1),
-            counts: bytes_of::<u32>(4 * (r + 1) + 4),
+            counts: totals_offset(r).saturating_add(TOTALS_SLOT_BYTES),
             leaf_refs: bytes_of::<GpuRef>(r),
             nodes: bytes_of::<Node>(2 * r),
         }
     }
+    /// All the buffers' bytes; saturating like [`bytes_of`], so a block too
+    /// large to count is `u64::MAX`, over any budget.
     const fn total(&self) -> u64 {
         self.tris
-            + self.refs
-            + self.tasks
-            + self.decisions
-            + self.flags
-            + self.counts
-            + self.leaf_refs
-            + self.nodes
+            .saturating_add(self.refs)
+            .saturating_add(self.tasks)
+            .saturating_add(self.decisions)
+            .saturating_add(self.flags)
+            .saturating_add(self.counts)
+            .saturating_add(self.leaf_refs)
+            .saturating_add(self.nodes)
     }
 }
 
@@ -538,7 +594,9 @@ impl GpuBuffers {
 /// buffers and the scans' scratch. At most 4,136 bytes plus
 /// [`gpu_bytes_per_triangle`] a triangle.
 pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
-    GpuBuffers::new(n, max_refs(n as usize, opt) as u64).total() + SCRATCH_BYTES
+    GpuBuffers::new(n, bvh::max_refs(n as usize, opt.split_budget) as u64)
+        .total()
+        .saturating_add(SCRATCH_BYTES)
 }
 
 /// The part of [`gpu_bytes`] that does not grow with the block.
@@ -561,7 +619,8 @@ pub fn gpu_bytes_per_triangle(opt: &SbvhOptions) -> u64 {
 pub fn max_block_triangles(binding: u64, opt: &SbvhOptions) -> u64 {
     let decision = size_of::<GpuDecision>() as f64;
     let mut n = (binding as f64 / (decision * opt.split_budget.max(1.0) as f64)) as u64;
-    while n > 1 && GpuBuffers::new(0, max_refs(n as usize, opt) as u64).decisions > binding {
+    while n > 1 && GpuBuffers::new(0, bvh::max_refs(n as usize, opt.split_budget) as u64).decisions > binding
+    {
         n -= 1;
     }
     n
@@ -598,10 +657,6 @@ pub(crate) struct GpuDecision {
     pub(crate) nr: u32,
 }
 const _: () = assert!(std::mem::size_of::<GpuDecision>() == 144);
-
-pub(crate) fn max_refs(n: usize, opt: &SbvhOptions) -> usize {
-    ((n as f64 * opt.split_budget.max(1.0) as f64) as usize).max(n)
-}
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
@@ -668,13 +723,8 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
     if n == 0 {
         return Ok(BlockTree::default());
     }
-    if !(2..=32).contains(&opt.bins) || !(2..=32).contains(&opt.spatial_bins) {
-        return Err(Error::InvalidOption {
-            name: "bins",
-            what: "the GPU SBVH supports 2..=32 object and spatial bins".into(),
-        });
-    }
-    let r = max_refs(n, opt) as u64;
+    opt.check(true)?;
+    let r = bvh::max_refs(n, opt.split_budget) as u64;
     let stage = "sbvh";
     let size = GpuBuffers::new(n as u64, r);
     if size.decisions > ctx.max_binding_bytes() {
@@ -748,16 +798,19 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         // workgroups one subgroup wide; the result is the same.
         let decide = if n_refs < 256 * n_tasks { narrow } else { sbvh::DECIDE };
         ctx.dispatch(&mut enc, &k, decide, &b, n_tasks as u32)?;
-        scan::record_at(ctx, &mut enc, &tcount, 0, n_tasks + 1, &mut keep)?;
+        scan::record_at(ctx, &mut enc, &tcount, count_section(0, n_tasks), n_tasks + 1, &mut keep)?;
         ctx.dispatch(&mut enc, &k, sbvh::CHOOSE, &b, per_task)?;
         ctx.dispatch(&mut enc, &k, sbvh::MARK, &b, per_ref)?;
         scan::record_at(ctx, &mut enc, &flags, 0, 2 * (n_refs + 1), &mut keep)?;
         ctx.dispatch(&mut enc, &k, sbvh::FINALIZE, &b, per_task)?;
-        scan::record_at(ctx, &mut enc, &tcount, n_tasks + 1, 3 * (n_tasks + 1), &mut keep)?;
+        // Sections 1 to 3 (references out, leaf references, splits) in one
+        // scan; `offsets` in sbvh.wgsl subtracts each section's first sum.
+        let (first, end) = (count_section(1, n_tasks), count_section(COUNT_SECTIONS, n_tasks));
+        scan::record_at(ctx, &mut enc, &tcount, first, end - first, &mut keep)?;
         ctx.dispatch(&mut enc, &k, sbvh::EMIT, &b, per_task)?;
         ctx.dispatch(&mut enc, &k, sbvh::SCATTER, &b, per_ref)?;
         ctx.run(stage, enc)?;
-        let totals: LevelTotals = ctx.read_value(stage, &tcount, bytes_of::<u32>(4 * (n_tasks + 1)))?;
+        let totals: LevelTotals = ctx.read_value(stage, &tcount, totals_offset(n_tasks))?;
         let (out, leaves, splits) = (totals.out as u64, totals.leaf as u64, totals.split as u64);
         leaf_total += leaves;
         node_total += 2 * splits;
@@ -776,4 +829,28 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
     let leaf_refs: Vec<GpuRef> = ctx.read_pod(stage, &leaf_out, leaf_total as usize)?;
     let tris_out = leaf_refs.iter().map(|x| rows[x.tri as usize]).collect();
     Ok(BlockTree { nodes: node_vec, tris: tris_out })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_are_checked_by_range_and_bins_only_for_the_gpu() {
+        let d = SbvhOptions::default();
+        let name = |o: SbvhOptions, gpu| match o.check(gpu) {
+            Err(Error::InvalidOption { name, .. }) => Some(name),
+            _ => None,
+        };
+        assert_eq!(name(d, true), None);
+        assert_eq!(name(SbvhOptions { max_leaf: 0, ..d }, false), Some("leaf size"));
+        assert_eq!(name(SbvhOptions { max_leaf: 256, ..d }, false), Some("leaf size"));
+        assert_eq!(name(SbvhOptions { max_leaf: 255, ..d }, true), None);
+        for b in [0.99, 4.01, f32::NAN] {
+            assert_eq!(name(SbvhOptions { split_budget: b, ..d }, false), Some("split budget"));
+        }
+        assert_eq!(name(SbvhOptions { bins: 64, ..d }, false), None);
+        assert_eq!(name(SbvhOptions { bins: 64, ..d }, true), Some("bins"));
+        assert_eq!(name(SbvhOptions { spatial_bins: 1, ..d }, true), Some("bins"));
+    }
 }
