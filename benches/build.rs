@@ -54,13 +54,7 @@ fn build(c: &mut Criterion) {
         timed("mlbvh cpu", &mut || {
             build_file(&Device::cpu(16 << 20), scene, &options, &out, &NoProgress).unwrap().sah
         });
-        timed("obvhs medium", &mut || {
-            common::obvhs::sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
-                &tris,
-                obvhs::BvhBuildParams::medium_build(),
-                &mut Duration::default(),
-            ))
-        });
+        timed("obvhs medium", &mut || common::obvhs::sah(&common::obvhs::medium_bvh2(&tris)));
         timed("obvhs slow", &mut || {
             common::obvhs::sah(&obvhs::bvh2::builder::build_bvh2_from_tris(
                 &tris,
@@ -90,15 +84,7 @@ fn build(c: &mut Criterion) {
                 x.iter(|| build_file(d, scene, &options, &out, &NoProgress).unwrap())
             });
         }
-        g.bench_function("obvhs-medium", |x| {
-            x.iter(|| {
-                obvhs::bvh2::builder::build_bvh2_from_tris(
-                    &tris,
-                    obvhs::BvhBuildParams::medium_build(),
-                    &mut Duration::default(),
-                )
-            })
-        });
+        g.bench_function("obvhs-medium", |x| x.iter(|| common::obvhs::medium_bvh2(&tris)));
         g.bench_function("obvhs-slow", |x| {
             x.iter(|| {
                 obvhs::bvh2::builder::build_bvh2_from_tris(

@@ -15,7 +15,7 @@
 mod common;
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use glam::{Vec3, Vec3A};
+use glam::Vec3;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::format::MlbvhFile;
 use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, agreement, random_rays};
@@ -26,61 +26,15 @@ use std::time::{Duration, Instant};
 
 use common::camera_rays;
 
-struct Obvhs {
-    bvh: obvhs::cwbvh::CwBvh,
-    tris: Vec<obvhs::triangle::Triangle>,
-    ids: Vec<u32>,
-}
-
-impl Obvhs {
-    fn new(scene: &Scene) -> Obvhs {
-        let (tris, ids) = common::obvhs::triangles(scene);
-        let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(
-            &tris,
-            obvhs::BvhBuildParams::medium_build(),
-            &mut Duration::default(),
-        );
-        Obvhs { bvh, tris, ids }
-    }
-    /// Closest hits on all cores: (t, triangle id).
-    fn trace(&self, rays: &[Ray]) -> Vec<(f32, u32)> {
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-        let per = rays.len().div_ceil(threads).max(1);
-        std::thread::scope(|s| {
-            let hs: Vec<_> = rays
-                .chunks(per)
-                .map(|chunk| {
-                    s.spawn(move || {
-                        chunk
-                            .iter()
-                            .map(|r| {
-                                let mut hit = obvhs::ray::RayHit::none();
-                                let ray = obvhs::ray::Ray::new(
-                                    Vec3A::from(r.origin()),
-                                    Vec3A::from(r.dir()),
-                                    r.tmin,
-                                    r.tmax,
-                                );
-                                self.bvh.ray_traverse(ray, &mut hit, |ray, i| {
-                                    self.tris[self.bvh.primitive_indices[i] as usize].intersect(ray)
-                                });
-                                if hit.t < f32::INFINITY {
-                                    (
-                                        hit.t,
-                                        self.ids
-                                            [self.bvh.primitive_indices[hit.primitive_id as usize] as usize],
-                                    )
-                                } else {
-                                    (f32::INFINITY, u32::MAX)
-                                }
-                            })
-                            .collect::<Vec<_>>()
-                    })
-                })
-                .collect();
-            hs.into_iter().flat_map(|h| h.join().unwrap()).collect()
-        })
-    }
+/// obvhs's CWBVH over `scene`, built with `medium_build()`: the yardstick.
+fn obvhs_cwbvh(scene: &Scene) -> common::obvhs::Reference<obvhs::cwbvh::CwBvh> {
+    let (tris, ids) = common::obvhs::triangles(scene);
+    let bvh = obvhs::cwbvh::builder::build_cwbvh_from_tris(
+        &tris,
+        obvhs::BvhBuildParams::medium_build(),
+        &mut Duration::default(),
+    );
+    common::obvhs::Reference { bvh, tris, ids }
 }
 
 fn bench(c: &mut Criterion) {
@@ -99,7 +53,7 @@ fn bench(c: &mut Criterion) {
         build_file(&Device::cpu(16 << 20), scene, &options, &path, &NoProgress).unwrap();
         let f = MlbvhFile::open(&path).unwrap();
         let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
-        let theirs = Obvhs::new(scene);
+        let theirs = obvhs_cwbvh(scene);
         let small = (f.header().file_len / 8).max(4 << 20);
         let gpu = |budget| {
             GpuContext::new(GpuOptions { budget_bytes: budget, ..Default::default() })
@@ -125,7 +79,7 @@ fn bench(c: &mut Criterion) {
             [("random", random_rays(1_000_000, lo, hi, 3)), ("camera", camera_rays(1000, 1000, lo, hi))]
         {
             let t = Instant::now();
-            let reference = theirs.trace(&rays);
+            let reference = theirs.closest_all(&rays);
             let obvhs_secs = t.elapsed().as_secs_f64();
             eprintln!(
                 "{name:12} {kind:7} obvhs cwbvh closest         {:7.3} Mrays/s",
@@ -171,7 +125,7 @@ fn bench(c: &mut Criterion) {
                     x.iter(|| tracer.borrow_mut().trace(sub, Query::Closest).unwrap())
                 });
             }
-            g.bench_function("obvhs-cwbvh", |x| x.iter(|| theirs.trace(sub)));
+            g.bench_function("obvhs-cwbvh", |x| x.iter(|| theirs.closest_all(sub)));
             g.finish();
         }
         drop(tracers);

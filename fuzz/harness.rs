@@ -11,7 +11,7 @@ mod parts;
 
 use glam::Vec3;
 use mlbvh::format::MlbvhFile;
-use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, ray_triangle};
+use mlbvh::trace::{Hit, Query, Ray, TraceOptions, Tracer, TriHit, ray_triangle};
 use mlbvh::{Device, NoProgress};
 use mlbvh::{Error, Scene, TriangleSource};
 use std::path::{Path, PathBuf};
@@ -325,7 +325,7 @@ pub fn rays(bytes: &[u8]) {
         if h.is_hit() {
             assert_eq!(
                 ray_triangle(r, s.tris[h.tri as usize]),
-                Some((h.t, h.u, h.v)),
+                Some(TriHit { t: h.t, u: h.u, v: h.v }),
                 "ray {r:?}: hit {h:?} is not its triangle's"
             );
         }
@@ -338,7 +338,7 @@ pub fn rays(bytes: &[u8]) {
             if slabs.enter(&lo.to_array(), &hi.to_array(), r.tmax).is_none() {
                 continue;
             }
-            if let Some((d, _, _)) = ray_triangle(r, *t) {
+            if let Some(TriHit { t: d, .. }) = ray_triangle(r, *t) {
                 assert!(
                     h.is_hit() && h.t <= d,
                     "ray {r:?}: triangle {id} is hit at {d}, the tracer gave {h:?}"

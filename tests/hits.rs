@@ -8,9 +8,8 @@ use mlbvh::Scene;
 use mlbvh::builder::file::{BuildOptions, build_file};
 use mlbvh::bvh::Node;
 use mlbvh::format::{BlockData, MlbvhFile};
+use mlbvh::trace::RefHit;
 use mlbvh::{Device, NoProgress};
-use obvhs::ray::Ray;
-use obvhs::triangle::Triangle as OTri;
 
 fn slab(n: &Node, o: Vec3, inv: Vec3, tmax: f32) -> bool {
     let t0 = (Vec3::from_array(n.min) - o) * inv;
@@ -20,19 +19,16 @@ fn slab(n: &Node, o: Vec3, inv: Vec3, tmax: f32) -> bool {
     near <= far
 }
 
-fn otri(v: [Vec3; 3]) -> OTri {
-    OTri { v0: Vec3A::from(v[0]), v1: Vec3A::from(v[1]), v2: Vec3A::from(v[2]) }
-}
-
-/// Closest (t, triangle id) through every block the ray's box test enters.
-fn trace(top: &[Node], blocks: &[BlockData], o: Vec3, d: Vec3) -> (f32, u32) {
+/// Closest hit through every block the ray's box test enters, each
+/// triangle by obvhs's intersection.
+fn trace(top: &[Node], blocks: &[BlockData], o: Vec3, d: Vec3) -> RefHit {
     let inv = d.recip();
-    let ray = Ray::new(Vec3A::from(o), Vec3A::from(d), 0.0, f32::INFINITY);
-    let mut best = (f32::INFINITY, u32::MAX);
+    let ray = obvhs::ray::Ray::new(Vec3A::from(o), Vec3A::from(d), 0.0, f32::INFINITY);
+    let mut best = RefHit::MISS;
     let mut stack = vec![0usize];
     while let Some(i) = stack.pop() {
         let n = &top[i];
-        if !slab(n, o, inv, best.0) {
+        if !slab(n, o, inv, best.t) {
             continue;
         }
         if !n.is_leaf() {
@@ -43,14 +39,14 @@ fn trace(top: &[Node], blocks: &[BlockData], o: Vec3, d: Vec3) -> (f32, u32) {
         let mut s = vec![0usize];
         while let Some(k) = s.pop() {
             let m = &b.nodes[k];
-            if !slab(m, o, inv, best.0) {
+            if !slab(m, o, inv, best.t) {
                 continue;
             }
             if m.is_leaf() {
                 for t in &b.tris[m.first as usize..(m.first + m.count) as usize] {
-                    let h = otri(t.vertices()).intersect(&ray);
-                    if h < best.0 || (h == best.0 && h < f32::INFINITY && t.id < best.1) {
-                        best = (h, t.id);
+                    let h = common::obvhs::vertices(t.vertices()).intersect(&ray);
+                    if h < best.t || (h == best.t && h < f32::INFINITY && t.id < best.tri) {
+                        best = RefHit { t: h, tri: t.id };
                     }
                 }
             } else {
@@ -71,8 +67,7 @@ fn closest_hits_equal_obvhs_for_100k_random_rays() {
     let blocks: Vec<BlockData> = (0..f.header().blocks).map(|i| f.read_block(i).unwrap()).collect();
     assert!(blocks.len() >= 8);
 
-    let (tris, ids) = common::obvhs::triangles(&scene);
-    let bvh = common::obvhs::medium_bvh2(&tris);
+    let reference = common::obvhs::Reference::medium_bvh2(&scene);
 
     let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
     let ext = hi - lo;
@@ -84,19 +79,12 @@ fn closest_hits_equal_obvhs_for_100k_random_rays() {
         let target = lo + Vec3::new(r(), r(), r()) * ext;
         let dir = (target - o).normalize();
         let mine = trace(f.top(), &blocks, o, dir);
-        let mut hit = obvhs::ray::RayHit::none();
-        let ray = Ray::new(Vec3A::from(o), Vec3A::from(dir), 0.0, f32::INFINITY);
-        bvh.ray_traverse(ray, &mut hit, |ray, i| tris[bvh.primitive_indices[i] as usize].intersect(ray));
-        let theirs = if hit.t < f32::INFINITY {
-            (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize])
-        } else {
-            (f32::INFINITY, u32::MAX)
-        };
-        assert_eq!(mine.0, theirs.0, "distance differs: ray from {o} along {dir}");
-        if mine.1 != theirs.1 {
+        let theirs = reference.closest(&mlbvh::trace::Ray::new(o, dir, 0.0, f32::INFINITY));
+        assert_eq!(mine.t, theirs.t, "distance differs: ray from {o} along {dir}");
+        if mine.tri != theirs.tri {
             ties += 1; // same t, another triangle: a shared edge or vertex
         }
-        hits += (mine.0 < f32::INFINITY) as u32;
+        hits += (mine.t < f32::INFINITY) as u32;
     }
     assert!(hits > 10_000, "only {hits} rays hit");
     assert!(ties < 100, "{ties} id mismatches at equal t");

@@ -196,10 +196,10 @@ fn inside_rays(mesh: &Mesh, centre: Vec3, inner: f32, seed: u64) -> Vec<Ray> {
 fn brute_force(mesh: &Mesh, r: &Ray) -> Hit {
     let mut best = Hit::MISS;
     for (id, t) in mesh.tris.iter().enumerate() {
-        if let Some((d, u, v)) = ray_triangle(r, *t)
-            && d < best.t
+        if let Some(th) = ray_triangle(r, *t)
+            && th.t < best.t
         {
-            best = Hit { t: d, tri: id as u32, u, v };
+            best = Hit { t: th.t, tri: id as u32, u: th.u, v: th.v };
         }
     }
     best
@@ -252,7 +252,7 @@ fn check(mesh: &Mesh, rays: &[Ray], name: &str, budget: u64) {
             .count();
         // The outside yardstick, for the record: obvhs on the same rays.
         let theirs = if on.name() == "cpu" {
-            common::obvhs_hits(&scene_of(mesh), rays).iter().filter(|h| h.1 == u32::MAX).count()
+            common::obvhs_hits(&scene_of(mesh), rays).iter().filter(|h| !h.is_hit()).count()
         } else {
             0
         };

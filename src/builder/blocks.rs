@@ -200,7 +200,7 @@ const PAIR_BYTES: u64 = (size_of::<u64>() + 2 * size_of::<u32>() + size_of::<Bou
 const CHUNK_SPARE_BYTES: u64 = 64 << 10;
 
 /// Bytes of a buffer bound in a slot its entry does not use.
-const UNUSED_BYTES: u64 = 16;
+const UNUSED_BYTES: u64 = crate::gpu::UNUSED_SLOT_BYTES;
 
 impl GpuBoundaries<'_> {
     /// Pairs per chunk: keys, levels, offsets and boundaries each stay

@@ -23,4 +23,4 @@ pub use budget::{Budget, GpuBuffer};
 pub use context::{GpuContext, GpuOptions, staging_bytes_for};
 pub use kernel::{Binding, Kernel};
 pub use shaders::{Entry, Shader};
-pub use size::{bytes_of, checked_bytes_of};
+pub use size::{UNUSED_SLOT_BYTES, bytes_of, checked_bytes_of};

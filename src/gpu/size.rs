@@ -2,6 +2,11 @@
 //! estimate that holds `n` values of some `T` is `size_of::<T>() × n`,
 //! written once here rather than as a literal product at each site.
 
+/// Bytes of a buffer bound in a slot that its entry point does not use: a
+/// binding must hold a buffer, and 16 bytes is the smallest that any
+/// binding's type (up to a `vec4`) accepts.
+pub const UNUSED_SLOT_BYTES: u64 = 16;
+
 /// Bytes of `n` values of `T`; `None` past `u64`.
 pub const fn checked_bytes_of<T>(n: u64) -> Option<u64> {
     (size_of::<T>() as u64).checked_mul(n)

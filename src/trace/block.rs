@@ -6,10 +6,19 @@
 //! GPU [`GpuBlockPass`] (the batch's rays, hits and sorted records all on
 //! the GPU) and [`ClusteredBlockPass`] (records clustered on the host, each
 //! beam's rays sent up in chunks).
+//!
+//! Hits are counted where the batch's hits are when its last beam is done:
+//! on the GPU (the `tally` entry into [`BlockCounters::hits`]) where they
+//! stay there ([`GpuBlockPass`]: the caller's buffer may never come to the
+//! host), on the host ([`host_hits`]) where they are on the host
+//! ([`CpuBlockPass`], and [`ClusteredBlockPass`], whose GPU counter holds
+//! only the skipped records and overflows: its chunks' hits are read back,
+//! so `tally` never runs over them). Both count a ray whose hit names a
+//! triangle ([`Hit::is_hit`]), once.
 
 use super::cluster::{Record, RecordKey, Sorted, entry_key};
 use super::cpu::split;
-use super::gpu::{GpuTracer, PLACEHOLDER_BYTES};
+use super::gpu::GpuTracer;
 use super::intersect::{RaySlabs, RayTriangles, within};
 use super::paging::{self, Beam, BlockCache, Report};
 use super::ray::{Hit, Query, Ray};
@@ -17,7 +26,7 @@ use super::stats::{IoTimes, TraceStats};
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
 use crate::gpu::shaders::{self, trace_block};
-use crate::gpu::{GpuBuffer, GpuContext, Kernel};
+use crate::gpu::{GpuBuffer, GpuContext, Kernel, UNUSED_SLOT_BYTES};
 use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Instant;
@@ -125,8 +134,13 @@ impl BlockPass for CpuBlockPass<'_> {
     }
 
     fn finish(self, _: &mut TraceStats) -> Result<u64> {
-        Ok(self.hits.iter().filter(|h| h.is_hit()).count() as u64)
+        Ok(host_hits(self.hits))
     }
+}
+
+/// Rays of `hits` that hit, counted on the host (as `tally` counts on the GPU).
+fn host_hits(hits: &[Hit]) -> u64 {
+    hits.iter().filter(|h| h.is_hit()).count() as u64
 }
 
 /// Traverses one block's tree, improving `hit`; true if it did. The nearer
@@ -169,10 +183,10 @@ fn intersect_block(b: &BlockData, r: &Ray, query: Query, hit: &mut Hit, stack: &
             }
         } else {
             for t in &b.tris[node.first as usize..(node.first + node.count) as usize] {
-                if let Some((d, u, v)) = tris.hit(t.vertices())
-                    && (d < hit.t || (d == hit.t && t.id < hit.tri))
+                if let Some(th) = tris.hit(t.vertices())
+                    && (th.t < hit.t || (th.t == hit.t && t.id < hit.tri))
                 {
-                    *hit = Hit { t: d, tri: t.id, u, v };
+                    *hit = Hit { t: th.t, tri: t.id, u: th.u, v: th.v };
                     better = true;
                     if query == Query::Any {
                         return true;
@@ -208,26 +222,32 @@ const _: () = assert!(std::mem::size_of::<BlockParams>() == 16);
 pub(crate) struct BlockCounters {
     /// Records skipped: the ray's hit was nearer than the block.
     pub(crate) skipped: u32,
-    /// Traversals that overflowed the stack.
+    /// Traversals that overflowed the stack: none, as the tracer refuses a
+    /// block deeper than the stack ([`Error::BlockTooDeep`]).
     pub(crate) overflows: u32,
-    /// Rays that hit (the `tally` entry's count).
+    /// Rays that hit (the `tally` entry's count; 0 where it is not run).
     pub(crate) hits: u32,
     pub(crate) _pad: u32,
 }
 const _: () = assert!(std::mem::size_of::<BlockCounters>() == 16);
 
-/// Reads the block pass's counters: adds the skipped records to `stats`
-/// and returns the `tally` of hits; overflows are an error.
-fn read_counters(ctx: &GpuContext, counters: &GpuBuffer, stats: &mut TraceStats) -> Result<u32> {
+/// Reads the block pass's counters and adds the skipped records to
+/// `stats`. An overflow breaks an invariant: the tracer refused every
+/// block deeper than the traversal stack when it was made.
+fn read_counters(ctx: &GpuContext, counters: &GpuBuffer, stats: &mut TraceStats) -> Result<BlockCounters> {
     let c: BlockCounters = ctx.read_value("trace", counters, 0)?;
     if c.overflows != 0 {
-        return Err(Error::Gpu {
+        return Err(Error::Internal {
             stage: "trace",
-            what: format!("{} traversals overflowed the stack", c.overflows),
+            what: format!(
+                "{} traversals overflowed the GPU stack, though every block deeper than it should have \
+                 been refused as BlockTooDeep when the tracer was made",
+                c.overflows
+            ),
         });
     }
     stats.records_skipped += c.skipped as u64;
-    Ok(c.hits)
+    Ok(c)
 }
 
 /// A batch's buffers for the all-on-GPU block pass, made (hits and
@@ -252,7 +272,7 @@ impl BatchBuffers {
         let ctx = gpu.ctx;
         let kb = ctx.kernel(shaders::TRACE_BLOCK)?;
         let counters = gpu.buffer_for::<BlockCounters>(1)?;
-        let ph = gpu.buffer(PLACEHOLDER_BYTES)?;
+        let ph = gpu.buffer(UNUSED_SLOT_BYTES)?;
         let all = ctx.uniform("trace", &BlockParams { start: 0, len: n as u32, any_hit: 0, _pad: 0 })?;
         let b = BatchBuffers { kernel: kb, rays, hits, counters, all, placeholder: ph, n };
         let mut enc = ctx.encoder();
@@ -357,13 +377,24 @@ impl BlockPass for GpuBlockPass<'_, '_> {
         gpu.pending = false;
         drop(uniforms);
         drop(sorted);
-        let hits = read_counters(ctx, &bufs.counters, stats)?;
+        let c = read_counters(ctx, &bufs.counters, stats)?;
         if let Some(out) = out {
             *out = ctx.read_pod("trace", &bufs.hits, bufs.n as usize)?;
         }
-        Ok(hits as u64)
+        Ok(c.hits as u64)
     }
 }
+
+/// Records of a clustered beam's chunk that cached blocks are evicted to
+/// make room for: a larger chunk takes what the budget has free instead,
+/// since past some 64Ki records a launch costs little more than the next
+/// chunk's, while a block evicted must be paged in again.
+const CHUNK_ROOM_RECORDS: usize = 1 << 16;
+
+/// Bytes a chunk keeps free beside its rays, hits, keys and entries: its
+/// parameters (16) and the rounding of its four uploads to 16s (at most
+/// 48), with a margin.
+const CHUNK_SPARE_BYTES: u64 = 256;
 
 /// The block pass of a batch clustered on the host: each block (paged in
 /// once) traces its beam's rays and current hits sent up in chunks that fit
@@ -416,9 +447,9 @@ impl BlockPass for ClusteredBlockPass<'_, '_> {
             let per =
                 (size_of::<Ray>() + size_of::<Hit>() + size_of::<RecordKey>() + size_of::<u32>()) as u64;
             let want = (hi - i).min(max_chunk);
-            self.gpu.room(per * want.min(1 << 16) as u64)?;
-            let len =
-                ((ctx.budget().available().saturating_sub(self.gpu.headroom + 256) / per) as usize).min(want);
+            self.gpu.room(per * want.min(CHUNK_ROOM_RECORDS) as u64)?;
+            let spare = self.gpu.headroom + CHUNK_SPARE_BYTES;
+            let len = ((ctx.budget().available().saturating_sub(spare) / per) as usize).min(want);
             if len == 0 {
                 return Err(Error::Budget {
                     stage: "trace beam",
@@ -467,8 +498,8 @@ impl BlockPass for ClusteredBlockPass<'_, '_> {
     }
 
     fn finish(self, stats: &mut TraceStats) -> Result<u64> {
-        // Its tally is not run: the hits are on the host.
+        // The hits are on the host, so counted there (see the module doc).
         read_counters(self.gpu.ctx, &self.counters, stats)?;
-        Ok(self.hits.iter().filter(|h| h.is_hit()).count() as u64)
+        Ok(host_hits(self.hits))
     }
 }

@@ -16,7 +16,7 @@ use crate::Progress;
 use crate::bvh::Node;
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
-use crate::gpu::{GpuBuffer, GpuContext, bytes_of, sort};
+use crate::gpu::{GpuBuffer, GpuContext, UNUSED_SLOT_BYTES, bytes_of, sort};
 use std::collections::HashMap;
 use std::time::Instant;
 
@@ -71,9 +71,6 @@ fn slot_bytes(e: &crate::format::BlockEntry) -> u64 {
     nodes + tris
 }
 
-/// Bytes of a buffer bound in a slot its entry does not use.
-pub(super) const PLACEHOLDER_BYTES: u64 = 16;
-
 /// Bytes a batch holds for its uniform parameters, with a margin.
 const BATCH_UNIFORM_BYTES: u64 = 64;
 
@@ -92,7 +89,7 @@ fn batch_bytes(n: u64, r: u64, nblocks: u64, host: bool) -> u64 {
         + bytes_of::<u32>(BlockCounts::words(nblocks))
         + sort::footprint(r.max(1))
         + bytes_of::<BlockCounters>(1)
-        + 3 * PLACEHOLDER_BYTES
+        + 3 * UNUSED_SLOT_BYTES
         + BATCH_UNIFORM_BYTES
 }
 

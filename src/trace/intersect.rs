@@ -82,11 +82,20 @@ pub fn within(t_entry: f32, limit: f32) -> bool {
     t_entry <= limit * SLAB_PAD
 }
 
+/// Where a ray hits a triangle: the distance along it and the barycentrics
+/// of the second and third vertex (as in [`super::Hit`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TriHit {
+    pub t: f32,
+    pub u: f32,
+    pub v: f32,
+}
+
 /// Watertight ray/triangle test (Woop et al. 2013, f32): hit or miss and
 /// the barycentrics from it, the distance from the triangle's plane.
-/// Returns `(t, u, v)` with `tmin <= t <= tmax` and `t` finite; a ray in
-/// the triangle's plane (edge-on) misses.
-pub fn ray_triangle(ray: &Ray, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
+/// Returns the hit with `tmin <= t <= tmax` and `t` finite; a ray in the
+/// triangle's plane (edge-on) misses.
+pub fn ray_triangle(ray: &Ray, v: [Vec3; 3]) -> Option<TriHit> {
     RayTriangles::new(ray).hit(v)
 }
 
@@ -115,9 +124,9 @@ impl RayTriangles {
         RayTriangles { o: ray.origin(), d, k: [kx, ky, kz], s, tmin: ray.tmin, tmax: ray.tmax }
     }
 
-    /// `(t, u, v)` of a hit on the triangle `v` within `[tmin, tmax]`.
+    /// The hit on the triangle `v` within `[tmin, tmax]`, if any.
     #[inline]
-    pub fn hit(&self, v: [Vec3; 3]) -> Option<(f32, f32, f32)> {
+    pub fn hit(&self, v: [Vec3; 3]) -> Option<TriHit> {
         let ([kx, ky, kz], [sx, sy, sz]) = (self.k, self.s);
         let (a, b, c) = (v[0] - self.o, v[1] - self.o, v[2] - self.o);
         let (aa, ba, ca) = (a.to_array(), b.to_array(), c.to_array());
@@ -155,7 +164,7 @@ impl RayTriangles {
         if !(t >= self.tmin && t <= self.tmax && t < f32::INFINITY) {
             return None;
         }
-        Some((t, vv * inv, w * inv))
+        Some(TriHit { t, u: vv * inv, v: w * inv })
     }
 }
 

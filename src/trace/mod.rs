@@ -56,8 +56,8 @@ mod tracer;
 
 pub use cluster::Record;
 pub use generate::{CameraBasis, RandomRays, framing_eye, pinhole_rays, random_rays};
-pub use intersect::{RaySlabs, RayTriangles, SLAB_PAD, ray_box, ray_triangle, within};
-pub use oracle::agreement;
+pub use intersect::{RaySlabs, RayTriangles, SLAB_PAD, TriHit, ray_box, ray_triangle, within};
+pub use oracle::{RefHit, agreement};
 pub use ray::{Hit, MAX_DIR, Query, Ray};
 pub use ray_file::{RayReader, read_rays, write_hits};
 pub use stats::TraceStats;

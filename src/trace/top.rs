@@ -4,13 +4,13 @@
 
 use super::cluster::{Record, RecordKey};
 use super::cpu::split;
-use super::gpu::{BatchError, GpuTracer, PLACEHOLDER_BYTES, TooBig};
+use super::gpu::{BatchError, GpuTracer, TooBig};
 use super::intersect::RaySlabs;
 use super::ray::Ray;
 use super::stats::TraceStats;
 use crate::error::Result;
 use crate::gpu::shaders::{self, trace_top};
-use crate::gpu::{GpuBuffer, GpuContext, bytes_of, sort};
+use crate::gpu::{GpuBuffer, GpuContext, UNUSED_SLOT_BYTES, bytes_of, sort};
 
 /// A top-level node in depth-first order with its escape index: the
 /// top pass walks these without a stack (`i + 1` into a hit inner node,
@@ -186,7 +186,7 @@ impl GpuTracer<'_> {
         let init = BlockCounts::init(nblocks as usize);
         ctx.write("trace", &per_block, 0, bytemuck::cast_slice(&init))?;
         // Count; scan; then the records can be sized exactly.
-        let ph = [self.buffer(PLACEHOLDER_BYTES)?, self.buffer(PLACEHOLDER_BYTES)?];
+        let ph = [self.buffer(UNUSED_SLOT_BYTES)?, self.buffer(UNUSED_SLOT_BYTES)?];
         let mut keep = Vec::new();
         let mut enc = ctx.encoder();
         let groups = GpuContext::groups(n, 256);

@@ -3,6 +3,10 @@
 
 pub mod obvhs;
 
+// Not every test that includes this module uses it.
+#[allow(unused_imports)]
+pub use obvhs::obvhs_hits;
+
 use mlbvh::{Error, GpuContext, GpuOptions};
 
 /// A GPU context with `options`, or `None` (test skipped, with a line on
@@ -56,46 +60,6 @@ pub fn data(rel: &str) -> std::path::PathBuf {
 /// Camera rays framing the box `[lo, hi]`, `w × h` pixels.
 pub fn camera_rays(w: usize, h: usize, lo: glam::Vec3, hi: glam::Vec3) -> Vec<mlbvh::trace::Ray> {
     mlbvh::trace::pinhole_rays(w, h, mlbvh::trace::framing_eye(lo, hi), (lo + hi) * 0.5, 45.0)
-}
-
-/// obvhs's closest hits `(t, original triangle id)` (`u32::MAX` on a
-/// miss), from its BVH2 built with `medium_build()`, on all cores.
-pub fn obvhs_hits(scene: &mlbvh::Scene, rays: &[mlbvh::trace::Ray]) -> Vec<(f32, u32)> {
-    use glam::Vec3A;
-    let (tris, ids) = obvhs::triangles(scene);
-    let bvh = obvhs::medium_bvh2(&tris);
-    let per = rays.len().div_ceil(std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
-    let (bvh, tris, ids) = (&bvh, &tris, &ids);
-    std::thread::scope(|s| {
-        let parts: Vec<_> = rays
-            .chunks(per)
-            .map(|chunk| {
-                s.spawn(move || {
-                    chunk
-                        .iter()
-                        .map(|r| {
-                            let mut hit = ::obvhs::ray::RayHit::none();
-                            let ray = ::obvhs::ray::Ray::new(
-                                Vec3A::from(r.origin()),
-                                Vec3A::from(r.dir()),
-                                r.tmin,
-                                r.tmax,
-                            );
-                            bvh.ray_traverse(ray, &mut hit, |ray, i| {
-                                tris[bvh.primitive_indices[i] as usize].intersect(ray)
-                            });
-                            if hit.t < f32::INFINITY {
-                                (hit.t, ids[bvh.primitive_indices[hit.primitive_id as usize] as usize])
-                            } else {
-                                (f32::INFINITY, u32::MAX)
-                            }
-                        })
-                        .collect::<Vec<_>>()
-                })
-            })
-            .collect();
-        parts.into_iter().flat_map(|p| p.join().unwrap()).collect()
-    })
 }
 
 /// Fraction of rays where two mlbvh tracers give the same triangle and t
