@@ -27,6 +27,20 @@ pub enum Error {
         "{name}: the scene has no valid triangles ({input} input triangles: {non_finite} with non-finite vertices, {degenerate} of zero area)"
     )]
     EmptyScene { name: String, input: u64, non_finite: u64, degenerate: u64 },
+    /// A scene load past the cap it was given
+    /// ([`LoadOptions::max_triangles`](crate::scene::LoadOptions::max_triangles),
+    /// below what 32-bit ids name; past those it is [`Error::TooManyTriangles`]).
+    #[error("{path}: {what} ({cap})")]
+    TriangleCap {
+        path: PathBuf,
+        /// What the scene holds, against `max`.
+        what: String,
+        /// The cap in triangles.
+        max: u64,
+        /// How the cap was set, as the caller names it ("the load's
+        /// max_triangles"; a command line names its flag instead).
+        cap: String,
+    },
     /// The scene has more triangles than 32-bit triangle ids can name.
     #[error("the scene has more than {max} input triangles (triangle ids are 32-bit)")]
     TooManyTriangles { max: u64 },
@@ -54,6 +68,10 @@ pub enum Error {
     /// special file or a symbolic link, or one of the inputs.
     #[error("{path}: {what}")]
     Output { path: PathBuf, what: String },
+    /// Data that could not be encoded into an output file in its format
+    /// (an image or EXR encoder's error, which may be a failed write).
+    #[error("{path}: {what}")]
+    Encode { path: PathBuf, what: String },
     /// An option is out of range.
     #[error("invalid option {name}: {what}")]
     InvalidOption { name: &'static str, what: String },
@@ -87,5 +105,14 @@ impl Error {
     }
     pub(crate) fn mesh(path: impl Into<PathBuf>, what: impl Into<String>) -> Self {
         Error::Mesh { path: path.into(), what: what.into() }
+    }
+    /// A load of `path` past its cap of `max` triangles: `what` it holds.
+    pub(crate) fn triangle_cap(path: impl Into<PathBuf>, what: impl Into<String>, max: u64) -> Self {
+        Error::TriangleCap {
+            path: path.into(),
+            what: what.into(),
+            max,
+            cap: "the load's max_triangles".into(),
+        }
     }
 }

@@ -399,7 +399,7 @@ fn trace(a: TraceArgs) -> mlbvh::Result<report::Trace> {
     let total = source.total();
     let query = if a.any { mlbvh::trace::Query::Any } else { mlbvh::trace::Query::Closest };
     // Refused up front rather than after hours of tracing.
-    let need = total.saturating_mul(16);
+    let need = total.saturating_mul(size_of::<mlbvh::trace::Hit>() as u64);
     if let Some(free) = files::free_bytes(&a.output).filter(|&f| f < need) {
         return Err(mlbvh::Error::Output {
             path: a.output.clone(),

@@ -437,14 +437,17 @@ pub fn render(a: RenderArgs) -> mlbvh::Result<report::Render> {
     let trace_secs = tt.elapsed().as_secs_f64();
     bar.clear();
     let picture = Picture { w, h, shade: a.shade, hits: &hits, normals: &normals, value: &value };
-    let img_err = |e: String| mlbvh::Error::Io { path: a.output.clone(), source: std::io::Error::other(e) };
+    let encode_err = |what: String| mlbvh::Error::Encode { path: a.output.clone(), what };
     let mut image_file = std::io::BufWriter::with_capacity(1 << 20, image_file);
     match format {
         Format::Exr => picture.write_exr(&mut image_file),
         Format::Png => picture.write_png(CameraBasis::look_at(cam.eye, cam.at), &mut image_file),
     }
-    .map_err(img_err)?;
-    image_file.into_inner().map_err(|e| img_err(e.error().to_string()))?.commit()?;
+    .map_err(encode_err)?;
+    image_file
+        .into_inner()
+        .map_err(|e| mlbvh::Error::Io { path: a.output.clone(), source: e.into_error() })?
+        .commit()?;
     Ok(report::Render {
         primary_hits: hits.iter().filter(|x| x.is_hit()).count(),
         output: a.output,

@@ -81,12 +81,8 @@ impl Cap {
     /// A load's error about the cap, said in the CLI's terms.
     fn explain(&self, e: mlbvh::Error) -> mlbvh::Error {
         match e {
-            mlbvh::Error::Mesh { path, what } if what.contains("max_triangles") => {
-                let what = match what.find("the load's max_triangles") {
-                    Some(_) => what.replace("the load's max_triangles", &self.describe()),
-                    None => format!("{what} ({})", self.describe()),
-                };
-                mlbvh::Error::Mesh { path, what }
+            mlbvh::Error::TriangleCap { path, what, max, .. } => {
+                mlbvh::Error::TriangleCap { path, what, max, cap: self.describe() }
             }
             e => e,
         }

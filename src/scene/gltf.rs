@@ -144,12 +144,16 @@ pub fn load(path: &Path, options: &LoadOptions, out: &mut SceneBuilder) -> Resul
     // Nothing is read before the scene is known to fit.
     let plan = plan(&root, &roots).map_err(err)?;
     let max = out.max_triangles();
-    let why = if max == MAX_TRIANGLE_IDS { "32-bit triangle ids" } else { "the load's max_triangles" };
     if plan.triangles > max.saturating_sub(out.input_triangles()) as u128 {
-        return Err(err(format!(
-            "the node graph places {} triangles (instances included), more than {max} ({why})",
+        let what = format!(
+            "the node graph places {} triangles (instances included), more than {max}",
             plan.triangles
-        )));
+        );
+        return Err(if max == MAX_TRIANGLE_IDS {
+            err(format!("{what} (32-bit triangle ids)"))
+        } else {
+            Error::triangle_cap(path, what, max)
+        });
     }
     let links: usize = root.nodes.iter().map(|n| n.children.as_ref().map_or(0, |c| c.len())).sum();
     let steps = WALK_STEPS_PER_TRIANGLE as u128;

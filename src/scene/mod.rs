@@ -375,9 +375,10 @@ impl SceneBuilder {
             if self.max_triangles == MAX_TRIANGLE_IDS {
                 return Err(Error::TooManyTriangles { max: MAX_TRIANGLE_IDS });
             }
-            return Err(Error::mesh(
+            return Err(Error::triangle_cap(
                 self.name.as_deref().unwrap_or("scene"),
-                format!("more than {} input triangles (the load's max_triangles)", self.max_triangles),
+                format!("more than {} input triangles", self.max_triangles),
+                self.max_triangles,
             ));
         }
         let id = s.input_triangles as u32;

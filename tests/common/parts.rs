@@ -5,6 +5,11 @@
 use mlbvh::bvh::{BlockTriangle, Node};
 use mlbvh::format::{BlockEntry, Header, checksum};
 
+/// Bytes of the header, a top node and a table entry on disk.
+const HEADER: usize = size_of::<Header>();
+const NODE: usize = size_of::<Node>();
+const ENTRY: usize = size_of::<BlockEntry>();
+
 pub struct Parts {
     pub bytes: Vec<u8>,
     pub header: Header,
@@ -15,10 +20,10 @@ pub struct Parts {
 impl Parts {
     /// Takes apart a sound file (as the builder wrote it).
     pub fn of(bytes: &[u8]) -> Parts {
-        let header: Header = bytemuck::pod_read_unaligned(&bytes[..256]);
-        let top_end = 256 + 32 * header.top_nodes as usize;
-        let top = bytemuck::pod_collect_to_vec(&bytes[256..top_end]);
-        let table = bytemuck::pod_collect_to_vec(&bytes[top_end..top_end + 64 * header.blocks as usize]);
+        let header: Header = bytemuck::pod_read_unaligned(&bytes[..HEADER]);
+        let top_end = HEADER + NODE * header.top_nodes as usize;
+        let top = bytemuck::pod_collect_to_vec(&bytes[HEADER..top_end]);
+        let table = bytemuck::pod_collect_to_vec(&bytes[top_end..top_end + ENTRY * header.blocks as usize]);
         Parts { bytes: bytes.to_vec(), header, top, table }
     }
 
@@ -26,7 +31,7 @@ impl Parts {
     pub fn block(&self, i: usize) -> (Vec<Node>, Vec<BlockTriangle>) {
         let e = self.table[i];
         let s = e.offset as usize;
-        let split = s + 32 * e.nodes as usize;
+        let split = s + NODE * e.nodes as usize;
         let end = s + e.length as usize;
         (
             bytemuck::pod_collect_to_vec(&self.bytes[s..split]),
@@ -67,12 +72,12 @@ impl Parts {
         h.top_checksum = checksum(top_bytes);
         h.table_checksum = checksum(table_bytes);
         h.checksum = h.compute_checksum();
-        let top_end = 256 + top_bytes.len();
+        let top_end = HEADER + top_bytes.len();
         if out.len() >= top_end + table_bytes.len() {
-            out[256..top_end].copy_from_slice(top_bytes);
+            out[HEADER..top_end].copy_from_slice(top_bytes);
             out[top_end..top_end + table_bytes.len()].copy_from_slice(table_bytes);
         }
-        out[..256].copy_from_slice(bytemuck::bytes_of(&h));
+        out[..HEADER].copy_from_slice(bytemuck::bytes_of(&h));
         out
     }
 }
@@ -81,22 +86,22 @@ impl Parts {
 /// table say (regions past the end are left alone): block sections, then
 /// the table, the top tree and the header.
 pub fn rechecksum(bytes: &mut [u8]) {
-    if bytes.len() < 256 {
+    if bytes.len() < HEADER {
         return;
     }
-    let mut h: Header = bytemuck::pod_read_unaligned(&bytes[..256]);
+    let mut h: Header = bytemuck::pod_read_unaligned(&bytes[..HEADER]);
     let region = |off: u64, len: u64, total: usize| -> Option<(usize, usize)> {
         let end = off.checked_add(len)?;
         (end <= total as u64).then_some((off as usize, end as usize))
     };
-    let top = region(h.top_offset, h.top_nodes as u64 * 32, bytes.len());
-    let table = region(h.table_offset, h.blocks as u64 * 64, bytes.len());
+    let top = region(h.top_offset, h.top_nodes as u64 * NODE as u64, bytes.len());
+    let table = region(h.table_offset, h.blocks as u64 * ENTRY as u64, bytes.len());
     if let Some((s, e)) = table {
-        for k in (s..e).step_by(64) {
-            let mut entry: BlockEntry = bytemuck::pod_read_unaligned(&bytes[k..k + 64]);
+        for k in (s..e).step_by(ENTRY) {
+            let mut entry: BlockEntry = bytemuck::pod_read_unaligned(&bytes[k..k + ENTRY]);
             if let Some((a, b)) = region(entry.offset, entry.length, bytes.len()) {
                 entry.checksum = checksum(&bytes[a..b]);
-                bytes[k..k + 64].copy_from_slice(bytemuck::bytes_of(&entry));
+                bytes[k..k + ENTRY].copy_from_slice(bytemuck::bytes_of(&entry));
             }
         }
         h.table_checksum = checksum(&bytes[s..e]);
@@ -105,5 +110,5 @@ pub fn rechecksum(bytes: &mut [u8]) {
         h.top_checksum = checksum(&bytes[s..e]);
     }
     h.checksum = h.compute_checksum();
-    bytes[..256].copy_from_slice(bytemuck::bytes_of(&h));
+    bytes[..HEADER].copy_from_slice(bytemuck::bytes_of(&h));
 }
