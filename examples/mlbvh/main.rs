@@ -194,28 +194,76 @@ fn open_device(backend: Backend, gpu_budget: u64) -> mlbvh::Result<Device> {
     Ok(device)
 }
 
+/// The scene `scene` loaded within `cap`, refused where one of `outputs`
+/// (a path and the flag that named it) is a file the load read (nothing
+/// is written before the load), and the seconds it took.
+fn load_scene(scene: &Path, cap: Cap, outputs: &[(&Path, &str)]) -> mlbvh::Result<(Input, f64)> {
+    let t = Instant::now();
+    let input = Input::load(scene, cap)?;
+    for (path, flag) in outputs {
+        refuse_input(path, flag, input.files())?;
+    }
+    Ok((input, t.elapsed().as_secs_f64()))
+}
+
+/// A scene loaded for a verb and the device it runs on.
+struct Loaded {
+    input: Input,
+    /// Seconds the load took.
+    load: f64,
+    device: Device,
+}
+
+/// [`load_scene`], said on stderr (`detail`: the dropped triangles by
+/// kind), then the device for `backend` within `gpu_budget`, its backend
+/// and adapter said too.
+fn load_and_open(
+    scene: &str,
+    cap: Cap,
+    outputs: &[(&Path, &str)],
+    (backend, gpu_budget): (Backend, u64),
+    detail: bool,
+) -> mlbvh::Result<Loaded> {
+    let (input, load) = load_scene(Path::new(scene), cap, outputs)?;
+    let (n, dropped) = (input.source().len(), input.dropped());
+    if detail {
+        eprintln!(
+            "loaded {scene}: {n} triangles ({} dropped: {} non-finite, {} degenerate) in {load:.2} s",
+            dropped.total(),
+            dropped.non_finite,
+            dropped.degenerate
+        );
+    } else {
+        eprintln!("loaded {scene}: {n} triangles ({} dropped) in {load:.2} s", dropped.total());
+    }
+    let device = open_device(backend, gpu_budget)?;
+    eprintln!("backend {} on {}", device.name(), device.adapter());
+    Ok(Loaded { input, load, device })
+}
+
+/// Builds `input` into `out` on `device` (stale temporaries beside `out`
+/// removed first, and said): the path `build` and `render` share.
+fn build_into(
+    device: &Device,
+    input: &Input,
+    options: &mlbvh::builder::file::BuildOptions,
+    out: &Path,
+    bar: &Bar,
+) -> mlbvh::Result<mlbvh::builder::file::BuildReport> {
+    notice_removed(&mlbvh::format::remove_stale_temporaries(out));
+    mlbvh::builder::file::build_file(device, input.source(), options, out, bar)
+}
+
 /// Smallest and largest of `v`, 0 for none.
 fn min_max<T: Ord + Copy + Default>(v: impl Iterator<Item = T> + Clone) -> report::MinMax<T> {
     report::MinMax { min: v.clone().min().unwrap_or_default(), max: v.max().unwrap_or_default() }
 }
 
 fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
-    let t = Instant::now();
-    let input = Input::load(Path::new(&a.scene), Cap::new(a.max_triangles))?;
-    let load = t.elapsed().as_secs_f64();
-    let src = input.source();
-    let dropped = input.dropped();
-    eprintln!(
-        "loaded {}: {} triangles ({} dropped: {} non-finite, {} degenerate) in {load:.2} s",
-        a.scene,
-        src.len(),
-        dropped.total(),
-        dropped.non_finite,
-        dropped.degenerate
-    );
+    let Loaded { input, load, device } =
+        load_and_open(&a.scene, Cap::new(a.max_triangles), &[], (a.backend, a.gpu_budget), true)?;
+    let (src, dropped) = (input.source(), input.dropped());
     let options = BlockOptions::default();
-    let device = open_device(a.backend, a.gpu_budget)?;
-    eprintln!("backend {} on {}", device.name(), device.adapter());
     let bar = Bar::new();
     let r = mlbvh::builder::block_scene_with(&device, src, &options, &bar)?;
     bar.clear();
@@ -230,9 +278,9 @@ fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
         level: r.blocking.level,
         blocks_at_level: r.blocking.blocks_at_level,
         forced_splits: r.blocking.forced_splits,
-        max_block_bytes: if n == 0 { 0 } else { options.working_set.bytes(sizes.max, a.gpu_budget) },
+        max_block_bytes: if n == 0 { 0 } else { options.working_set.bytes(sizes.max, device.budget()) },
         block_triangles: report::MinMaxMean { min: sizes.min, max: sizes.max, mean },
-        budget_bytes: a.gpu_budget,
+        budget_bytes: device.budget(),
         peak_gpu_bytes: r.peak_gpu_bytes,
         sort_segments: r.segments,
         backend: device.name(),
@@ -251,22 +299,16 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
     if !a.scene.starts_with("synthetic:") {
         refuse_input(&a.output, "-o", &[PathBuf::from(&a.scene)])?;
     }
-    let t = Instant::now();
-    let input = Input::load(Path::new(&a.scene), Cap::new(a.max_triangles))?;
-    refuse_input(&a.output, "-o", input.files())?;
-    let load = t.elapsed().as_secs_f64();
-    let src = input.source();
+    let outputs = [(a.output.as_path(), "-o")];
+    let Loaded { input, load, device } =
+        load_and_open(&a.scene, Cap::new(a.max_triangles), &outputs, (a.backend, a.gpu_budget), false)?;
     let dropped = input.dropped();
-    eprintln!("loaded {}: {} triangles ({} dropped) in {load:.2} s", a.scene, src.len(), dropped.total());
-    let device = open_device(a.backend, a.gpu_budget)?;
-    eprintln!("backend {} on {}", device.name(), device.adapter());
     let options = mlbvh::builder::file::BuildOptions {
         sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: a.leaf_size, ..Default::default() },
         ..Default::default()
     };
-    notice_removed(&mlbvh::format::remove_stale_temporaries(&a.output));
     let bar = Bar::new();
-    let r = mlbvh::builder::file::build_file(&device, src, &options, &a.output, &bar)?;
+    let r = build_into(&device, &input, &options, &a.output, &bar)?;
     bar.clear();
     let s = r.seconds;
     Ok(report::Build {
@@ -280,7 +322,7 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
         sah: r.sah,
         file_bytes: r.file_bytes,
         peak_gpu_bytes: r.peak_gpu_bytes,
-        budget_bytes: a.gpu_budget,
+        budget_bytes: device.budget(),
         backend: device.name(),
         adapter: device.adapter(),
         seconds: report::BuildSeconds {
@@ -439,7 +481,7 @@ fn trace(a: TraceArgs) -> mlbvh::Result<report::Trace> {
     }
     bar.clear();
     out.into_inner().map_err(|e| io_err(e.into_error()))?.commit()?;
-    Ok(report::Trace::new(a.file, &h, &st, secs, &device, a.gpu_budget, a.ram_budget))
+    Ok(report::Trace::new(a.file, &h, &st, secs, &device, a.ram_budget))
 }
 
 fn verify(file: &Path) -> mlbvh::Result<report::Verify> {

@@ -5,7 +5,7 @@
 use crate::files::{notice_removed, refuse_input};
 use crate::progress::{Bar, Overall};
 use crate::report;
-use crate::scene::{Cap, Input, parse_max_triangles};
+use crate::scene::{Cap, parse_max_triangles};
 use crate::sizes::{parse_budget, parse_size};
 use glam::Vec3;
 use mlbvh::Backend;
@@ -207,14 +207,12 @@ fn build_target(a: &RenderArgs, is_mlbvh: bool, synthetic: bool) -> mlbvh::Resul
 
 /// Builds the scene input into `out` at the default build options.
 fn build_scene(a: &RenderArgs, device: &mlbvh::Device, out: &Path) -> mlbvh::Result<()> {
-    let scene = Input::load(&a.input, Cap::new(a.max_triangles))?;
     // Neither output may be a file the load read.
-    refuse_input(&a.output, "-o", scene.files())?;
-    refuse_input(out, "--mlbvh", scene.files())?;
+    let (scene, _) =
+        crate::load_scene(&a.input, Cap::new(a.max_triangles), &[(&a.output, "-o"), (out, "--mlbvh")])?;
     // The blocks are sized for the device's budget (`--gpu-budget`).
     let options = mlbvh::builder::file::BuildOptions::default();
-    notice_removed(&mlbvh::format::remove_stale_temporaries(out));
-    let r = mlbvh::builder::file::build_file(device, scene.source(), &options, out, &Bar::new())?;
+    let r = crate::build_into(device, &scene, &options, out, &Bar::new())?;
     eprintln!(
         "built {}: {} triangles in {} blocks, SAH {:.2}, {:.2} s",
         out.display(),

@@ -277,14 +277,14 @@ pub struct TraceSeconds {
 }
 
 impl Trace {
-    /// The report of `st`, traced in `seconds`, through the file `file`.
+    /// The report of `st`, traced in `seconds` on `device` (whose budget it
+    /// states), through the file `file`.
     pub fn new(
         file: PathBuf,
         header: &mlbvh::format::Header,
         st: &mlbvh::trace::TraceStats,
         seconds: f64,
         device: &mlbvh::Device,
-        budget_bytes: u64,
         ram_budget_bytes: u64,
     ) -> Trace {
         Trace {
@@ -308,7 +308,7 @@ impl Trace {
             batch_retries: st.batch_retries,
             peak_gpu_bytes: st.peak_gpu_bytes,
             peak_ram_bytes: st.peak_ram_bytes,
-            budget_bytes,
+            budget_bytes: device.budget(),
             ram_budget_bytes,
             backend: device.name(),
             adapter: device.adapter(),
