@@ -2,11 +2,10 @@
 // top-level tree. `count`: records per ray. After an exclusive scan of the
 // counts, `write`: the records (ray, block, t_entry) as sort keys
 // (block, ray) with the bits of t_entry as the value (clustering,
-// sort.wgsl), records per block, and per block the nearest entry
-// (`per_block[n_blocks + 1 + b]`, bits of t_entry with -0 as +0: the beams
-// go nearest first); `per_block[n_blocks]` counts invalid rays and
-// `per_block[2 n_blocks + 1]` holds the most records of one ray. The
-// same traversal order as trace::top::cpu_pass.
+// sort.wgsl), and per block (`top_counts.blocks[b]`) its records and its
+// nearest entry (bits of t_entry with -0 as +0: the beams go nearest
+// first); `top_counts` also counts invalid rays and holds the most records
+// of one ray. The same traversal order as trace::top::cpu_pass.
 #include "common.wgsl"
 #include "trace_common.wgsl"
 
@@ -32,14 +31,27 @@ struct TopThread {
 @group(0) @binding(3) var<storage, read_write> counts: array<u32>;
 @group(0) @binding(4) var<storage, read_write> keys: array<vec2<u32>>;
 @group(0) @binding(5) var<storage, read_write> vals: array<u32>;
-@group(0) @binding(6) var<storage, read_write> per_block: array<atomic<u32>>;
+// trace::top::BlockTally: one block's counters, in TopCounts.
+struct BlockTally {
+    records: atomic<u32>,
+    near: atomic<u32>,
+}
+
+// trace::top::TopCounts.
+struct TopCounts {
+    invalid: atomic<u32>,
+    most: atomic<u32>,
+    blocks: array<BlockTally>,
+}
+
+@group(0) @binding(6) var<storage, read_write> top_counts: TopCounts;
 
 // Visits the top tree for ray i; with `emit`, writes its records from `at`.
 fn visit(i: u32, emit: bool, at: u32) -> u32 {
     let r = rays[i];
     if !ray_valid(r) {
         if !emit {
-            atomicAdd(&per_block[params.n_blocks], 1u);
+            atomicAdd(&top_counts.invalid, 1u);
         }
         return 0u;
     }
@@ -63,8 +75,8 @@ fn visit(i: u32, emit: bool, at: u32) -> u32 {
                 let j = at + n;
                 keys[j] = vec2<u32>(i, node.block);
                 vals[j] = bitcast<u32>(te);
-                atomicAdd(&per_block[node.block], 1u);
-                atomicMin(&per_block[params.n_blocks + 1u + node.block], select(bitcast<u32>(te), 0u, te == 0.0));
+                atomicAdd(&top_counts.blocks[node.block].records, 1u);
+                atomicMin(&top_counts.blocks[node.block].near, select(bitcast<u32>(te), 0u, te == 0.0));
             }
             n = n + 1u;
             k = node.escape;
@@ -86,7 +98,7 @@ fn count(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
         counts[i] = c;
         // The most records of one ray: the host checks the u32 scan of
         // the counts cannot have wrapped.
-        atomicMax(&per_block[2u * params.n_blocks + 1u], c);
+        atomicMax(&top_counts.most, c);
     }
 }
 

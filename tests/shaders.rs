@@ -7,7 +7,7 @@
 
 use mlbvh::gpu::layout::{self, Scalar};
 use mlbvh::gpu::{Binding, Shader, shaders};
-use naga::{AddressSpace, Handle, Module, ScalarKind, StorageAccess, Type, TypeInner};
+use naga::{AddressSpace, ArraySize, Handle, Module, ScalarKind, StorageAccess, Type, TypeInner};
 use std::collections::{BTreeMap, BTreeSet};
 
 fn module(shader: &Shader) -> Module {
@@ -122,6 +122,13 @@ fn scalar_of(inner: &TypeInner, m: &Module) -> Option<Scalar> {
     }
 }
 
+/// Whether `inner` is a runtime-sized array of a struct (whose own layout
+/// is checked as a struct the shader binds).
+fn runtime_array_of_struct(inner: &TypeInner, m: &Module) -> bool {
+    matches!(inner, TypeInner::Array { base, size: ArraySize::Dynamic, .. }
+        if matches!(m.types[*base].inner, TypeInner::Struct { .. }))
+}
+
 /// Compares the WGSL struct `ty` with its registered Rust twin `l`.
 fn compare(shader: &Shader, m: &Module, name: &str, ty: Handle<Type>, l: &layout::Layout) -> Vec<String> {
     let mut failures = Vec::new();
@@ -129,8 +136,16 @@ fn compare(shader: &Shader, m: &Module, name: &str, ty: Handle<Type>, l: &layout
         return vec![format!("{}.wgsl {name} is no struct", shader.name)];
     };
     let at = format!("{}.wgsl {name} / {}", shader.name, l.rust);
-    if *span as usize != l.size {
-        failures.push(format!("{at}: {span} bytes in WGSL, {} in Rust", l.size));
+    // A struct ending in a runtime-sized array: its part before the array,
+    // which is all its Rust twin holds (the array a zero-length field).
+    let fixed = match members.last() {
+        Some(last) if matches!(m.types[last.ty].inner, TypeInner::Array { size: ArraySize::Dynamic, .. }) => {
+            last.offset
+        }
+        _ => *span,
+    };
+    if fixed as usize != l.size {
+        failures.push(format!("{at}: {fixed} bytes in WGSL, {} in Rust", l.size));
     }
     let wgsl: Vec<&str> = members.iter().map(|x| x.name.as_deref().unwrap_or("?")).collect();
     let rust: Vec<&str> = l.members.iter().map(|x| x.name).collect();
@@ -142,11 +157,18 @@ fn compare(shader: &Shader, m: &Module, name: &str, ty: Handle<Type>, l: &layout
         let inner = &m.types[w.ty].inner;
         let size = inner.size(m.to_ctx()) as usize;
         let scalar = scalar_of(inner, m);
-        if (w.offset as usize, size, scalar) != (r.offset, r.size, Some(r.scalar)) {
+        // A member registered with no scalar is a runtime-sized array of
+        // structs, and must be one in WGSL (`size` is then its stride).
+        let kind_agrees = match r.scalar {
+            Some(_) => scalar == r.scalar,
+            None => runtime_array_of_struct(inner, m),
+        };
+        if (w.offset as usize, size) != (r.offset, r.size) || !kind_agrees {
             let scalar = scalar.map_or("no 4-byte scalar".to_string(), |s| format!("{s:?}"));
+            let rust = r.scalar.map_or("a runtime-sized array of structs".to_string(), |s| format!("{s:?}"));
             failures.push(format!(
-                "{at}: member {}: offset {}, {size} bytes of {scalar} in WGSL; offset {}, {} bytes of {:?} in Rust",
-                r.name, w.offset, r.offset, r.size, r.scalar
+                "{at}: member {}: offset {}, {size} bytes of {scalar} in WGSL; offset {}, {} bytes of {rust} in Rust",
+                r.name, w.offset, r.offset, r.size
             ));
         }
     }

@@ -49,16 +49,19 @@ pub struct Member {
     pub name: &'static str,
     /// Byte offset in the Rust type.
     pub offset: usize,
-    /// Bytes of the Rust field (of the element, for `name = field[i]`).
+    /// Bytes of the Rust field (of the element, for `name = field[i]`;
+    /// the stride, for a runtime-sized array).
     pub size: usize,
-    pub scalar: Scalar,
+    /// `None` for a runtime-sized array of a struct, which has its own
+    /// entry.
+    pub scalar: Option<Scalar>,
 }
 
 impl Member {
     /// The member `name` at `offset`, of the type `field` returns (the
     /// function is never called: it only names the field's type).
     pub const fn of<S, T: GpuScalar>(name: &'static str, offset: usize, _field: fn(&S) -> &T) -> Member {
-        Member { name, offset, size: size_of::<T>(), scalar: T::SCALAR }
+        Member { name, offset, size: size_of::<T>(), scalar: Some(T::SCALAR) }
     }
 
     /// The member `name`, element `index` of the Rust array at `offset`
@@ -70,7 +73,20 @@ impl Member {
         index: usize,
         _element: fn(&S) -> &T,
     ) -> Member {
-        Member { name, offset: offset + index * size_of::<T>(), size: size_of::<T>(), scalar: T::SCALAR }
+        Member {
+            name,
+            offset: offset + index * size_of::<T>(),
+            size: size_of::<T>(),
+            scalar: Some(T::SCALAR),
+        }
+    }
+
+    /// The member `name`, a WGSL runtime-sized array of the registered
+    /// struct `E` that ends the struct: in Rust a `[E; 0]` field at
+    /// `offset` that only places it, the elements following the value in
+    /// its buffer.
+    pub const fn runtime_array<S, E>(name: &'static str, offset: usize, _field: fn(&S) -> &[E; 0]) -> Member {
+        Member { name, offset, size: size_of::<E>(), scalar: None }
     }
 }
 
@@ -88,15 +104,17 @@ pub struct Layout {
     /// read) member by member at fixed positions of a `u32` array, the
     /// struct naming those values in their order.
     pub bound: bool,
-    /// `size_of` the Rust type.
+    /// `size_of` the Rust type: for a struct ending in a runtime-sized
+    /// array, the part before it.
     pub size: usize,
     /// The WGSL members in order, each with its Rust offset.
     pub members: &'static [Member],
 }
 
-/// `"WgslName" in [SHADER, ...] => RustType { member, ..., wgsl_name = rust_array[i] }`:
+/// `"WgslName" in [SHADER, ...] => RustType { member, ..., wgsl_name = rust_array[i], last: [Element] }`:
 /// one [`Layout`] each, into [`ALL`]; `in [...] unbound` for one that is
-/// not bound ([`Layout::bound`]).
+/// not bound ([`Layout::bound`]); `last: [Element]` for a runtime-sized
+/// array member ([`Member::runtime_array`]).
 macro_rules! layouts {
     (@bound) => { true };
     (@bound unbound) => { false };
@@ -106,8 +124,11 @@ macro_rules! layouts {
     (@member $ty:ty, $m:ident, $f:ident, $i:literal) => {
         Member::element(stringify!($m), std::mem::offset_of!($ty, $f), $i, |s: &$ty| &s.$f[$i])
     };
+    (@member $ty:ty, $m:ident; $el:ty) => {
+        Member::runtime_array::<$ty, $el>(stringify!($m), std::mem::offset_of!($ty, $m), |s: &$ty| &s.$m)
+    };
     ($($wgsl:literal in [$($sh:ident),* $(,)?] $($unbound:ident)? => $ty:ty {
-        $($m:ident $(= $f:ident [$i:literal])?),* $(,)?
+        $($m:ident $(= $f:ident [$i:literal])? $(: [$el:ty])?),* $(,)?
     })*) => {
         /// Every struct that crosses the CPU↔GPU boundary.
         pub const ALL: &[Layout] = &[$(Layout {
@@ -116,7 +137,7 @@ macro_rules! layouts {
             shaders: &[$($sh),*],
             bound: layouts!(@bound $($unbound)?),
             size: size_of::<$ty>(),
-            members: &[$(layouts!(@member $ty, $m $(, $f, $i)?)),*],
+            members: &[$(layouts!(@member $ty, $m $(, $f, $i)? $(; $el)?)),*],
         }),*];
     };
 }
@@ -153,6 +174,8 @@ layouts! {
     "Offsets" in [SBVH] unbound => crate::builder::sbvh::LevelTotals { out, leaf, split }
     "Params" in [TRACE_TOP] => crate::trace::top::TopParams { n_rays, n_top, n_blocks, _pad }
     "TopThread" in [TRACE_TOP] => crate::trace::TopThread { min, escape, max, block }
+    "TopCounts" in [TRACE_TOP] => crate::trace::top::TopCounts { invalid, most, blocks: [crate::trace::top::BlockTally] }
+    "BlockTally" in [TRACE_TOP] => crate::trace::top::BlockTally { records, near }
     "Params" in [TRACE_BLOCK] => crate::trace::block::BlockParams { start, len, any_hit, _pad }
     "Counters" in [TRACE_BLOCK] => crate::trace::block::BlockCounters { skipped, overflows, hits, _pad }
 }

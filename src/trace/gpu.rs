@@ -10,7 +10,7 @@ use super::cluster::{Record, RecordKey, group_by_block, record_cap};
 use super::paging::{self, Beam, BlockCache, Report};
 use super::ray::{Hit, Query, Ray};
 use super::stats::TraceStats;
-use super::top::{BlockCounts, TopThread};
+use super::top::{BlockCounts, TopCounts, TopThread};
 use super::tracer::{Backend, Rays};
 use crate::Progress;
 use crate::bvh::Node;
@@ -86,7 +86,7 @@ const HEADROOM_SPARE_BYTES: u64 = 256;
 fn batch_bytes(n: u64, r: u64, nblocks: u64, host: bool) -> u64 {
     let io = if host { bytes_of::<Ray>(n) + bytes_of::<Hit>(n) } else { 0 };
     io + bytes_of::<u32>(n + 1)
-        + bytes_of::<u32>(BlockCounts::words(nblocks))
+        + TopCounts::bytes(nblocks)
         + sort::footprint(r.max(1))
         + bytes_of::<BlockCounters>(1)
         + 3 * UNUSED_SLOT_BYTES

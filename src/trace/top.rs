@@ -115,8 +115,8 @@ pub(crate) struct TopParams {
 const _: () = assert!(std::mem::size_of::<TopParams>() == 16);
 
 /// What the GPU's top pass leaves on the GPU: the records as sorted-to-be
-/// keys `(ray, block)` with their entry distances' bits beside them, and the
-/// per-block counters ([`BlockCounts`]).
+/// keys `(ray, block)` with their entry distances' bits beside them, and its
+/// counters ([`TopCounts`]).
 pub(super) struct TopRecords {
     pub keys: GpuBuffer,
     pub t_entry: GpuBuffer,
@@ -125,9 +125,48 @@ pub(super) struct TopRecords {
     pub per_block: GpuBuffer,
 }
 
-/// The top pass's per-block counters as trace_top.wgsl packs them in one
-/// u32 buffer: records per block, invalid rays, per block the nearest
-/// entry's [`super::cluster::entry_key`], and the most records of one ray.
+/// The top pass's counters (`TopCounts` in trace_top.wgsl), followed in
+/// their buffer by a [`BlockTally`] for each block: WGSL's runtime-sized
+/// `blocks` member, here a zero-length array that only places it.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct TopCounts {
+    /// Invalid rays.
+    pub(crate) invalid: u32,
+    /// The most records of one ray (the host checks that the u32 scan of
+    /// the counts cannot have wrapped).
+    pub(crate) most: u32,
+    pub(crate) blocks: [BlockTally; 0],
+}
+
+/// One block's counters in [`TopCounts`] (`BlockTally` in trace_top.wgsl).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct BlockTally {
+    /// Records of the block.
+    pub(crate) records: u32,
+    /// The nearest entry's [`super::cluster::entry_key`]; `u32::MAX` for none.
+    pub(crate) near: u32,
+}
+
+impl TopCounts {
+    /// Bytes of the counters of `nblocks` blocks (a file has at least one;
+    /// one is also the least that WGSL binds).
+    pub(super) fn bytes(nblocks: u64) -> u64 {
+        bytes_of::<TopCounts>(1).saturating_add(bytes_of::<BlockTally>(nblocks.max(1)))
+    }
+    /// The buffer's starting contents: zero counts, no nearest entry yet.
+    fn init(nblocks: usize) -> Vec<u8> {
+        let head = TopCounts { invalid: 0, most: 0, blocks: [] };
+        let mut init = bytemuck::bytes_of(&head).to_vec();
+        let tally = vec![BlockTally { records: 0, near: u32::MAX }; nblocks];
+        init.extend_from_slice(bytemuck::cast_slice(&tally));
+        init
+    }
+}
+
+/// The top pass's counters read back to the host: records and nearest
+/// entry per block, and the invalid rays.
 pub(super) struct BlockCounts {
     pub records: Vec<u32>,
     pub invalid: u32,
@@ -135,27 +174,18 @@ pub(super) struct BlockCounts {
 }
 
 impl BlockCounts {
-    /// Words of the buffer for `nblocks` blocks.
-    pub(super) fn words(nblocks: u64) -> u64 {
-        2 * nblocks + 2
-    }
-    /// Index of the most records of one ray.
-    fn most_at(nblocks: u64) -> u64 {
-        2 * nblocks + 1
-    }
-    /// The buffer's starting contents: zero counts, no nearest entry yet.
-    fn init(nblocks: usize) -> Vec<u32> {
-        let mut init = vec![0u32; Self::words(nblocks as u64) as usize];
-        init[nblocks + 1..2 * nblocks + 1].fill(u32::MAX);
-        init
-    }
-    /// The counters of `nblocks` blocks read back from `per_block`.
+    /// The counters of `nblocks` blocks read back from `per_block` ([`TopCounts`]).
     pub(super) fn read(ctx: &GpuContext, per_block: &GpuBuffer, nblocks: usize) -> Result<Self> {
-        let per: Vec<u32> = ctx.read_pod("trace", per_block, Self::words(nblocks as u64) as usize)?;
+        let words = TopCounts::bytes(nblocks as u64) / bytes_of::<u32>(1);
+        let all: Vec<u32> = ctx.read_pod("trace", per_block, words as usize)?;
+        let bytes: &[u8] = bytemuck::cast_slice(&all);
+        let (head, tally) = bytes.split_at(size_of::<TopCounts>());
+        let head: TopCounts = bytemuck::pod_read_unaligned(head);
+        let tally = &bytemuck::cast_slice::<u8, BlockTally>(tally)[..nblocks];
         Ok(BlockCounts {
-            records: per[..nblocks].to_vec(),
-            invalid: per[nblocks],
-            near: per[nblocks + 1..2 * nblocks + 1].to_vec(),
+            records: tally.iter().map(|t| t.records).collect(),
+            invalid: head.invalid,
+            near: tally.iter().map(|t| t.near).collect(),
         })
     }
 }
@@ -182,9 +212,8 @@ impl GpuTracer<'_> {
             },
         )?;
         let counts = self.buffer_for::<u32>(n + 1)?;
-        let per_block = self.buffer_for::<u32>(BlockCounts::words(nblocks))?;
-        let init = BlockCounts::init(nblocks as usize);
-        ctx.write("trace", &per_block, 0, bytemuck::cast_slice(&init))?;
+        let per_block = self.buffer(TopCounts::bytes(nblocks))?;
+        ctx.write("trace", &per_block, 0, &TopCounts::init(nblocks as usize))?;
         // Count; scan; then the records can be sized exactly.
         let ph = [self.buffer(UNUSED_SLOT_BYTES)?, self.buffer(UNUSED_SLOT_BYTES)?];
         let mut keep = Vec::new();
@@ -203,7 +232,8 @@ impl GpuTracer<'_> {
         drop(keep);
         drop(ph);
         let r = self.read_u32(&counts, n)? as u64;
-        let most = self.read_u32(&per_block, BlockCounts::most_at(nblocks))? as u64;
+        let most: u32 = ctx.read_value("trace", &per_block, std::mem::offset_of!(TopCounts, most) as u64)?;
+        let most = most as u64;
         if n * most > u32::MAX as u64 {
             // The records might have wrapped the u32 count: fewer rays.
             return Err(BatchError::TooBig(TooBig { records: n * most }));
