@@ -221,7 +221,8 @@ fn load_and_open(
     scene: &str,
     cap: Cap,
     outputs: &[(&Path, &str)],
-    (backend, gpu_budget): (Backend, u64),
+    backend: Backend,
+    gpu_budget: u64,
     detail: bool,
 ) -> mlbvh::Result<Loaded> {
     let (input, load) = load_scene(Path::new(scene), cap, outputs)?;
@@ -261,7 +262,7 @@ fn min_max<T: Ord + Copy + Default>(v: impl Iterator<Item = T> + Clone) -> repor
 
 fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
     let Loaded { input, load, device } =
-        load_and_open(&a.scene, Cap::new(a.max_triangles), &[], (a.backend, a.gpu_budget), true)?;
+        load_and_open(&a.scene, Cap::new(a.max_triangles), &[], a.backend, a.gpu_budget, true)?;
     let (src, dropped) = (input.source(), input.dropped());
     let options = BlockOptions::default();
     let bar = Bar::new();
@@ -301,7 +302,7 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
     }
     let outputs = [(a.output.as_path(), "-o")];
     let Loaded { input, load, device } =
-        load_and_open(&a.scene, Cap::new(a.max_triangles), &outputs, (a.backend, a.gpu_budget), false)?;
+        load_and_open(&a.scene, Cap::new(a.max_triangles), &outputs, a.backend, a.gpu_budget, false)?;
     let dropped = input.dropped();
     let options = mlbvh::builder::file::BuildOptions {
         sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: a.leaf_size, ..Default::default() },

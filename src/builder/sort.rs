@@ -152,13 +152,17 @@ impl<'a> Segments<'a> {
     }
 }
 
+/// Bytes [`gpu_segmented`] keeps free beside a segment's sort and the
+/// readback staging: a margin.
+const SEGMENTED_SPARE_BYTES: u64 = 64 << 10;
+
 /// Sorts any number of pairs held on the host: segments that fit the
 /// budget and one binding are sorted on the GPU, read back and merged on
 /// the host (tests and tools).
 pub fn gpu_segmented(ctx: &GpuContext, keys: &[u64], vals: &[u32]) -> Result<(Vec<u64>, Vec<u32>)> {
-    // Room for a segment: the budget less readback staging and the two
-    // upload buffers (which the radix sort takes over as its inputs).
-    let room = ctx.budget().available().saturating_sub(ctx.staging_bytes() + (64 << 10));
+    // Room for a segment: the budget less readback staging and a margin
+    // (the two uploads are the sort's inputs, counted in its footprint).
+    let room = ctx.budget().available().saturating_sub(ctx.staging_bytes() + SEGMENTED_SPARE_BYTES);
     let per = segment_capacity(room, ctx.max_binding_bytes()) as usize;
     let mut segments = Vec::with_capacity(keys.len().div_ceil(per.max(1)));
     for (k, v) in keys.chunks(per).zip(vals.chunks(per)) {

@@ -220,9 +220,15 @@ impl GpuContext {
         self.buffer(stage, self.bytes_for::<T>(stage, n)?)
     }
 
+    /// Bytes [`GpuContext::buffer`] allocates (and charges) for `size`:
+    /// at least 4, rounded up to 4; `None` past `u64`.
+    pub(crate) fn allocated_bytes(size: u64) -> Option<u64> {
+        size.max(4).checked_next_multiple_of(4)
+    }
+
     /// A storage buffer of `size` bytes (rounded up to 4), charged to the budget.
     pub(crate) fn buffer(&self, stage: &'static str, size: u64) -> Result<GpuBuffer> {
-        let size = match size.max(4).checked_next_multiple_of(4) {
+        let size = match Self::allocated_bytes(size) {
             Some(s) if s <= self.max_buffer => s,
             rounded => {
                 return Err(Error::Gpu {

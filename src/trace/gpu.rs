@@ -185,13 +185,17 @@ impl<'a> GpuTracer<'a> {
     /// Frees slots, least recently used first, until `bytes` fit beside the
     /// headroom (or no slot is left: the allocation then reports it).
     pub(super) fn room(&mut self, bytes: u64) -> Result<()> {
-        while self.ctx.budget().available() < bytes + self.headroom && self.evict_lru()? {}
+        while self.ctx.budget().available() < bytes.saturating_add(self.headroom) && self.evict_lru()? {}
         Ok(())
     }
 
     /// A buffer of `bytes`, room made for it first.
     pub(super) fn buffer(&mut self, bytes: u64) -> Result<GpuBuffer> {
-        self.room(bytes.max(4).next_multiple_of(4))?;
+        // Room for what the context will charge (past u64 it refuses the
+        // buffer, so nothing is evicted for it).
+        if let Some(charged) = GpuContext::allocated_bytes(bytes) {
+            self.room(charged)?;
+        }
         self.ctx.buffer("trace", bytes)
     }
 
