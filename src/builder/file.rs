@@ -103,8 +103,18 @@ pub fn build_file(
     let distribute::Distributed { mut tris, ids, max_id } = distribute::run(&blocked, source)?;
     s.distribute = t.elapsed().as_secs_f64();
 
-    // Build block k while the writer thread writes block k-1.
+    // Blocks build on `workers` threads (the CPU backend: one per core,
+    // each block's levels also on rayon's pool; the GPU: one, in order),
+    // and a writer thread writes them in block order as they finish.
     let t = Instant::now();
+    let workers = match device {
+        Device::Cpu { .. } => std::thread::available_parallelism().map_or(1, |n| n.get()).min(nblocks),
+        Device::Gpu(_) => 1,
+    };
+    let slots: Vec<std::sync::Mutex<(Vec<crate::scene::Triangle>, Vec<u32>)>> =
+        tris.drain(..).zip(ids).map(std::sync::Mutex::new).collect();
+    let queue = BlockQueue::new(nblocks, 2 * workers);
+    let (done_tx, done_rx) = std::sync::mpsc::channel::<(usize, Result<sbvh::BlockTree>, f64)>();
     let (tx, rx) = std::sync::mpsc::sync_channel::<sbvh::BlockTree>(1);
     let mut roots = Vec::with_capacity(nblocks);
     let mut sums = Vec::with_capacity(nblocks);
@@ -121,25 +131,64 @@ pub fn build_file(
             }
             Ok((writer, busy))
         });
-        for b in 0..nblocks {
-            let tb = Instant::now();
-            let tree = sbvh::build(device, &tris[b], &ids[b], o)?;
-            build_secs += tb.elapsed().as_secs_f64();
-            roots.push(tree.nodes.first().map_or(Aabb::EMPTY, |n| n.aabb()));
-            sums.push(bvh::sah_sums(&tree.nodes));
-            nodes += tree.nodes.len() as u64;
-            refs += tree.tris.len() as u64;
-            tris[b] = Vec::new();
-            progress.update("sbvh", b as u64 + 1, nblocks as u64);
-            if tx.send(tree).is_err() {
+        for _ in 0..workers {
+            let (queue, slots, done_tx) = (&queue, &slots, done_tx.clone());
+            scope.spawn(move || {
+                while let Some(b) = queue.claim() {
+                    let (tris, ids) =
+                        std::mem::take(&mut *slots[b].lock().unwrap_or_else(|e| e.into_inner()));
+                    let tb = Instant::now();
+                    let tree = sbvh::build(device, &tris, &ids, o);
+                    drop((tris, ids));
+                    if done_tx.send((b, tree, tb.elapsed().as_secs_f64())).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(done_tx);
+        // Finished blocks, released to the writer in block order.
+        let mut pending = std::collections::BTreeMap::new();
+        let mut next = 0usize;
+        let (mut failed, mut writer_gone) = (None, false);
+        for (b, tree, secs) in &done_rx {
+            build_secs += secs;
+            pending.insert(b, tree);
+            while let Some(tree) = pending.remove(&next) {
+                let tree = match tree {
+                    Ok(tree) => tree,
+                    Err(e) => {
+                        failed = Some(e);
+                        break;
+                    }
+                };
+                roots.push(tree.nodes.first().map_or(Aabb::EMPTY, |n| n.aabb()));
+                sums.push(bvh::sah_sums(&tree.nodes));
+                nodes += tree.nodes.len() as u64;
+                refs += tree.tris.len() as u64;
+                next += 1;
+                progress.update("sbvh", next as u64, nblocks as u64);
+                // A closed channel: the writer failed, and says why below.
+                if tx.send(tree).is_err() {
+                    writer_gone = true;
+                    break;
+                }
+                queue.release(next);
+            }
+            if failed.is_some() || writer_gone {
                 break;
             }
         }
+        queue.stop();
         drop(tx);
-        w.join().map_err(|_| Error::Internal {
+        let written = w.join().map_err(|_| Error::Internal {
             stage: "write",
             what: format!("{}: the writer thread panicked", out.display()),
-        })?
+        })?;
+        match failed {
+            Some(e) => Err(e),
+            None => written,
+        }
     });
     let (writer, write_secs) = written?;
     s.sbvh = build_secs;
@@ -175,4 +224,59 @@ pub fn build_file(
         peak_gpu_bytes: device.gpu().map_or(0, |g| g.budget().peak()),
         seconds: s,
     })
+}
+
+/// Hands out block indices in order to the build workers, at most
+/// `window` ahead of the last block released to the writer, so finished
+/// trees waiting for an earlier one stay few.
+struct BlockQueue {
+    state: std::sync::Mutex<QueueState>,
+    moved: std::sync::Condvar,
+    blocks: usize,
+    window: usize,
+}
+
+struct QueueState {
+    next: usize,
+    released: usize,
+    stopped: bool,
+}
+
+impl BlockQueue {
+    fn new(blocks: usize, window: usize) -> BlockQueue {
+        BlockQueue {
+            state: std::sync::Mutex::new(QueueState { next: 0, released: 0, stopped: false }),
+            moved: std::sync::Condvar::new(),
+            blocks,
+            window: window.max(1),
+        }
+    }
+    fn lock(&self) -> std::sync::MutexGuard<'_, QueueState> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+    /// The next block to build; `None` when all are handed out or the
+    /// build stopped.
+    fn claim(&self) -> Option<usize> {
+        let mut s = self.lock();
+        loop {
+            if s.stopped || s.next >= self.blocks {
+                return None;
+            }
+            if s.next < s.released + self.window {
+                s.next += 1;
+                return Some(s.next - 1);
+            }
+            s = self.moved.wait(s).unwrap_or_else(|e| e.into_inner());
+        }
+    }
+    /// Blocks before `upto` have gone to the writer.
+    fn release(&self, upto: usize) {
+        self.lock().released = upto;
+        self.moved.notify_all();
+    }
+    /// No more blocks are handed out (done, or a block or the writer failed).
+    fn stop(&self) {
+        self.lock().stopped = true;
+        self.moved.notify_all();
+    }
 }

@@ -19,6 +19,7 @@ use crate::gpu::shaders::{self, sbvh};
 use crate::gpu::{GpuContext, bytes_of, scan};
 use crate::scene::Triangle;
 use glam::Vec3;
+use rayon::prelude::*;
 
 /// Options of the per-block SBVH build.
 ///
@@ -91,12 +92,19 @@ struct Ref {
     tri: u32,
 }
 
+impl Ref {
+    /// Filler for the reference buffers' unused slots.
+    const UNUSED: Ref = Ref { b: Aabb::EMPTY, tri: u32::MAX };
+}
+
 #[derive(Clone, Copy, Debug)]
 struct Task {
     node: u32,
     start: usize,
     count: usize,
     bounds: Aabb,
+    /// Bounds of the references' centroids.
+    centroids: Aabb,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -112,6 +120,9 @@ struct Split {
     n_left: u32,
     n_right: u32,
     spatial: bool,
+    /// Object: the binning's origin and scale on `axis`, for the partition.
+    lo: f32,
+    scale: f32,
 }
 
 /// Half areas as the SBVH compares them: of the box scaled by a power of
@@ -149,42 +160,60 @@ pub fn build(device: &Device, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions)
 }
 
 /// Builds the SBVH of one block on the CPU.
+///
+/// Each level's tasks are decided, partitioned and emitted as on the GPU;
+/// the work inside a level runs on rayon's pool: tasks in parallel, and a
+/// big task's binning split into chunks whose bins are merged (bounds by
+/// min/max and counts by sums, both exact, so the merge order cannot
+/// change a bit). References are partitioned into one preallocated buffer
+/// per level, at offsets reserved from the split's binned counts, so no
+/// task allocates.
 pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree {
     let n = tris.len();
     if n == 0 {
         return BlockTree::default();
     }
     let verts: Vec<[Vec3; 3]> = tris.iter().map(|t| [t.vertex(0), t.vertex(1), t.vertex(2)]).collect();
-    let mut refs: Vec<Ref> =
-        verts.iter().enumerate().map(|(i, v)| Ref { b: Aabb::of_points(v), tri: i as u32 }).collect();
+    let max_refs = bvh::max_refs(n, opt.split_budget);
+    let mut refs: Vec<Ref> = Vec::with_capacity(max_refs);
+    refs.extend(verts.iter().enumerate().map(|(i, v)| Ref { b: Aabb::of_points(v), tri: i as u32 }));
     let root_bounds = refs.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
+    let root_centroids = refs.iter().fold(Aabb::EMPTY, |a, r| a.grow(r.b.centroid()));
+    refs.resize(max_refs, Ref::UNUSED);
+    let mut next = vec![Ref::UNUSED; max_refs];
     let area = Area::of_block(&root_bounds);
     let min_overlap = opt.alpha * area.of(&root_bounds);
-    let max_refs = bvh::max_refs(n, opt.split_budget);
+    let bins = opt.bins.clamp(2, 256) as usize;
+    let sbins = opt.spatial_bins.clamp(2, 256) as usize;
+    let ctx = Ctx { verts: &verts, area, bins, sbins };
     let mut total_refs = n;
     let mut nodes = vec![Node::default()];
     let mut leaf_refs: Vec<Ref> = Vec::with_capacity(n);
-    let mut tasks = vec![Task { node: 0, start: 0, count: n, bounds: root_bounds }];
+    let mut tasks =
+        vec![Task { node: 0, start: 0, count: n, bounds: root_bounds, centroids: root_centroids }];
     let mut level = 0;
     while !tasks.is_empty() {
         // 1. Every task finds its best object split and, when the overlap
         //    test asks for one and budget is left, its best spatial split.
         let spatial_allowed = total_refs < max_refs && level < 64;
-        let found: Vec<(Option<Split>, Option<Split>)> = par_map(&tasks, |t| {
-            let r = &refs[t.start..t.start + t.count];
-            let o = if t.count > 1 { object_split(r, opt.bins, area) } else { None };
-            let s = match o {
-                Some(o) if spatial_allowed && area.of(&o.left.intersection(o.right)) > min_overlap => {
-                    // A side holding every ref would not make progress; the
-                    // binned counts bound the partition's sides from above.
-                    spatial_split(r, &verts, t.bounds, opt.spatial_bins, area).filter(|s| {
-                        s.cost < o.cost && (s.n_left as usize) < t.count && (s.n_right as usize) < t.count
-                    })
-                }
-                _ => None,
-            };
-            (o, s)
-        });
+        let found: Vec<(Option<Split>, Option<Split>)> = tasks
+            .par_iter()
+            .map(|t| {
+                let r = &refs[t.start..t.start + t.count];
+                let o = if t.count > 1 { ctx.object_split(r, &t.centroids) } else { None };
+                let s = match o {
+                    Some(o) if spatial_allowed && area.of(&o.left.intersection(o.right)) > min_overlap => {
+                        // A side holding every ref would not make progress;
+                        // the binned counts bound the partition's sides.
+                        ctx.spatial_split(r, t.bounds).filter(|s| {
+                            s.cost < o.cost && (s.n_left as usize) < t.count && (s.n_right as usize) < t.count
+                        })
+                    }
+                    _ => None,
+                };
+                (o, s)
+            })
+            .collect();
         // 2. Spatial splits draw on the duplication budget by their binned
         //    counts (an upper bound of what they add): a task's split is
         //    taken when every candidate before it in task order, taken or
@@ -202,67 +231,68 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
                 None => *o,
             })
             .collect();
-        let budget = total_refs + before;
-        // 3. Leaf or split, and the split's stable partition.
-        let work: Vec<(&Task, Option<Split>)> = tasks.iter().zip(chosen).collect();
-        let parts: Vec<Option<(Vec<Ref>, Vec<Ref>)>> = par_map(&work, |&(t, best)| {
-            let r = &refs[t.start..t.start + t.count];
+        // 3. Leaf or split; a split's references go to a region of `next`
+        //    as large as its binned counts (its count for an object split
+        //    or a halving), reserved in task order.
+        let mut work: Vec<(&Task, Option<Split>, &mut [Ref])> = Vec::with_capacity(tasks.len());
+        let mut rest: &mut [Ref] = &mut next;
+        let mut offset = 0usize;
+        let mut starts = Vec::with_capacity(tasks.len());
+        for (t, best) in tasks.iter().zip(chosen) {
             let a = area.of(&t.bounds);
             let as_leaf = match best {
                 None => t.count <= opt.max_leaf as usize || t.count == 1,
                 Some(s) => t.count <= opt.max_leaf as usize && a * t.count as f32 <= a + s.cost,
             };
-            if as_leaf {
-                return None;
-            }
-            // No usable split (identical centroids, over the leaf size):
-            // halve in order, which always makes progress.
-            let halve = || (r[..t.count / 2].to_vec(), r[t.count / 2..].to_vec());
-            let (left, right) = match best {
-                Some(s) if s.spatial => {
-                    let (l, rr) = partition_spatial(r, &verts, &s, area);
-                    // A side as big as the node would not make progress.
-                    if l.is_empty() || rr.is_empty() || l.len() == t.count || rr.len() == t.count {
-                        object_split(r, opt.bins, area).map_or_else(halve, |o| partition_object(r, &o))
-                    } else {
-                        (l, rr)
-                    }
-                }
-                Some(s) => partition_object(r, &s),
-                None => halve(),
+            let size = match best {
+                _ if as_leaf => 0,
+                Some(s) if s.spatial => (s.n_left + s.n_right) as usize,
+                _ => t.count,
             };
-            Some(if left.is_empty() || right.is_empty() { halve() } else { (left, right) })
-        });
+            let (region, tail) = std::mem::take(&mut rest).split_at_mut(size);
+            rest = tail;
+            starts.push(offset);
+            offset += size;
+            // A leaf has an empty region.
+            work.push((t, best, region));
+        }
+        let parts: Vec<Option<Parts>> = work
+            .into_par_iter()
+            .map(|(t, best, out)| {
+                if out.is_empty() {
+                    return None;
+                }
+                Some(ctx.partition(&refs[t.start..t.start + t.count], t, best, out))
+            })
+            .collect();
         // 4. Emit nodes and the next level's tasks in task order.
-        let mut next_refs = Vec::with_capacity(budget);
         let mut next_tasks = Vec::with_capacity(tasks.len() * 2);
-        for (t, part) in tasks.iter().zip(parts) {
+        for ((t, part), base) in tasks.iter().zip(parts).zip(starts) {
             let node = &mut nodes[t.node as usize];
             node.min = t.bounds.min.to_array();
             node.max = t.bounds.max.to_array();
-            let Some((left, right)) = part else {
+            let Some(p) = part else {
                 node.first = leaf_refs.len() as u32;
                 node.count = t.count as u32;
                 leaf_refs.extend_from_slice(&refs[t.start..t.start + t.count]);
                 continue;
             };
-            total_refs += left.len() + right.len() - t.count;
+            total_refs += p.sides[0].count + p.sides[1].count - t.count;
             let c = nodes.len() as u32;
             nodes[t.node as usize].first = c;
             nodes.push(Node::default());
             nodes.push(Node::default());
-            for (k, side) in [left, right].into_iter().enumerate() {
-                let bounds = side.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
+            for (k, side) in p.sides.iter().enumerate() {
                 next_tasks.push(Task {
                     node: c + k as u32,
-                    start: next_refs.len(),
-                    count: side.len(),
-                    bounds,
+                    start: base + side.start,
+                    count: side.count,
+                    bounds: side.bounds,
+                    centroids: side.centroids,
                 });
-                next_refs.extend(side);
             }
         }
-        refs = next_refs;
+        std::mem::swap(&mut refs, &mut next);
         tasks = next_tasks;
         level += 1;
     }
@@ -271,107 +301,499 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
     BlockTree { nodes, tris: tris_out }
 }
 
-/// `items.iter().map(f)` on all cores, in order. Small inputs stay on
-/// this thread.
-fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-    if threads == 1 || items.len() < 2 {
-        return items.iter().map(f).collect();
-    }
-    let per = items.len().div_ceil(threads);
-    std::thread::scope(|s| {
-        let handles: Vec<_> =
-            items.chunks(per).map(|c| s.spawn(|| c.iter().map(&f).collect::<Vec<R>>())).collect();
-        handles.into_iter().flat_map(|h| h.join().expect("SBVH worker panicked")).collect()
-    })
+/// A split task's two sides: where each lies in the task's region of the
+/// next level's references, and its bounds and centroid bounds.
+struct Parts {
+    sides: [Side; 2],
 }
 
-/// Best binned SAH object split over the refs' centroid bounds, if any
-/// axis has extent.
-fn object_split(r: &[Ref], bins: u32, area: Area) -> Option<Split> {
-    let cb = r.iter().fold(Aabb::EMPTY, |a, x| a.grow(x.b.centroid()));
-    let bins = bins.clamp(2, 256) as usize;
-    // One pass bins all three axes; an axis without extent (or NaN) is skipped.
-    let ext = cb.max - cb.min;
-    let live: [bool; 3] =
-        std::array::from_fn(|a| ext[a].partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater));
-    let scale: [f32; 3] = std::array::from_fn(|a| if live[a] { bins as f32 / ext[a] } else { 0.0 });
-    let mut bb = [vec![Aabb::EMPTY; bins], vec![Aabb::EMPTY; bins], vec![Aabb::EMPTY; bins]];
-    let mut bc = [vec![0u32; bins], vec![0u32; bins], vec![0u32; bins]];
-    for x in r {
-        let c = x.b.centroid();
-        for axis in (0..3).filter(|&a| live[a]) {
-            let k = (((c[axis] - cb.min[axis]) * scale[axis]) as usize).min(bins - 1);
-            bb[axis][k] = bb[axis][k].union(x.b);
-            bc[axis][k] += 1;
+#[derive(Clone, Copy)]
+struct Side {
+    start: usize,
+    count: usize,
+    bounds: Aabb,
+    centroids: Aabb,
+}
+
+impl Side {
+    /// The side of `refs[start..start + count]`.
+    fn of(refs: &[Ref], start: usize, count: usize) -> Side {
+        let (mut bounds, mut centroids) = (Aabb::EMPTY, Aabb::EMPTY);
+        for r in &refs[start..start + count] {
+            bounds = bounds.union(r.b);
+            centroids = centroids.grow(r.b.centroid());
+        }
+        Side { start, count, bounds, centroids }
+    }
+}
+
+/// References a binning pass takes in one piece; bigger tasks are binned in
+/// chunks of this many on rayon's pool.
+const BIN_CHUNK: usize = 8192;
+
+/// What every task of a block shares.
+struct Ctx<'a> {
+    verts: &'a [[Vec3; 3]],
+    area: Area,
+    bins: usize,
+    sbins: usize,
+}
+
+/// Bins of the three axes, `bins` entries per axis: bounds, references
+/// entering and leaving each (object bins count in `enter` only), and a
+/// bit per touched bin, so resetting and sweeping cost what a task
+/// touched, not the bin count.
+#[derive(Default)]
+struct Bins {
+    bins: usize,
+    b: Vec<Aabb>,
+    enter: Vec<u32>,
+    exit: Vec<u32>,
+    touched: Vec<u64>,
+}
+
+impl Bins {
+    fn new(bins: usize) -> Bins {
+        let n = 3 * bins;
+        Bins {
+            bins,
+            b: vec![Aabb::EMPTY; n],
+            enter: vec![0; n],
+            exit: vec![0; n],
+            touched: vec![0; n.div_ceil(64)],
         }
     }
-    let mut best: Option<Split> = None;
-    for axis in (0..3).filter(|&a| live[a]) {
-        sweep(&bb[axis], &bc[axis], &bc[axis], area, |i, left, right, nl, nr, cost| {
-            if best.is_none_or(|b| cost < b.cost) {
-                best = Some(Split {
-                    axis,
-                    bins: bins as u32,
-                    plane: 0.0,
-                    bin: i as u32,
-                    cost,
-                    left,
-                    right,
-                    n_left: nl,
-                    n_right: nr,
-                    spatial: false,
-                });
+    /// Empties the touched bins (all of them when `bins` changed).
+    fn reset(&mut self, bins: usize) {
+        if self.bins != bins {
+            *self = Bins::new(bins);
+            return;
+        }
+        for w in 0..self.touched.len() {
+            let mut m = std::mem::take(&mut self.touched[w]);
+            while m != 0 {
+                let k = w * 64 + m.trailing_zeros() as usize;
+                m &= m - 1;
+                self.b[k] = Aabb::EMPTY;
+                self.enter[k] = 0;
+                self.exit[k] = 0;
             }
-        });
+        }
     }
-    best
+    fn touch(&mut self, k: usize) {
+        self.touched[k / 64] |= 1 << (k % 64);
+    }
+    fn grow(&mut self, k: usize, b: Aabb) {
+        self.b[k] = self.b[k].union(b);
+        self.touch(k);
+    }
+    fn merge(mut self, o: Bins) -> Bins {
+        for (a, b) in self.b.iter_mut().zip(&o.b) {
+            *a = a.union(*b);
+        }
+        for (a, b) in self.enter.iter_mut().zip(&o.enter) {
+            *a += b;
+        }
+        for (a, b) in self.exit.iter_mut().zip(&o.exit) {
+            *a += b;
+        }
+        for (a, b) in self.touched.iter_mut().zip(&o.touched) {
+            *a |= b;
+        }
+        self
+    }
+    /// The touched bins of `axis`, ascending, as indices within the axis.
+    fn touched_of(&self, axis: usize, out: &mut Vec<usize>) {
+        out.clear();
+        let (lo, hi) = (axis * self.bins, (axis + 1) * self.bins);
+        for w in lo / 64..hi.div_ceil(64) {
+            let mut m = self.touched[w];
+            while m != 0 {
+                let k = w * 64 + m.trailing_zeros() as usize;
+                m &= m - 1;
+                if (lo..hi).contains(&k) {
+                    out.push(k - lo);
+                }
+            }
+        }
+    }
+}
+
+/// Fills `bins` over `r`: in one piece for a small task (`reset` clears
+/// the reused bins), else in chunks on rayon's pool, merged.
+fn bin_into<B: Send>(
+    r: &[Ref],
+    bins: &mut B,
+    reset: impl Fn(&mut B),
+    new: impl Fn() -> B + Sync,
+    fill: impl Fn(&[Ref], &mut B) + Sync,
+    merge: impl Fn(B, B) -> B + Sync + Send,
+) {
+    if r.len() < 2 * BIN_CHUNK {
+        reset(bins);
+        fill(r, bins);
+        return;
+    }
+    *bins = r
+        .par_chunks(BIN_CHUNK)
+        .map(|c| {
+            let mut b = new();
+            fill(c, &mut b);
+            b
+        })
+        .reduce_with(merge)
+        .unwrap_or_else(new);
+}
+
+/// Bins and sweep state a worker reuses from task to task.
+#[derive(Default)]
+struct Scratch {
+    object: Bins,
+    spatial: Bins,
+    touched: Vec<usize>,
+    right: Vec<(usize, Aabb, u32)>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<Scratch> = std::cell::RefCell::default();
+}
+
+/// Runs `f` with this thread's scratch, taken out for the call (a nested
+/// call, from work rayon runs while `f` waits, gets a fresh one).
+fn with_scratch<R>(f: impl FnOnce(&mut Scratch) -> R) -> R {
+    let mut s = SCRATCH.with(|c| c.take());
+    let r = f(&mut s);
+    SCRATCH.with(|c| c.replace(s));
+    r
+}
+
+/// Where object binning puts a centroid coordinate: the bin of
+/// `(c - lo) * scale`, truncated (negative and NaN to 0), at most `last`.
+fn object_bin(c: f32, lo: f32, scale: f32, last: usize) -> usize {
+    (((c - lo) * scale) as usize).min(last)
+}
+
+/// The planes of spatial bins on one axis: `lo + ext * (k / bins)` for
+/// k in 1..bins, with a multiplier that guesses a coordinate's bin.
+struct Planes {
+    p: Vec<f32>,
+    lo: f32,
+    inv: f32,
+}
+
+impl Planes {
+    fn new(b: Aabb, axis: usize, bins: usize) -> Planes {
+        let (lo, ext) = (b.min[axis], b.max[axis] - b.min[axis]);
+        let p = (1..bins).map(|k| lo + ext * (k as f32 / bins as f32)).collect();
+        Planes { p, lo, inv: bins as f32 / ext }
+    }
+    /// Planes at or below `x` (`le`) or below it: a guess from the bin
+    /// width, corrected against the planes themselves, so the count is the
+    /// binary search's exactly (the planes are non-decreasing).
+    fn count(&self, x: f32, le: bool) -> usize {
+        let p = &self.p;
+        let below = |q: f32| if le { q <= x } else { q < x };
+        let mut k = (((x - self.lo) * self.inv) as usize).min(p.len());
+        while k > 0 && !below(p[k - 1]) {
+            k -= 1;
+        }
+        while k < p.len() && below(p[k]) {
+            k += 1;
+        }
+        k
+    }
+    /// Bin of a ref's min (planes at or below it) and max (planes below it).
+    fn range(&self, lo: f32, hi: f32) -> (usize, usize) {
+        let first = self.count(lo, true);
+        (first, self.count(hi, false).max(first))
+    }
+}
+
+impl Ctx<'_> {
+    /// Best binned SAH object split over the refs' centroid bounds `cb`, if
+    /// any axis has extent.
+    fn object_split(&self, r: &[Ref], cb: &Aabb) -> Option<Split> {
+        let bins = self.bins;
+        // One pass bins all three axes; an axis without extent (or NaN) is
+        // skipped.
+        let ext = cb.max - cb.min;
+        let live: [bool; 3] =
+            std::array::from_fn(|a| ext[a].partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater));
+        if !live.iter().any(|&l| l) {
+            return None;
+        }
+        let scale: [f32; 3] = std::array::from_fn(|a| if live[a] { bins as f32 / ext[a] } else { 0.0 });
+        let fill = |chunk: &[Ref], out: &mut Bins| {
+            for x in chunk {
+                let c = x.b.centroid();
+                for axis in (0..3).filter(|&a| live[a]) {
+                    let k = axis * bins + object_bin(c[axis], cb.min[axis], scale[axis], bins - 1);
+                    out.grow(k, x.b);
+                    out.enter[k] += 1;
+                }
+            }
+        };
+        with_scratch(|sc| {
+            let ob = &mut sc.object;
+            bin_into(r, ob, |b| b.reset(bins), || Bins::new(bins), fill, Bins::merge);
+            let mut best: Option<Split> = None;
+            for axis in (0..3).filter(|&a| live[a]) {
+                let s = axis * bins..(axis + 1) * bins;
+                let n = &ob.enter[s.clone()];
+                ob.touched_of(axis, &mut sc.touched);
+                sweep(
+                    &ob.b[s],
+                    n,
+                    n,
+                    &sc.touched,
+                    self.area,
+                    &mut sc.right,
+                    |i, left, right, nl, nr, cost| {
+                        if best.is_none_or(|b| cost < b.cost) {
+                            best = Some(Split {
+                                axis,
+                                bins: bins as u32,
+                                plane: 0.0,
+                                bin: i as u32,
+                                cost,
+                                left,
+                                right,
+                                n_left: nl,
+                                n_right: nr,
+                                spatial: false,
+                                lo: cb.min[axis],
+                                scale: scale[axis],
+                            });
+                        }
+                    },
+                );
+            }
+            best
+        })
+    }
+
+    /// Best binned spatial split over the node bounds `nb`.
+    fn spatial_split(&self, r: &[Ref], nb: Aabb) -> Option<Split> {
+        let bins = self.sbins;
+        let live: [bool; 3] = std::array::from_fn(|a| {
+            (nb.max[a] - nb.min[a]).partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater)
+        });
+        if !live.iter().any(|&l| l) {
+            return None;
+        }
+        let planes: [Planes; 3] = std::array::from_fn(|a| Planes::new(nb, a, bins));
+        let fill = |chunk: &[Ref], out: &mut Bins| {
+            for x in chunk {
+                let v = &self.verts[x.tri as usize];
+                for axis in (0..3).filter(|&a| live[a]) {
+                    let p = &planes[axis];
+                    let (first, last) = p.range(x.b.min[axis], x.b.max[axis]);
+                    let base = axis * bins;
+                    out.enter[base + first] += 1;
+                    out.exit[base + last] += 1;
+                    // Clipped only across the planes the ref spans: a ref
+                    // inside one bin is one bin update.
+                    let mut rest = x.b;
+                    for k in first..last {
+                        let (l, rr) = split_box(v, rest, axis, p.p[k]);
+                        out.grow(base + k, l);
+                        rest = rr;
+                    }
+                    out.grow(base + last, rest);
+                }
+            }
+        };
+        with_scratch(|sc| {
+            let sb = &mut sc.spatial;
+            bin_into(r, sb, |b| b.reset(bins), || Bins::new(bins), fill, Bins::merge);
+            let mut best: Option<Split> = None;
+            for axis in (0..3).filter(|&a| live[a]) {
+                let s = axis * bins..(axis + 1) * bins;
+                let p = &planes[axis].p;
+                let right = &mut sc.right;
+                sb.touched_of(axis, &mut sc.touched);
+                let t = &sc.touched;
+                sweep(
+                    &sb.b[s.clone()],
+                    &sb.enter[s.clone()],
+                    &sb.exit[s],
+                    t,
+                    self.area,
+                    right,
+                    |i, left, right, nl, nr, cost| {
+                        if best.is_none_or(|b| cost < b.cost) {
+                            best = Some(Split {
+                                axis,
+                                bins: bins as u32,
+                                plane: p[i],
+                                bin: i as u32,
+                                cost,
+                                left,
+                                right,
+                                n_left: nl,
+                                n_right: nr,
+                                spatial: true,
+                                lo: 0.0,
+                                scale: 0.0,
+                            });
+                        }
+                    },
+                );
+            }
+            best
+        })
+    }
+
+    /// Partitions task `t`'s refs `r` by `best` into `out`, its region of
+    /// the next level: stable, left then right.
+    fn partition(&self, r: &[Ref], t: &Task, best: Option<Split>, out: &mut [Ref]) -> Parts {
+        let parts = match best {
+            Some(s) if s.spatial => {
+                let p = self.partition_spatial(r, &s, out);
+                let [l, rr] = p.sides;
+                // A side as big as the node would not make progress.
+                if l.count == 0 || rr.count == 0 || l.count == t.count || rr.count == t.count {
+                    match self.object_split(r, &t.centroids) {
+                        Some(o) => partition_object(r, &o, out),
+                        None => halve(r, out),
+                    }
+                } else {
+                    p
+                }
+            }
+            Some(s) => partition_object(r, &s, out),
+            // No usable split (identical centroids, over the leaf size):
+            // halve in order, which always makes progress.
+            None => halve(r, out),
+        };
+        if parts.sides.iter().any(|s| s.count == 0) { halve(r, out) } else { parts }
+    }
+
+    /// Spatial partition: refs wholly on one side go there; a straddling
+    /// ref goes wholly to one side when that is cheaper than duplicating it
+    /// (reference unsplitting, judged against the split's own boxes and
+    /// counts so that every ref decides independently), else it is clipped
+    /// into both. Left refs from `out[0]`, right ones from
+    /// `out[s.n_left]`: the binned counts bound each side.
+    fn partition_spatial(&self, r: &[Ref], s: &Split, out: &mut [Ref]) -> Parts {
+        let (a, p) = (s.axis, s.plane);
+        let area = self.area;
+        let (al, ar) = (area.of(&s.left), area.of(&s.right));
+        let (nl, nr) = (s.n_left as f32, s.n_right as f32);
+        let dup_cost = al * nl + ar * nr;
+        let right_start = s.n_left as usize;
+        let (left, right) = out.split_at_mut(right_start);
+        let mut sides = [Sink::new(left, 0), Sink::new(right, right_start)];
+        for x in r {
+            if x.b.max[a] <= p && x.b.min[a] < p {
+                sides[0].push(*x);
+            } else if x.b.min[a] >= p {
+                sides[1].push(*x);
+            } else {
+                let all_left = area.of(&s.left.union(x.b)) * nl + ar * (nr - 1.0);
+                let all_right = al * (nl - 1.0) + area.of(&s.right.union(x.b)) * nr;
+                if all_left < dup_cost && all_left <= all_right {
+                    sides[0].push(*x);
+                } else if all_right < dup_cost {
+                    sides[1].push(*x);
+                } else {
+                    let (lb, rb) = split_box(&self.verts[x.tri as usize], x.b, a, p);
+                    if !lb.is_empty() {
+                        sides[0].push(Ref { b: lb, tri: x.tri });
+                    }
+                    if !rb.is_empty() {
+                        sides[1].push(Ref { b: rb, tri: x.tri });
+                    }
+                }
+            }
+        }
+        Parts { sides: sides.map(|s| s.side()) }
+    }
+}
+
+/// Writes refs into a slice, tracking the side's bounds and centroids.
+struct Sink<'a> {
+    out: &'a mut [Ref],
+    start: usize,
+    count: usize,
+    bounds: Aabb,
+    centroids: Aabb,
+}
+
+impl<'a> Sink<'a> {
+    fn new(out: &'a mut [Ref], start: usize) -> Sink<'a> {
+        Sink { out, start, count: 0, bounds: Aabb::EMPTY, centroids: Aabb::EMPTY }
+    }
+    fn push(&mut self, r: Ref) {
+        self.out[self.count] = r;
+        self.count += 1;
+        self.bounds = self.bounds.union(r.b);
+        self.centroids = self.centroids.grow(r.b.centroid());
+    }
+    fn side(self) -> Side {
+        Side { start: self.start, count: self.count, bounds: self.bounds, centroids: self.centroids }
+    }
+}
+
+/// Object partition by `s`'s bins (the same bins as `object_split`,
+/// recomputed exactly): left refs first, then right ones.
+fn partition_object(r: &[Ref], s: &Split, out: &mut [Ref]) -> Parts {
+    let last = s.bins as usize - 1;
+    let (left, right) = out[..r.len()].split_at_mut(s.n_left as usize);
+    let mut sides = [Sink::new(left, 0), Sink::new(right, s.n_left as usize)];
+    for x in r {
+        let k = object_bin(x.b.centroid()[s.axis], s.lo, s.scale, last);
+        sides[(k > s.bin as usize) as usize].push(*x);
+    }
+    Parts { sides: sides.map(|s| s.side()) }
+}
+
+/// The refs in order, cut in half.
+fn halve(r: &[Ref], out: &mut [Ref]) -> Parts {
+    out[..r.len()].copy_from_slice(r);
+    let h = r.len() / 2;
+    Parts { sides: [Side::of(out, 0, h), Side::of(out, h, r.len() - h)] }
 }
 
 /// Sweeps bin bounds and counts; calls `f(last left bin, L, R, NL, NR, cost)`
 /// for each plane with both sides non-empty. `enter` counts refs starting
 /// in a bin, `exit` refs ending in it (equal for object bins).
+///
+/// Only planes after a `touched` bin (ascending) are costed: past an
+/// untouched bin both sides, and so the cost, are the previous plane's,
+/// and a split is taken only at a strictly lower cost, so the first of
+/// equal planes is the one reported either way. A small task sweeps its
+/// few touched bins, not all of them.
 fn sweep(
     bb: &[Aabb],
     enter: &[u32],
     exit: &[u32],
+    touched: &[usize],
     area: Area,
+    right: &mut Vec<(usize, Aabb, u32)>,
     mut f: impl FnMut(usize, Aabb, Aabb, u32, u32, f32),
 ) {
-    let k = bb.len();
-    let mut right_b = vec![Aabb::EMPTY; k];
-    let mut right_n = vec![0u32; k];
+    // Touched bins, last first, each with the union and exits of it and
+    // every touched bin after it.
+    right.clear();
     let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
-    for i in (1..k).rev() {
+    for &i in touched.iter().rev() {
         acc = acc.union(bb[i]);
         cnt += exit[i];
-        right_b[i] = acc;
-        right_n[i] = cnt;
+        right.push((i, acc, cnt));
     }
     let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
-    for i in 0..k - 1 {
+    for w in (1..right.len()).rev() {
+        let i = right[w].0;
         acc = acc.union(bb[i]);
         cnt += enter[i];
-        let (nr, rb) = (right_n[i + 1], right_b[i + 1]);
+        let (_, rb, nr) = right[w - 1];
         if cnt == 0 || nr == 0 {
             continue;
         }
         let cost = area.of(&acc) * cnt as f32 + area.of(&rb) * nr as f32;
         f(i, acc, rb, cnt, nr, cost);
     }
-}
-
-/// The planes of `bins` spatial bins over `b` on `axis`.
-fn planes(b: Aabb, axis: usize, bins: usize) -> Vec<f32> {
-    let (lo, ext) = (b.min[axis], b.max[axis] - b.min[axis]);
-    (1..bins).map(|k| lo + ext * (k as f32 / bins as f32)).collect()
-}
-
-/// Bin of a ref's min (planes at or below it) and max (planes below it).
-fn bin_range(p: &[f32], lo: f32, hi: f32) -> (usize, usize) {
-    let first = p.partition_point(|&x| x <= lo);
-    let last = p.partition_point(|&x| x < hi).max(first);
-    (first, last)
 }
 
 /// Relative widening of a clipped crossing point, 2^-20 (see [`split_box`]).
@@ -412,99 +834,6 @@ fn split_box(v: &[Vec3; 3], b: Aabb, axis: usize, p: f32) -> (Aabb, Aabb) {
     l.max[axis] = l.max[axis].min(p);
     r.min[axis] = r.min[axis].max(p);
     (l, r)
-}
-
-/// Best binned spatial split over the node bounds.
-fn spatial_split(r: &[Ref], verts: &[[Vec3; 3]], nb: Aabb, bins: u32, area: Area) -> Option<Split> {
-    let bins = bins.clamp(2, 256) as usize;
-    let mut best: Option<Split> = None;
-    for axis in 0..3 {
-        if (nb.max[axis] - nb.min[axis]).partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater) {
-            continue;
-        }
-        let p = planes(nb, axis, bins);
-        let mut bb = vec![Aabb::EMPTY; bins];
-        let mut enter = vec![0u32; bins];
-        let mut exit = vec![0u32; bins];
-        for x in r {
-            let (first, last) = bin_range(&p, x.b.min[axis], x.b.max[axis]);
-            enter[first] += 1;
-            exit[last] += 1;
-            let mut rest = x.b;
-            for (k, &plane) in p.iter().enumerate().take(last).skip(first) {
-                let (l, rr) = split_box(&verts[x.tri as usize], rest, axis, plane);
-                bb[k] = bb[k].union(l);
-                rest = rr;
-            }
-            bb[last] = bb[last].union(rest);
-        }
-        sweep(&bb, &enter, &exit, area, |i, left, right, nl, nr, cost| {
-            if best.is_none_or(|b| cost < b.cost) {
-                best = Some(Split {
-                    axis,
-                    bins: bins as u32,
-                    plane: p[i],
-                    bin: i as u32,
-                    cost,
-                    left,
-                    right,
-                    n_left: nl,
-                    n_right: nr,
-                    spatial: true,
-                });
-            }
-        });
-    }
-    best
-}
-
-fn partition_object(r: &[Ref], s: &Split) -> (Vec<Ref>, Vec<Ref>) {
-    // The same bins as `object_split`, recomputed exactly.
-    let cb = r.iter().fold(Aabb::EMPTY, |a, x| a.grow(x.b.centroid()));
-    let bins = s.bins as usize;
-    let scale = bins as f32 / (cb.max[s.axis] - cb.min[s.axis]);
-    let (mut l, mut rr) = (Vec::with_capacity(s.n_left as usize), Vec::with_capacity(s.n_right as usize));
-    for x in r {
-        let k = (((x.b.centroid()[s.axis] - cb.min[s.axis]) * scale) as usize).min(bins - 1);
-        if k <= s.bin as usize { l.push(*x) } else { rr.push(*x) }
-    }
-    (l, rr)
-}
-
-/// Spatial partition: refs wholly on one side go there; a straddling ref
-/// goes wholly to one side when that is cheaper than duplicating it
-/// (reference unsplitting, judged against the split's own boxes and counts
-/// so that every ref decides independently), else it is clipped into both.
-fn partition_spatial(r: &[Ref], verts: &[[Vec3; 3]], s: &Split, area: Area) -> (Vec<Ref>, Vec<Ref>) {
-    let (a, p) = (s.axis, s.plane);
-    let (al, ar) = (area.of(&s.left), area.of(&s.right));
-    let (nl, nr) = (s.n_left as f32, s.n_right as f32);
-    let dup_cost = al * nl + ar * nr;
-    let (mut l, mut rr) = (Vec::with_capacity(s.n_left as usize), Vec::with_capacity(s.n_right as usize));
-    for x in r {
-        if x.b.max[a] <= p && x.b.min[a] < p {
-            l.push(*x);
-        } else if x.b.min[a] >= p {
-            rr.push(*x);
-        } else {
-            let all_left = area.of(&s.left.union(x.b)) * nl + ar * (nr - 1.0);
-            let all_right = al * (nl - 1.0) + area.of(&s.right.union(x.b)) * nr;
-            if all_left < dup_cost && all_left <= all_right {
-                l.push(*x);
-            } else if all_right < dup_cost {
-                rr.push(*x);
-            } else {
-                let (lb, rb) = split_box(&verts[x.tri as usize], x.b, a, p);
-                if !lb.is_empty() {
-                    l.push(Ref { b: lb, tri: x.tri });
-                }
-                if !rb.is_empty() {
-                    rr.push(Ref { b: rb, tri: x.tri });
-                }
-            }
-        }
-    }
-    (l, rr)
 }
 
 /// Bytes beside the buffers of [`GpuBuffers`]: the scans' scratch and the
