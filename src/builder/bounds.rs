@@ -36,7 +36,13 @@ pub fn centroid(t: &Triangle) -> Vec3 {
 pub fn cpu(source: &dyn TriangleSource) -> Result<Aabb> {
     let mut b = EMPTY;
     source.for_each_chunk(&mut |chunk| {
-        b = chunk.triangles.iter().fold(b, |b, t| b.grow(centroid(t)));
+        use rayon::prelude::*;
+        // Min and max are exact in any order: the fold may be split.
+        b = chunk
+            .triangles
+            .par_iter()
+            .fold(|| EMPTY, |b, t| b.grow(centroid(t)))
+            .reduce(|| b, |x, y| x.union(y));
         Ok(())
     })?;
     Ok(b)

@@ -86,7 +86,8 @@ pub fn cpu(source: &dyn TriangleSource, q: &Quantizer) -> Result<(Vec<u64>, Vec<
     let mut keys = Vec::with_capacity(source.len() as usize);
     let mut ids = Vec::with_capacity(source.len() as usize);
     source.for_each_chunk(&mut |chunk| {
-        keys.extend(chunk.triangles.iter().map(|t| q.code(centroid(t))));
+        use rayon::prelude::*;
+        keys.par_extend(chunk.triangles.par_iter().map(|t| q.code(centroid(t))));
         ids.extend_from_slice(chunk.ids);
         Ok(())
     })?;

@@ -24,8 +24,10 @@ use rayon::prelude::*;
 /// Options of the per-block SBVH build.
 ///
 /// Defaults, by measurement on the bundled dragon (202k triangles, one
-/// block, CPU twin): `alpha = 1e-4` gives SAH 42.93 against 42.89 at
-/// Stich's 1e-5 in half the time (0.54 s vs 1.13 s); `1e-3` 42.94 in 0.41 s.
+/// block, CPU backend, CPU seconds of the whole build): `alpha = 1e-2`
+/// gives SAH 43.00 in 0.46 s, against 42.91 in 2.14 s at Stich's 1e-5,
+/// 42.93 in 0.88 s at 1e-4, 42.94 in 0.59 s at 1e-3 and 43.37 in 0.34 s
+/// at 1e-1: most spatial splits deep in a block buy almost nothing.
 /// `max_leaf = 4`: the SAH picks leaves itself (2 → 43.01, 4 and 8 → 42.89),
 /// so the cap only bounds a leaf's work in traversal; 4 is the smallest
 /// cap that costs no SAH.
@@ -75,7 +77,7 @@ impl SbvhOptions {
 
 impl Default for SbvhOptions {
     fn default() -> Self {
-        SbvhOptions { max_leaf: 4, bins: 32, spatial_bins: 32, alpha: 1e-4, split_budget: 1.3 }
+        SbvhOptions { max_leaf: 4, bins: 32, spatial_bins: 32, alpha: 1e-2, split_budget: 1.3 }
     }
 }
 

@@ -107,33 +107,77 @@ pub fn gpu(ctx: &GpuContext, keys: &[u64], vals: &[u32]) -> Result<(Vec<u64>, Ve
 }
 
 /// CPU twin: the same LSD passes (a pass whose digit is equal for every
-/// key is skipped; that changes no output).
+/// key is skipped; that changes no output). Each pass runs on rayon's pool
+/// over one slice of the keys per thread: per-slice digit counts, offsets
+/// in (digit, slice) order, and each slice scattered to its own offsets,
+/// which is the serial stable pass's placement exactly.
 pub fn cpu(keys: &mut Vec<u64>, vals: &mut Vec<u32>) {
+    use rayon::prelude::*;
     let n = keys.len();
+    let slices = if n < 1 << 16 { 1 } else { rayon::current_num_threads().max(1) };
+    let per = n.div_ceil(slices).max(1);
     let mut k2 = vec![0u64; n];
     let mut v2 = vec![0u32; n];
     for pass in 0..KEY_BITS / 8 {
         let shift = pass * 8;
-        let mut count = [0usize; 256];
-        for &k in keys.iter() {
-            count[((k >> shift) & 255) as usize] += 1;
+        let digit = move |k: u64| ((k >> shift) & 255) as usize;
+        let counts: Vec<[usize; 256]> = keys
+            .par_chunks(per)
+            .map(|c| {
+                let mut count = [0usize; 256];
+                for &k in c {
+                    count[digit(k)] += 1;
+                }
+                count
+            })
+            .collect();
+        let mut total = [0usize; 256];
+        for c in &counts {
+            for d in 0..256 {
+                total[d] += c[d];
+            }
         }
-        if count.contains(&n) {
+        if total.contains(&n) {
             continue;
         }
-        let mut offset = [0usize; 256];
+        // Slice `s` writes digit `d` from offsets[s][d]: after every smaller
+        // digit, and after this digit's keys in the slices before it.
+        let mut offsets = vec![[0usize; 256]; counts.len()];
         let mut acc = 0;
         for d in 0..256 {
-            offset[d] = acc;
-            acc += count[d];
+            for (s, c) in counts.iter().enumerate() {
+                offsets[s][d] = acc;
+                acc += c[d];
+            }
         }
-        for i in 0..n {
-            let d = ((keys[i] >> shift) & 255) as usize;
-            k2[offset[d]] = keys[i];
-            v2[offset[d]] = vals[i];
-            offset[d] += 1;
-        }
+        let (kout, vout) = (SharedOut(k2.as_mut_ptr()), SharedOut(v2.as_mut_ptr()));
+        keys.par_chunks(per).zip(vals.par_chunks(per)).zip(offsets).for_each(|((ks, vs), mut off)| {
+            for (&k, &v) in ks.iter().zip(vs) {
+                let d = digit(k);
+                // SAFETY: the offsets give every (slice, digit) its own
+                // range of 0..n, so each index is written by one slice once.
+                unsafe {
+                    kout.write(off[d], k);
+                    vout.write(off[d], v);
+                }
+                off[d] += 1;
+            }
+        });
         std::mem::swap(keys, &mut k2);
         std::mem::swap(vals, &mut v2);
+    }
+}
+
+/// An output array the radix pass's slices write at disjoint indices.
+#[derive(Clone, Copy)]
+struct SharedOut<T>(*mut T);
+// SAFETY: only used by `cpu` above, whose slices write disjoint indices.
+unsafe impl<T: Send> Send for SharedOut<T> {}
+unsafe impl<T: Send> Sync for SharedOut<T> {}
+impl<T> SharedOut<T> {
+    /// # Safety
+    /// `i` is in bounds and no other thread touches it during the pass.
+    unsafe fn write(self, i: usize, v: T) {
+        unsafe { self.0.add(i).write(v) }
     }
 }
