@@ -13,8 +13,10 @@ use crate::gpu::{GpuContext, GpuOptions};
 /// Where the stages run.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Backend {
-    /// The GPU when an adapter exists, else the CPU with a notice
-    /// (an error instead when `MLBVH_REQUIRE_GPU=1`).
+    /// The GPU when a hardware adapter exists; the CPU with a notice when
+    /// the only adapter is a software one (device type `Cpu`, such as
+    /// lavapipe: the CPU backend is faster on the same cores) or there is
+    /// none (no adapter is an error instead when `MLBVH_REQUIRE_GPU=1`).
     #[default]
     Auto,
     /// The GPU; no adapter is an error.
@@ -48,14 +50,23 @@ pub enum Device {
 }
 
 impl Device {
-    /// Resolves `backend`. With `Auto` and no adapter, returns the CPU and a
-    /// notice to show the user; `MLBVH_REQUIRE_GPU=1` makes that an error.
+    /// Resolves `backend`. With `Auto` and no adapter or only a software
+    /// one, returns the CPU and a notice to show the user; without an
+    /// adapter `MLBVH_REQUIRE_GPU=1` makes that an error.
     pub fn open(backend: Backend, options: GpuOptions) -> Result<(Device, Option<String>)> {
         let budget = options.budget_bytes;
         match backend {
             Backend::Cpu => Ok((Device::cpu(budget), None)),
             Backend::Gpu => Ok((Device::Gpu(Box::new(GpuContext::new(options)?)), None)),
             Backend::Auto => match GpuContext::new(options) {
+                Ok(ctx) if ctx.is_software() => Ok((
+                    Device::cpu(budget),
+                    Some(format!(
+                        "{} is a software adapter; running on the CPU backend, faster on the same \
+                         cores (--backend gpu uses the adapter)",
+                        ctx.adapter_name()
+                    )),
+                )),
                 Ok(ctx) => Ok((Device::Gpu(Box::new(ctx)), None)),
                 Err(e @ (Error::NoAdapter(_) | Error::Device(_))) => {
                     if require_gpu() {

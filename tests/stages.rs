@@ -237,3 +237,23 @@ fn top_level_lbvh_matches_cpu() {
         );
     }
 }
+
+/// `Backend::Auto` takes a hardware adapter, and the CPU backend (with a
+/// notice naming the adapter) when the adapter is a software one; an
+/// explicit `Backend::Gpu` takes either.
+#[test]
+fn auto_prefers_the_cpu_backend_over_a_software_adapter() {
+    use mlbvh::{Backend, Device};
+    let Some(ctx) = common::gpu() else { return };
+    let (device, notice) = Device::open(Backend::Auto, GpuOptions::default()).unwrap();
+    if ctx.is_software() {
+        assert_eq!(device.name(), "cpu");
+        let notice = notice.expect("a notice says why the CPU backend runs");
+        assert!(notice.contains(ctx.adapter_name()) && notice.contains("software adapter"), "{notice}");
+    } else {
+        assert_eq!(device.name(), "gpu");
+        assert_eq!(notice, None);
+    }
+    let (explicit, _) = Device::open(Backend::Gpu, GpuOptions::default()).unwrap();
+    assert_eq!(explicit.name(), "gpu");
+}

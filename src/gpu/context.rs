@@ -153,6 +153,11 @@ impl GpuContext {
     pub fn adapter_name(&self) -> &str {
         &self.adapter_name
     }
+    /// True for a software adapter (device type `Cpu`: lavapipe, llvmpipe,
+    /// WARP), which runs the GPU passes on the host's own cores.
+    pub fn is_software(&self) -> bool {
+        self.device.adapter_info().device_type == wgpu::DeviceType::Cpu
+    }
     pub fn budget(&self) -> &Budget {
         &self.budget
     }
