@@ -5,7 +5,10 @@
 //! ```
 //!
 //! SCENE is an `.obj`, `.gltf`, `.glb` or `.ply` file (optionally `.gz`),
-//! or `synthetic:N[:SEED]` for a generated scene of N triangles.
+//! or a generated scene: `synthetic:N[:SEED]` (N small random triangles),
+//! `architecture:N[:SEED]` (a building of N triangles) or
+//! `copies:K[:SEED]:PATH` (K copies of a scene file under random rigid
+//! transforms).
 //! Human-readable output goes to stderr; `--json` prints one JSON object as
 //! the last line of stdout. Any error exits non-zero with one line.
 //!
@@ -61,7 +64,9 @@ enum Command {
 
 #[derive(Args)]
 struct BlocksArgs {
-    /// Scene file (.obj, .gltf, .glb, .ply, optionally .gz) or synthetic:N[:SEED].
+    /// Scene file (.obj, .gltf, .glb, .ply, optionally .gz), or generated:
+    /// synthetic:N[:SEED], architecture:N[:SEED] (a building) or
+    /// copies:K[:SEED]:PATH (K copies of PATH under random rigid transforms).
     scene: String,
     /// GPU memory budget, e.g. 16MiB, 1GiB, or bytes.
     #[arg(long, default_value = "256MiB", value_parser = parse_budget)]
@@ -80,7 +85,9 @@ struct BlocksArgs {
 
 #[derive(Args)]
 struct BuildArgs {
-    /// Scene file (.obj, .gltf, .glb, .ply, optionally .gz) or synthetic:N[:SEED].
+    /// Scene file (.obj, .gltf, .glb, .ply, optionally .gz), or generated:
+    /// synthetic:N[:SEED], architecture:N[:SEED] (a building) or
+    /// copies:K[:SEED]:PATH (K copies of PATH under random rigid transforms).
     scene: String,
     /// Output file.
     #[arg(short, long)]
@@ -297,7 +304,7 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
     // Before any work, the file the user named; after the load (nothing
     // is written before it), every file the load read, such as a glTF's
     // buffers, as the loader resolved them.
-    if !a.scene.starts_with("synthetic:") {
+    if !scene::is_generated(&a.scene) {
         refuse_input(&a.output, "-o", &[PathBuf::from(&a.scene)])?;
     }
     let outputs = [(a.output.as_path(), "-o")];

@@ -26,8 +26,8 @@ const MAX_AO_SAMPLES: u32 = 4096;
 
 #[derive(clap::Args)]
 pub struct RenderArgs {
-    /// A .mlbvh file, or a scene to build first (a file, or
-    /// synthetic:N[:SEED]).
+    /// A .mlbvh file, or a scene to build first (a file, or generated:
+    /// synthetic:N[:SEED], architecture:N[:SEED], copies:K[:SEED]:PATH).
     input: PathBuf,
     /// Output image: .png (8-bit sRGB) or .exr (linear depth or AO).
     #[arg(short, long)]
@@ -177,9 +177,14 @@ fn build_target(a: &RenderArgs, is_mlbvh: bool, synthetic: bool) -> mlbvh::Resul
         (true, None) => Ok(None),
         (false, Some(p)) => Ok(Some(p.clone())),
         (false, None) => {
-            // synthetic:N[:SEED] builds into synthetic-N[-SEED].mlbvh.
+            // A generated scene builds into its spec with ':' (and, for
+            // copies, the path's separators) as '-': synthetic-N[-SEED].mlbvh.
             let stem = if synthetic {
-                a.input.to_string_lossy().replace(':', "-")
+                a.input
+                    .to_string_lossy()
+                    .chars()
+                    .map(|c| if c.is_alphanumeric() || "._".contains(c) { c } else { '-' })
+                    .collect::<String>()
             } else {
                 a.input
                     .file_name()
@@ -388,7 +393,7 @@ impl Picture<'_> {
 pub fn render(a: RenderArgs) -> mlbvh::Result<report::Render> {
     let format = check_options(&a)?;
     let is_mlbvh = a.input.extension().is_some_and(|e| e == "mlbvh");
-    let synthetic = !is_mlbvh && a.input.to_str().is_some_and(|s| s.starts_with("synthetic:"));
+    let synthetic = !is_mlbvh && a.input.to_str().is_some_and(crate::scene::is_generated);
     // Before any work, the file the user named; a scene's other files (a
     // glTF's buffers) after its load, before any output is committed.
     let inputs = if synthetic { vec![] } else { vec![a.input.clone()] };
