@@ -7,6 +7,7 @@ mod common;
 
 use glam::Vec3;
 use mlbvh::TriangleSource;
+use mlbvh::builder::top::TopMethod;
 use mlbvh::scene::synthetic::{Architecture, Copies, Soup};
 use mlbvh::scene::{CHUNK_TRIANGLES, MAX_TRIANGLE_IDS};
 
@@ -178,4 +179,73 @@ fn cli_names_architecture_and_copies() {
     assert!(!out.status.success() && e.contains("names the input"), "{e}");
     assert_eq!(std::fs::read(&scene).unwrap(), std::fs::read(&base).unwrap());
     std::fs::remove_dir_all(dir).ok();
+}
+
+/// The building built at `budget` on the CPU with `top`: the report and
+/// the opened file.
+fn build(
+    scene: &Architecture,
+    budget: u64,
+    top: TopMethod,
+) -> (mlbvh::builder::file::BuildReport, mlbvh::format::MlbvhFile) {
+    use mlbvh::builder::file::{BuildOptions, build_file};
+    let out =
+        std::env::temp_dir().join(format!("mlbvh-arch-sah-{}-{budget}-{top:?}.mlbvh", std::process::id()));
+    let options = BuildOptions { top, ..Default::default() };
+    let r = build_file(&mlbvh::Device::cpu(budget), scene, &options, &out, &mlbvh::NoProgress).unwrap();
+    let f = mlbvh::format::MlbvhFile::open(&out).unwrap();
+    std::fs::remove_file(out).ok();
+    (r, f)
+}
+
+/// The issue's quality goal on architecture: SAH against obvhs medium at a
+/// small (4 MiB, ~200 blocks) and a large (64 MiB, ~12 blocks) budget. SAH
+/// is deterministic, so the bounds are the measured ratios (README, "Top
+/// level") with a margin, not timings. Tracing through the file agrees
+/// with obvhs.
+#[test]
+fn architecture_sah_against_obvhs_medium_and_hits_agree() {
+    let scene = Architecture::new(1_000_000, 1);
+    let reference = common::obvhs::Reference::medium_bvh2(&scene);
+    let medium = common::obvhs::sah(&reference.bvh);
+    // (budget, bound on the SAH top level's ratio)
+    for (budget, bound) in [(4u64 << 20, 1.10), (64 << 20, 0.99)] {
+        let (sah, f) = build(&scene, budget, TopMethod::Sah);
+        let (lbvh, _) = build(&scene, budget, TopMethod::Lbvh);
+        assert_eq!(sah.blocks, lbvh.blocks);
+        let (rs, rl) = (sah.sah / medium, lbvh.sah / medium);
+        eprintln!(
+            "architecture 1M at {} MiB: {} blocks, SAH {rs:.4}x obvhs medium with the SAH top level, \
+             {rl:.4}x with the LBVH",
+            budget >> 20,
+            sah.blocks
+        );
+        assert!(rs < bound, "SAH {rs} x obvhs medium, bound {bound}");
+        assert!(sah.sah <= lbvh.sah, "the SAH top level is worse than the LBVH: {rs} vs {rl}");
+        if budget == 4 << 20 {
+            f.verify().unwrap();
+            let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));
+            // Rays from outside, and from a room's height inside the building.
+            let mut rays = mlbvh::trace::random_rays(100_000, lo, hi, 3);
+            rays.extend(common::camera_rays(200, 200, lo, hi));
+            let inside = Vec3::new(hi.x * 0.4, 1.6, hi.z * 0.45);
+            rays.extend(mlbvh::trace::pinhole_rays(
+                200,
+                200,
+                inside,
+                inside + Vec3::new(1.0, -0.1, 0.3),
+                90.0,
+            ));
+            let theirs = reference.closest_all(&rays);
+            let device = mlbvh::Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES);
+            let (hits, stats) = mlbvh::trace::Tracer::new(&f, &device, Default::default())
+                .unwrap()
+                .trace(&rays, mlbvh::trace::Query::Closest)
+                .unwrap();
+            let a = mlbvh::trace::agreement(&hits, &theirs);
+            eprintln!("{} rays, {} hits, agreement with obvhs {a:.6}", stats.rays, stats.hits);
+            assert!(a >= 0.9999, "agreement {a}");
+            assert!(stats.hits > 50_000, "{} hits", stats.hits);
+        }
+    }
 }

@@ -19,6 +19,8 @@ use std::time::Instant;
 pub struct BuildOptions {
     pub blocks: BlockOptions,
     pub sbvh: SbvhOptions,
+    /// How the top level over the blocks is built.
+    pub top: top::TopMethod,
 }
 
 /// What a build did.
@@ -147,7 +149,7 @@ pub fn build_file(
     s.build_write = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
-    let top_nodes = top::build(device, &roots)?;
+    let top_nodes = top::build(device, &roots, options.top)?;
     s.top = t.elapsed().as_secs_f64();
     let sah = format::mlbvh_sah(&top_nodes, &sums);
     let scene = top_nodes.first().map_or(Aabb::EMPTY, |n| n.aabb());

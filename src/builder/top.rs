@@ -1,6 +1,16 @@
-//! Stage 6 (paper §2.4; Karras 2012): the top-level LBVH over the block
-//! roots. GPU: `shaders/top.wgsl`; CPU twin below; both give the same
-//! nodes, bit for bit.
+//! Stage 6: the top-level tree over the block roots, built one of two
+//! ways ([`TopMethod`]), both in the same node layout (below), which the
+//! file stores and the tracer reads alike.
+//!
+//! **SAH** (the default): a top-down full sweep over the block boxes on
+//! the host, for both backends. A deliberate host stage: the top level has
+//! one leaf a block (hundreds to thousands of boxes), so a sweep costs
+//! milliseconds, and it chooses the tree that the MLBVH SAH actually
+//! charges (docs/FORMAT.md: the top contributes the sum of its inner
+//! nodes' areas; the blocks' sums do not depend on it).
+//!
+//! **LBVH** (paper §2.4; Karras 2012). GPU: `shaders/top.wgsl`; CPU twin
+//! below; both give the same nodes, bit for bit.
 //!
 //! 1. Morton codes of the block boxes' centres (63-bit, quantised in the
 //!    centres' bounds), sorted with the block index as the value (so ties
@@ -14,6 +24,10 @@
 //! 4. Refit: each leaf folds its box into every ancestor with atomic
 //!    min/max on order-preserving integer encodings of the floats, which
 //!    needs no ordering between threads and is exact.
+//!
+//! **Layout**, either way: `2 × blocks − 1` nodes, the root at 0, an inner
+//! node's children adjacent at `first` and `first + 1`, a leaf `count ==
+//! 1` with `first` = its block.
 
 use super::bounds::{self, GpuBox};
 use super::morton::Quantizer;
@@ -29,12 +43,149 @@ fn quantizer(boxes: &[Aabb]) -> Quantizer {
     Quantizer::new(&boxes.iter().fold(bounds::EMPTY, |cb, b| cb.grow(b.centroid())))
 }
 
-/// Builds the top-level tree on `device`: [`build_gpu`] or [`build_cpu`].
-pub fn build(device: &Device, boxes: &[Aabb]) -> Result<Vec<Node>> {
-    match device {
-        Device::Gpu(ctx) => build_gpu(ctx, boxes),
-        Device::Cpu { .. } => Ok(build_cpu(boxes)),
+/// How the top-level tree is built.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize))]
+pub enum TopMethod {
+    /// A full SAH sweep over the block boxes on the host ([`build_sah`]),
+    /// whatever the device. Measured on `Architecture::new(1_000_000, 1)`
+    /// (README, "Top level"), its SAH is below the LBVH's.
+    #[default]
+    Sah,
+    /// The Morton LBVH of the paper on the device ([`build_gpu`] or its
+    /// twin [`build_cpu`]).
+    Lbvh,
+}
+
+/// Builds the top-level tree over `boxes` with `method`: on the host by
+/// SAH, or the LBVH on `device` ([`build_gpu`] or [`build_cpu`]).
+pub fn build(device: &Device, boxes: &[Aabb], method: TopMethod) -> Result<Vec<Node>> {
+    match (method, device) {
+        (TopMethod::Sah, _) => Ok(build_sah(boxes)),
+        (TopMethod::Lbvh, Device::Gpu(ctx)) => build_gpu(ctx, boxes),
+        (TopMethod::Lbvh, Device::Cpu { .. }) => Ok(build_cpu(boxes)),
     }
+}
+
+/// Above this many boxes a node is split on [`SAH_BINS`] bins a axis; at
+/// or below it, by a full sweep over every split position.
+const SAH_SWEEP_MAX: usize = 4096;
+const SAH_BINS: usize = 256;
+
+/// Half surface area in f64 (empty: 0).
+fn half_area(b: &Aabb) -> f64 {
+    if b.min.cmpgt(b.max).any() { 0.0 } else { crate::bvh::half_area_f64(b) }
+}
+
+/// Builds the top-level tree over `boxes` top-down by the surface area
+/// heuristic: each node splits its blocks, ordered by box centre along
+/// one axis, where `A(left) (|left| - 1) + A(right) (|right| - 1)` is
+/// least (an inner node's area times the inner nodes below it, the sum
+/// the MLBVH SAH charges); ties go to the more even split, then the lower
+/// axis. Deterministic; same layout as [`build_cpu`].
+///
+/// ```
+/// use mlbvh::bvh::Aabb; use glam::Vec3;
+/// let boxes: Vec<Aabb> = (0..10)
+///     .map(|i| Aabb { min: Vec3::splat(i as f32), max: Vec3::splat(i as f32 + 1.5) })
+///     .collect();
+/// let top = mlbvh::builder::top::build_sah(&boxes);
+/// assert_eq!(top.len(), 19);
+/// assert_eq!(top[0].aabb(), Aabb { min: Vec3::ZERO, max: Vec3::splat(10.5) });
+/// ```
+pub fn build_sah(boxes: &[Aabb]) -> Vec<Node> {
+    let n = boxes.len();
+    if n == 0 {
+        return Vec::new();
+    }
+    let leaf = |b: u32| {
+        let a = boxes[b as usize];
+        Node { min: a.min.to_array(), first: b, max: a.max.to_array(), count: 1 }
+    };
+    let mut nodes = vec![Node::default(); 2 * n - 1];
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    let centre = |b: u32, axis: usize| boxes[b as usize].centroid()[axis];
+    // (slot, range of `order`): nodes still to split.
+    let mut todo = vec![(0usize, 0usize, n)];
+    let mut next = 1usize;
+    let mut right_areas = Vec::new();
+    while let Some((slot, lo, hi)) = todo.pop() {
+        let part = &mut order[lo..hi];
+        let count = part.len();
+        if count == 1 {
+            nodes[slot] = leaf(part[0]);
+            continue;
+        }
+        let bounds = part.iter().fold(Aabb::EMPTY, |a, &b| a.union(boxes[b as usize]));
+        // Best split: (cost, imbalance, axis, left count).
+        let mut best = (f64::INFINITY, usize::MAX, 0usize, count / 2);
+        for axis in 0..3 {
+            let key = |&b: &u32| (centre(b, axis), b);
+            part.sort_unstable_by(|a, b| key(a).partial_cmp(&key(b)).expect("finite boxes"));
+            let mut consider = |cost: f64, left: usize| {
+                let c = (cost, left.abs_diff(count - left), axis, left);
+                if (c.0, c.1) < (best.0, best.1) {
+                    best = c;
+                }
+            };
+            if count <= SAH_SWEEP_MAX {
+                right_areas.clear();
+                let mut acc = Aabb::EMPTY;
+                for &b in part.iter().rev() {
+                    acc = acc.union(boxes[b as usize]);
+                    right_areas.push(half_area(&acc));
+                }
+                let mut acc = Aabb::EMPTY;
+                for left in 1..count {
+                    acc = acc.union(boxes[part[left - 1] as usize]);
+                    let right = right_areas[count - left - 1];
+                    consider(half_area(&acc) * (left - 1) as f64 + right * (count - left - 1) as f64, left);
+                }
+            } else {
+                // Bins over the centres' extent along the axis; a cut
+                // between bins is a cut of the sorted order.
+                let (c0, c1) = (centre(part[0], axis), centre(part[count - 1], axis));
+                if c1 <= c0 {
+                    continue;
+                }
+                let bin = |b: u32| {
+                    (((centre(b, axis) - c0) / (c1 - c0) * SAH_BINS as f32) as usize).min(SAH_BINS - 1)
+                };
+                let mut bins = vec![(Aabb::EMPTY, 0usize); SAH_BINS];
+                for &b in part.iter() {
+                    let k = bin(b);
+                    bins[k] = (bins[k].0.union(boxes[b as usize]), bins[k].1 + 1);
+                }
+                right_areas.clear();
+                let mut acc = Aabb::EMPTY;
+                for (a, _) in bins.iter().rev() {
+                    acc = acc.union(*a);
+                    right_areas.push(half_area(&acc));
+                }
+                let (mut acc, mut left) = (Aabb::EMPTY, 0usize);
+                for k in 0..SAH_BINS - 1 {
+                    acc = acc.union(bins[k].0);
+                    left += bins[k].1;
+                    if left == 0 || left == count {
+                        continue;
+                    }
+                    let right = right_areas[SAH_BINS - k - 2];
+                    consider(half_area(&acc) * (left - 1) as f64 + right * (count - left - 1) as f64, left);
+                }
+            }
+        }
+        let (_, _, axis, left) = best;
+        if axis != 2 {
+            let key = |&b: &u32| (centre(b, axis), b);
+            part.sort_unstable_by(|a, b| key(a).partial_cmp(&key(b)).expect("finite boxes"));
+        }
+        nodes[slot] =
+            Node { min: bounds.min.to_array(), first: next as u32, max: bounds.max.to_array(), count: 0 };
+        todo.push((next + 1, lo + left, hi));
+        todo.push((next, lo, lo + left));
+        next += 2;
+    }
+    nodes
 }
 
 /// Common prefix of sorted keys i and j, extended by the indices on equal
@@ -244,6 +395,26 @@ mod tests {
             vec![b(1.0, 1.0); 33],
         ] {
             check(&boxes, &build_cpu(&boxes));
+            check(&boxes, &build_sah(&boxes));
         }
+    }
+
+    #[test]
+    fn sah_sweeps_and_bins_cover_every_block_once_and_beat_the_lbvh() {
+        // Boxes of varied size over a slab: more than the sweep takes, so
+        // the upper nodes bin.
+        let boxes: Vec<Aabb> = (0..SAH_SWEEP_MAX as u32 * 3)
+            .map(|i| {
+                let h =
+                    |k: u32| ((i.wrapping_mul(2654435761).wrapping_add(k * 40503)) % 1000) as f32 / 1000.0;
+                let p = Vec3::new(h(1) * 100.0, h(2) * 10.0, h(3) * 100.0);
+                Aabb { min: p, max: p + Vec3::new(h(4), h(5), h(6)) * 8.0 + 0.01 }
+            })
+            .collect();
+        let (sah, lbvh) = (build_sah(&boxes), build_cpu(&boxes));
+        check(&boxes, &sah);
+        let inner = |t: &[Node]| t.iter().filter(|n| !n.is_leaf()).map(|n| half_area(&n.aabb())).sum::<f64>();
+        assert!(inner(&sah) < inner(&lbvh), "SAH {} vs LBVH {}", inner(&sah), inner(&lbvh));
+        assert!(build_sah(&boxes) == sah, "not deterministic");
     }
 }
