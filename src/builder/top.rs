@@ -80,9 +80,12 @@ fn half_area(b: &Aabb) -> f64 {
 /// Builds the top-level tree over `boxes` top-down by the surface area
 /// heuristic: each node splits its blocks, ordered by box centre along
 /// one axis, where `A(left) (|left| - 1) + A(right) (|right| - 1)` is
-/// least (an inner node's area times the inner nodes below it, the sum
-/// the MLBVH SAH charges); ties go to the more even split, then the lower
-/// axis. Deterministic; same layout as [`build_cpu`].
+/// least (a side's area times the inner nodes it will hold: the sum the
+/// MLBVH SAH charges); ties go to the more even split, then the lower
+/// axis. The same sweep weighted by `|left|`, `|right|` (the usual SAH)
+/// and the LBVH ([`build_cpu`]) are built too, and the tree whose inner
+/// nodes' areas sum least is kept, so it is never worse than the LBVH.
+/// Deterministic; same layout as [`build_cpu`].
 ///
 /// ```
 /// use mlbvh::bvh::Aabb; use glam::Vec3;
@@ -94,6 +97,25 @@ fn half_area(b: &Aabb) -> f64 {
 /// assert_eq!(top[0].aabb(), Aabb { min: Vec3::ZERO, max: Vec3::splat(10.5) });
 /// ```
 pub fn build_sah(boxes: &[Aabb]) -> Vec<Node> {
+    // The sweep's cost is an estimate of the sum below a split; on a few
+    // blocks the other weighting, or even the LBVH, can come out lower.
+    // All three are cheap at this size: keep the least sum, the first on
+    // a tie.
+    let inner = |t: &[Node]| t.iter().filter(|n| !n.is_leaf()).map(|n| half_area(&n.aabb())).sum::<f64>();
+    let mut best = sweep(boxes, 1);
+    let mut least = inner(&best);
+    for t in [sweep(boxes, 0), build_cpu(boxes)] {
+        let c = inner(&t);
+        if c < least {
+            (best, least) = (t, c);
+        }
+    }
+    best
+}
+
+/// [`build_sah`]'s top-down sweep, with each side's count less
+/// `discount` as its weight.
+fn sweep(boxes: &[Aabb], discount: usize) -> Vec<Node> {
     let n = boxes.len();
     if n == 0 {
         return Vec::new();
@@ -139,7 +161,10 @@ pub fn build_sah(boxes: &[Aabb]) -> Vec<Node> {
                 for left in 1..count {
                     acc = acc.union(boxes[part[left - 1] as usize]);
                     let right = right_areas[count - left - 1];
-                    consider(half_area(&acc) * (left - 1) as f64 + right * (count - left - 1) as f64, left);
+                    consider(
+                        half_area(&acc) * (left - discount) as f64 + right * (count - left - discount) as f64,
+                        left,
+                    );
                 }
             } else {
                 // Bins over the centres' extent along the axis; a cut
@@ -170,7 +195,10 @@ pub fn build_sah(boxes: &[Aabb]) -> Vec<Node> {
                         continue;
                     }
                     let right = right_areas[SAH_BINS - k - 2];
-                    consider(half_area(&acc) * (left - 1) as f64 + right * (count - left - 1) as f64, left);
+                    consider(
+                        half_area(&acc) * (left - discount) as f64 + right * (count - left - discount) as f64,
+                        left,
+                    );
                 }
             }
         }
