@@ -163,13 +163,20 @@ pub fn build(device: &Device, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions)
 
 /// Builds the SBVH of one block on the CPU.
 ///
-/// Each level's tasks are decided, partitioned and emitted as on the GPU;
-/// the work inside a level runs on rayon's pool: tasks in parallel, and a
-/// big task's binning split into chunks whose bins are merged (bounds by
-/// min/max and counts by sums, both exact, so the merge order cannot
-/// change a bit). References are partitioned into one preallocated buffer
-/// per level, at offsets reserved from the split's binned counts, so no
-/// task allocates.
+/// Each level's tasks are decided and partitioned as on the GPU, the work
+/// inside a level on rayon's pool: tasks in parallel, and a big task's
+/// binning split into chunks whose bins are merged (bounds by min/max and
+/// counts by sums, both exact, so the merge order cannot change a bit).
+/// References are partitioned into one preallocated buffer per level, at
+/// offsets reserved from the split's binned counts, so no task allocates.
+///
+/// A task whose half area is at most the overlap threshold can never try
+/// a spatial split, nor can any node below it (a child's box lies inside
+/// its parent's, and the overlap tested is inside both children): its
+/// subtree neither reads nor changes the duplication budget, so it is
+/// taken out of the level loop and built depth first on its own, in cache,
+/// with the same decisions. The tree is then laid out breadth first, the
+/// order the level loop (and the GPU) emits nodes and leaves in.
 pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree {
     let n = tris.len();
     if n == 0 {
@@ -187,14 +194,26 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
     let min_overlap = opt.alpha * area.of(&root_bounds);
     let bins = opt.bins.clamp(2, 256) as usize;
     let sbins = opt.spatial_bins.clamp(2, 256) as usize;
-    let ctx = Ctx { verts: &verts, area, bins, sbins };
+    let ctx = Ctx { verts: &verts, area, bins, sbins, max_leaf: opt.max_leaf as usize };
     let mut total_refs = n;
-    let mut nodes = vec![Node::default()];
+    let mut shaped = vec![Shaped::new(root_bounds)];
     let mut leaf_refs: Vec<Ref> = Vec::with_capacity(n);
-    let mut tasks =
+    let mut frozen: Vec<(Vec<Ref>, Task)> = Vec::new();
+    let mut pending =
         vec![Task { node: 0, start: 0, count: n, bounds: root_bounds, centroids: root_centroids }];
     let mut level = 0;
-    while !tasks.is_empty() {
+    while !pending.is_empty() {
+        // 0. Tasks past the overlap test's reach leave the loop.
+        let mut active = Vec::with_capacity(pending.len());
+        for t in std::mem::take(&mut pending) {
+            if area.of(&t.bounds) <= min_overlap {
+                shaped[t.node as usize].shape = Shape::Sub(frozen.len() as u32);
+                frozen.push((refs[t.start..t.start + t.count].to_vec(), t));
+            } else {
+                active.push(t);
+            }
+        }
+        let tasks = active;
         // 1. Every task finds its best object split and, when the overlap
         //    test asks for one and budget is left, its best spatial split.
         let spatial_allowed = total_refs < max_refs && level < 64;
@@ -219,7 +238,8 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
         // 2. Spatial splits draw on the duplication budget by their binned
         //    counts (an upper bound of what they add): a task's split is
         //    taken when every candidate before it in task order, taken or
-        //    not, and its own still fit. A prefix sum, as on the GPU.
+        //    not, and its own still fit. A prefix sum, as on the GPU (whose
+        //    frozen tasks have no candidate, so they add nothing here).
         let mut before = 0usize;
         let chosen: Vec<Option<Split>> = tasks
             .iter()
@@ -241,13 +261,8 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
         let mut offset = 0usize;
         let mut starts = Vec::with_capacity(tasks.len());
         for (t, best) in tasks.iter().zip(chosen) {
-            let a = area.of(&t.bounds);
-            let as_leaf = match best {
-                None => t.count <= opt.max_leaf as usize || t.count == 1,
-                Some(s) => t.count <= opt.max_leaf as usize && a * t.count as f32 <= a + s.cost,
-            };
             let size = match best {
-                _ if as_leaf => 0,
+                _ if ctx.is_leaf(t, best) => 0,
                 Some(s) if s.spatial => (s.n_left + s.n_right) as usize,
                 _ => t.count,
             };
@@ -267,24 +282,19 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
                 Some(ctx.partition(&refs[t.start..t.start + t.count], t, best, out))
             })
             .collect();
-        // 4. Emit nodes and the next level's tasks in task order.
+        // 4. Shape nodes and the next level's tasks in task order.
         let mut next_tasks = Vec::with_capacity(tasks.len() * 2);
         for ((t, part), base) in tasks.iter().zip(parts).zip(starts) {
-            let node = &mut nodes[t.node as usize];
-            node.min = t.bounds.min.to_array();
-            node.max = t.bounds.max.to_array();
             let Some(p) = part else {
-                node.first = leaf_refs.len() as u32;
-                node.count = t.count as u32;
-                leaf_refs.extend_from_slice(&refs[t.start..t.start + t.count]);
+                let r = &refs[t.start..t.start + t.count];
+                shaped[t.node as usize].shape = Shape::leaf(&mut leaf_refs, r);
                 continue;
             };
             total_refs += p.sides[0].count + p.sides[1].count - t.count;
-            let c = nodes.len() as u32;
-            nodes[t.node as usize].first = c;
-            nodes.push(Node::default());
-            nodes.push(Node::default());
+            let c = shaped.len() as u32;
+            shaped[t.node as usize].shape = Shape::Inner { left: c };
             for (k, side) in p.sides.iter().enumerate() {
+                shaped.push(Shaped::new(side.bounds));
                 next_tasks.push(Task {
                     node: c + k as u32,
                     start: base + side.start,
@@ -295,12 +305,96 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
             }
         }
         std::mem::swap(&mut refs, &mut next);
-        tasks = next_tasks;
+        pending = next_tasks;
         level += 1;
     }
+    drop((refs, next));
+    let subs: Vec<Subtree> = frozen.into_par_iter().map(|(r, t)| ctx.subtree(r, t)).collect();
+    let (nodes, leaf_refs) = lay_out(&shaped, &leaf_refs, &subs);
     let tris_out =
         leaf_refs.iter().map(|r| BlockTriangle::new(&tris[r.tri as usize], ids[r.tri as usize])).collect();
     BlockTree { nodes, tris: tris_out }
+}
+
+/// A node as the build decides it, before the breadth-first layout.
+#[derive(Clone, Copy, Debug)]
+struct Shaped {
+    bounds: Aabb,
+    shape: Shape,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Shape {
+    /// References `first..first + count` of its tree's leaf store.
+    Leaf { first: u32, count: u32 },
+    /// Children `left` and `left + 1` of the same tree.
+    Inner { left: u32 },
+    /// The root of frozen subtree `.0`, built on its own.
+    Sub(u32),
+}
+
+impl Shaped {
+    fn new(bounds: Aabb) -> Shaped {
+        Shaped { bounds, shape: Shape::Leaf { first: 0, count: 0 } }
+    }
+}
+
+impl Shape {
+    /// A leaf of `r`, appended to `store`.
+    fn leaf(store: &mut Vec<Ref>, r: &[Ref]) -> Shape {
+        let first = store.len() as u32;
+        store.extend_from_slice(r);
+        Shape::Leaf { first, count: r.len() as u32 }
+    }
+}
+
+/// A frozen task's subtree: its nodes (root first) and leaf store.
+struct Subtree {
+    nodes: Vec<Shaped>,
+    leaves: Vec<Ref>,
+}
+
+/// Lays the decided tree out breadth first, children in order: node
+/// numbers and leaf order as the level loop emits them.
+fn lay_out(shaped: &[Shaped], leaf_refs: &[Ref], subs: &[Subtree]) -> (Vec<Node>, Vec<Ref>) {
+    let of = |tree: Option<u32>| match tree {
+        None => (shaped, leaf_refs),
+        Some(s) => (&subs[s as usize].nodes[..], &subs[s as usize].leaves[..]),
+    };
+    let count = shaped.len() + subs.iter().map(|s| s.nodes.len() - 1).sum::<usize>();
+    let mut nodes = Vec::with_capacity(count);
+    let mut leaves = Vec::with_capacity(leaf_refs.len() + subs.iter().map(|s| s.leaves.len()).sum::<usize>());
+    let mut queue = std::collections::VecDeque::with_capacity(count);
+    queue.push_back((None, 0u32));
+    nodes.push(Node::default());
+    let mut k = 0;
+    while let Some((mut tree, mut i)) = queue.pop_front() {
+        if let Shape::Sub(s) = of(tree).0[i as usize].shape {
+            (tree, i) = (Some(s), 0);
+        }
+        let (src, store) = of(tree);
+        let sn = src[i as usize];
+        let (first, count) = match sn.shape {
+            Shape::Leaf { first, count } => {
+                let at = leaves.len() as u32;
+                leaves.extend_from_slice(&store[first as usize..(first + count) as usize]);
+                (at, count)
+            }
+            Shape::Inner { left } => {
+                let at = nodes.len() as u32;
+                nodes.push(Node::default());
+                nodes.push(Node::default());
+                queue.push_back((tree, left));
+                queue.push_back((tree, left + 1));
+                (at, 0)
+            }
+            // A subtree's nodes are its own.
+            Shape::Sub(_) => (0, 0),
+        };
+        nodes[k] = Node { min: sn.bounds.min.to_array(), first, max: sn.bounds.max.to_array(), count };
+        k += 1;
+    }
+    (nodes, leaves)
 }
 
 /// A split task's two sides: where each lies in the task's region of the
@@ -339,6 +433,7 @@ struct Ctx<'a> {
     area: Area,
     bins: usize,
     sbins: usize,
+    max_leaf: usize,
 }
 
 /// Bins of the three axes, `bins` entries per axis: bounds, references
@@ -512,6 +607,50 @@ impl Planes {
 }
 
 impl Ctx<'_> {
+    /// Whether task `t` becomes a leaf given its best split.
+    fn is_leaf(&self, t: &Task, best: Option<Split>) -> bool {
+        let a = self.area.of(&t.bounds);
+        match best {
+            None => t.count <= self.max_leaf || t.count == 1,
+            Some(s) => t.count <= self.max_leaf && a * t.count as f32 <= a + s.cost,
+        }
+    }
+
+    /// The subtree of frozen task `root` over its references `refs`, depth
+    /// first: object splits only (see [`build_cpu`]), each partition
+    /// through a scratch buffer and back, so it stays stable.
+    fn subtree(&self, mut refs: Vec<Ref>, root: Task) -> Subtree {
+        let n = refs.len();
+        let mut nodes = vec![Shaped::new(root.bounds)];
+        let mut leaves = Vec::with_capacity(n);
+        let mut scratch = vec![Ref::UNUSED; n];
+        let mut stack = vec![Task { node: 0, start: 0, ..root }];
+        while let Some(t) = stack.pop() {
+            let r = &refs[t.start..t.start + t.count];
+            let best = if t.count > 1 { self.object_split(r, &t.centroids) } else { None };
+            if self.is_leaf(&t, best) {
+                nodes[t.node as usize].shape = Shape::leaf(&mut leaves, r);
+                continue;
+            }
+            let out = &mut scratch[..t.count];
+            let p = self.partition(r, &t, best, out);
+            refs[t.start..t.start + t.count].copy_from_slice(out);
+            let c = nodes.len() as u32;
+            nodes[t.node as usize].shape = Shape::Inner { left: c };
+            for (k, side) in p.sides.iter().enumerate() {
+                nodes.push(Shaped::new(side.bounds));
+                stack.push(Task {
+                    node: c + k as u32,
+                    start: t.start + side.start,
+                    count: side.count,
+                    bounds: side.bounds,
+                    centroids: side.centroids,
+                });
+            }
+        }
+        Subtree { nodes, leaves }
+    }
+
     /// Best binned SAH object split over the refs' centroid bounds `cb`, if
     /// any axis has extent.
     fn object_split(&self, r: &[Ref], cb: &Aabb) -> Option<Split> {
