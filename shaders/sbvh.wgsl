@@ -1,11 +1,15 @@
 // Stage 5: one block's SBVH, one tree level per round of these passes; the
 // same algorithm as builder::sbvh on the CPU (see its module doc).
-//   decide    one workgroup per task: bounds, centroid bounds, object bins,
+//   plan      per task: its chunk count when it is big (see CHUNK).
+//   decide    one workgroup per small task: bounds, centroid bounds, object bins,
 //             the best object split, the overlap test, spatial bins with
 //             triangles clipped to the planes, the best spatial split.
 //             Bins are workgroup atomics (counts, and min/max of
 //             order-preserving integer encodings), so the result does not
 //             depend on thread order. Writes its estimated duplicates.
+//   big_*     the same for big tasks, a workgroup per chunk of CHUNK refs,
+//             in five passes: bounds, object bins, object split, spatial
+//             bins, spatial split; chunks' bins are merged exactly.
 //   choose    per task, after a scan of the duplicates: spatial if the
 //             budget allows, else object; leaf or split.
 //   flags     per ref: goes left, right or both (unsplitting, clipping).
@@ -301,19 +305,26 @@ fn init_refs(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
 // levels of small tasks. The result does not depend on it.
 override WG: u32 = 64u;
 
-@compute @workgroup_size(WG)
-fn decide(
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
-) {
-    let t = flat_group(wid, nwg);
-    if t >= params.n_tasks {
-        return;
-    }
-    let task = tasks[params.task_in + t];
-    let first = params.ref_in + task.start;
-    let end = first + task.count;
+// Tasks of more references than this (builder::sbvh::BIG_TASK_REFS) are
+// decided by the big_* passes, a workgroup per CHUNK references and their
+// partial bins merged; smaller ones by `decide`, a workgroup each. Besides
+// spreading a big task over the device, this bounds the loop iterations
+// one invocation runs: lavapipe (llvmpipe) ends every loop of an
+// invocation once all its loops together have run 65535 iterations
+// (LP_MAX_TGSI_LOOP_ITERATIONS), which a workgroup binning some 40k
+// references with spatial splits exceeded, silently.
+const CHUNK: u32 = 1024u;
+// A chunk's partial record in tcount, after the level's totals: its node
+// and centroid box (12 words, as w_box) and its bins (object: 96 counts,
+// 576 box words; spatial: 96 enter, 96 exit, 576 box words). The records
+// fit the counts buffer at every level (builder::sbvh::BIG_TASK_REFS).
+const PART_WORDS: u32 = 780u;
+
+fn part_at(g: u32) -> u32 {
+    return totals_at() + 4u + g * PART_WORDS;
+}
+
+fn clear_bins(lid: u32) {
     for (var k = lid; k < 576u; k = k + WG) {
         init_box(k / 6u, k % 6u);
         atomicStore(&w_sbox[k], select(0u, EMPTY_MIN, k % 6u < 3u));
@@ -326,7 +337,10 @@ fn decide(
     for (var k = lid; k < 12u; k = k + WG) {
         atomicStore(&w_box[k], select(0u, EMPTY_MIN, k % 6u < 3u));
     }
-    workgroupBarrier();
+}
+
+// Node box and centroid box of refs first..end into w_box.
+fn bin_bounds(first: u32, end: u32, lid: u32) {
     for (var i = first + lid; i < end; i = i + WG) {
         let r = refs[i];
         let c = (r.min + r.max) * 0.5;
@@ -337,41 +351,53 @@ fn decide(
             atomicMax(&w_box[9u + a], to_ordered(c[a]));
         }
     }
-    workgroupBarrier();
-    var nb_lo = vec3<f32>(0.0);
-    var nb_hi = vec3<f32>(0.0);
-    var cb_lo = vec3<f32>(0.0);
-    var cb_hi = vec3<f32>(0.0);
+}
+
+// w_box decoded: node min, node max, centroid min, centroid max.
+fn read_box() -> array<vec3<f32>, 4> {
+    var b = array<vec3<f32>, 4>(vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0), vec3<f32>(0.0));
     for (var a = 0u; a < 3u; a = a + 1u) {
-        nb_lo[a] = from_ordered(atomicLoad(&w_box[a]));
-        nb_hi[a] = from_ordered(atomicLoad(&w_box[3u + a]));
-        cb_lo[a] = from_ordered(atomicLoad(&w_box[6u + a]));
-        cb_hi[a] = from_ordered(atomicLoad(&w_box[9u + a]));
+        b[0][a] = from_ordered(atomicLoad(&w_box[a]));
+        b[1][a] = from_ordered(atomicLoad(&w_box[3u + a]));
+        b[2][a] = from_ordered(atomicLoad(&w_box[6u + a]));
+        b[3][a] = from_ordered(atomicLoad(&w_box[9u + a]));
     }
-    let bins = params.bins;
-    let ext = cb_hi - cb_lo;
+    return b;
+}
+
+fn live_axes(ext: vec3<f32>) -> vec3<bool> {
+    return vec3<bool>(ext.x > 0.0, ext.y > 0.0, ext.z > 0.0);
+}
+
+fn bin_scale(ext: vec3<f32>) -> vec3<f32> {
     var scale = vec3<f32>(0.0);
-    var live = vec3<bool>(false);
     for (var a = 0u; a < 3u; a = a + 1u) {
-        live[a] = ext[a] > 0.0;
-        if live[a] {
-            scale[a] = f32(bins) / ext[a];
+        if ext[a] > 0.0 {
+            scale[a] = f32(params.bins) / ext[a];
         }
     }
-    if task.count > 1u {
-        for (var i = first + lid; i < end; i = i + WG) {
-            let r = refs[i];
-            let c = (r.min + r.max) * 0.5;
-            for (var a = 0u; a < 3u; a = a + 1u) {
-                if live[a] {
-                    let k = min(bins - 1u, u32((c[a] - cb_lo[a]) * scale[a]));
-                    atomicAdd(&w_cnt[a * MAXB + k], 1u);
-                    grow_obj(a * MAXB + k, r.min, r.max);
-                }
+    return scale;
+}
+
+fn bin_objects(first: u32, end: u32, lid: u32, cb_lo: vec3<f32>, scale: vec3<f32>, live: vec3<bool>) {
+    let bins = params.bins;
+    for (var i = first + lid; i < end; i = i + WG) {
+        let r = refs[i];
+        let c = (r.min + r.max) * 0.5;
+        for (var a = 0u; a < 3u; a = a + 1u) {
+            if live[a] {
+                let k = min(bins - 1u, u32((c[a] - cb_lo[a]) * scale[a]));
+                atomicAdd(&w_cnt[a * MAXB + k], 1u);
+                grow_obj(a * MAXB + k, r.min, r.max);
             }
         }
     }
-    workgroupBarrier();
+}
+
+// The best object split of the binned task (w_obest, w_ocost) and the
+// overlap test (w_spatial). Call in uniform control flow.
+fn object_sweep(lid: u32, count: u32, live: vec3<bool>) {
+    let bins = params.bins;
     if lid < 3u {
         build_tables(0u, lid, bins);
     }
@@ -382,7 +408,7 @@ fn decide(
         let axis = c / (bins - 1u);
         let i = c % (bins - 1u);
         w_ok[c] = 0u;
-        if live[axis] && task.count > 1u && cand_ok(axis, i) {
+        if live[axis] && count > 1u && cand_ok(axis, i) {
             w_cost[c] = cand_cost(axis, i);
             w_ok[c] = 1u;
         }
@@ -411,39 +437,43 @@ fn decide(
         w_spatial = spatial;
     }
     workgroupBarrier();
-    let do_spatial = workgroupUniformLoad(&w_spatial);
-    let sext = nb_hi - nb_lo;
-    if do_spatial == 1u {
-        let sb = params.sbins;
-        for (var i = first + lid; i < end; i = i + WG) {
-            let r = refs[i];
-            for (var a = 0u; a < 3u; a = a + 1u) {
-                if !(sext[a] > 0.0) {
-                    continue;
-                }
-                var fb = 0u;
-                var lb = 0u;
-                for (var k = 0u; k + 1u < sb; k = k + 1u) {
-                    let p = plane(nb_lo[a], sext[a], k);
-                    fb = fb + select(0u, 1u, p <= r.min[a]);
-                    lb = lb + select(0u, 1u, p < r.max[a]);
-                }
-                lb = max(lb, fb);
-                atomicAdd(&w_enter[a * MAXB + fb], 1u);
-                atomicAdd(&w_exit[a * MAXB + lb], 1u);
-                var rlo = r.min;
-                var rhi = r.max;
-                for (var k = fb; k < lb; k = k + 1u) {
-                    let parts = split_box(r.tri, rlo, rhi, a, plane(nb_lo[a], sext[a], k));
-                    grow_sp(a * MAXB + k, parts[0], parts[1]);
-                    rlo = parts[2];
-                    rhi = parts[3];
-                }
-                grow_sp(a * MAXB + lb, rlo, rhi);
+}
+
+// Spatial bins of refs first..end over the node box nb_lo + sext.
+fn bin_spatial(first: u32, end: u32, lid: u32, nb_lo: vec3<f32>, sext: vec3<f32>) {
+    let sb = params.sbins;
+    for (var i = first + lid; i < end; i = i + WG) {
+        let r = refs[i];
+        for (var a = 0u; a < 3u; a = a + 1u) {
+            if !(sext[a] > 0.0) {
+                continue;
             }
+            var fb = 0u;
+            var lb = 0u;
+            for (var k = 0u; k + 1u < sb; k = k + 1u) {
+                let p = plane(nb_lo[a], sext[a], k);
+                fb = fb + select(0u, 1u, p <= r.min[a]);
+                lb = lb + select(0u, 1u, p < r.max[a]);
+            }
+            lb = max(lb, fb);
+            atomicAdd(&w_enter[a * MAXB + fb], 1u);
+            atomicAdd(&w_exit[a * MAXB + lb], 1u);
+            var rlo = r.min;
+            var rhi = r.max;
+            for (var k = fb; k < lb; k = k + 1u) {
+                let parts = split_box(r.tri, rlo, rhi, a, plane(nb_lo[a], sext[a], k));
+                grow_sp(a * MAXB + k, parts[0], parts[1]);
+                rlo = parts[2];
+                rhi = parts[3];
+            }
+            grow_sp(a * MAXB + lb, rlo, rhi);
         }
     }
-    workgroupBarrier();
+}
+
+// Sweep tables and candidate costs of the spatial bins. Call in uniform
+// control flow.
+fn spatial_sweep(lid: u32, do_spatial: u32, sext: vec3<f32>) {
     if do_spatial == 1u && lid < 3u {
         build_tables(1u, lid, params.sbins);
     }
@@ -459,60 +489,319 @@ fn decide(
         }
     }
     workgroupBarrier();
-    if lid == 0u {
-        var d: Decision;
-        d.bmin = nb_lo;
-        d.bmax = nb_hi;
-        d.count = task.count;
-        d.mode = 0u;
-        d.cmin = cb_lo;
-        d.o_valid = 0u;
-        d.s_valid = 0u;
-        d.nl = 0u;
-        d.nr = 0u;
-        let ob = w_obest;
-        if ob != 0xffffffffu {
-            d.o_valid = 1u;
-            d.o_axis = ob / (bins - 1u);
-            d.o_bin = ob % (bins - 1u);
-            d.o_scale = scale[d.o_axis];
-            d.o_cost = w_ocost;
+}
+
+// A task's decision from its object sweep (a leaf, mode 0, until `choose`).
+fn object_decision(count: u32, b: array<vec3<f32>, 4>, scale: vec3<f32>) -> Decision {
+    var d: Decision;
+    d.bmin = b[0];
+    d.bmax = b[1];
+    d.count = count;
+    d.mode = 0u;
+    d.cmin = b[2];
+    d.o_valid = 0u;
+    d.s_valid = 0u;
+    d.nl = 0u;
+    d.nr = 0u;
+    let ob = w_obest;
+    if ob != 0xffffffffu {
+        d.o_valid = 1u;
+        d.o_axis = ob / (params.bins - 1u);
+        d.o_bin = ob % (params.bins - 1u);
+        d.o_scale = scale[d.o_axis];
+        d.o_cost = w_ocost;
+    }
+    return d;
+}
+
+// The best spatial split from `spatial_sweep` into d, if it beats the
+// object split and makes progress; returns its estimated duplicates.
+fn spatial_decision(d: ptr<function, Decision>, sext: vec3<f32>) -> u32 {
+    let sc = 3u * (params.sbins - 1u);
+    var best = 0xffffffffu;
+    for (var c = 0u; c < sc; c = c + 1u) {
+        if w_ok[c] == 1u && (best == 0xffffffffu || w_cost[c] < w_cost[best]) {
+            best = c;
         }
+    }
+    if best == 0xffffffffu {
+        return 0u;
+    }
+    let count = (*d).count;
+    let axis = best / (params.sbins - 1u);
+    let i = best % (params.sbins - 1u);
+    let l = axis * MAXB + i;
+    let nl = p_n[l];
+    let nr = q_n[l + 1u];
+    let cost = cand_cost(axis, i);
+    if !(cost < (*d).o_cost && nl < count && nr < count) {
+        return 0u;
+    }
+    (*d).s_valid = 1u;
+    (*d).s_axis = axis;
+    (*d).s_plane = plane((*d).bmin[axis], sext[axis], i);
+    (*d).s_cost = cost;
+    (*d).s_lmin = p_lo[l];
+    (*d).s_lmax = p_hi[l];
+    (*d).s_rmin = q_lo[l + 1u];
+    (*d).s_rmax = q_hi[l + 1u];
+    (*d).s_nl = nl;
+    (*d).s_nr = nr;
+    return nl + nr - count;
+}
+
+// Per task, before the deciding passes: its chunk count (0 for a task
+// `decide` takes) into flags, scanned next.
+@compute @workgroup_size(256)
+fn plan(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let t = flat_group(wid, nwg) * 256u + lid;
+    if t == 0u {
+        flags[params.n_tasks] = 0u;
+        tcount[count_at(0u, params.n_tasks)] = 0u;
+    }
+    if t >= params.n_tasks {
+        return;
+    }
+    let c = tasks[params.task_in + t].count;
+    flags[t] = select(0u, (c + CHUNK - 1u) / CHUNK, c > CHUNK);
+}
+
+// One workgroup per task of at most CHUNK references; bigger tasks return.
+@compute @workgroup_size(WG)
+fn decide(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let t = flat_group(wid, nwg);
+    if t >= params.n_tasks {
+        return;
+    }
+    let task = tasks[params.task_in + t];
+    if task.count > CHUNK {
+        return;
+    }
+    let first = params.ref_in + task.start;
+    let end = first + task.count;
+    clear_bins(lid);
+    workgroupBarrier();
+    bin_bounds(first, end, lid);
+    workgroupBarrier();
+    let b = read_box();
+    let live = live_axes(b[3] - b[2]);
+    let scale = bin_scale(b[3] - b[2]);
+    if task.count > 1u {
+        bin_objects(first, end, lid, b[2], scale, live);
+    }
+    workgroupBarrier();
+    object_sweep(lid, task.count, live);
+    let do_spatial = workgroupUniformLoad(&w_spatial);
+    let sext = b[1] - b[0];
+    if do_spatial == 1u {
+        bin_spatial(first, end, lid, b[0], sext);
+    }
+    workgroupBarrier();
+    spatial_sweep(lid, do_spatial, sext);
+    if lid == 0u {
+        var d = object_decision(task.count, b, scale);
         var dups = 0u;
         if do_spatial == 1u {
-            var best = 0xffffffffu;
-            for (var c = 0u; c < sc; c = c + 1u) {
-                if w_ok[c] == 1u && (best == 0xffffffffu || w_cost[c] < w_cost[best]) {
-                    best = c;
-                }
-            }
-            if best != 0xffffffffu {
-                let axis = best / (params.sbins - 1u);
-                let i = best % (params.sbins - 1u);
-                let l = axis * MAXB + i;
-                let nl = p_n[l];
-                let nr = q_n[l + 1u];
-                let cost = cand_cost(axis, i);
-                if cost < d.o_cost && nl < task.count && nr < task.count {
-                    d.s_valid = 1u;
-                    d.s_axis = axis;
-                    d.s_plane = plane(nb_lo[axis], sext[axis], i);
-                    d.s_cost = cost;
-                    d.s_lmin = p_lo[l];
-                    d.s_lmax = p_hi[l];
-                    d.s_rmin = q_lo[l + 1u];
-                    d.s_rmax = q_hi[l + 1u];
-                    d.s_nl = nl;
-                    d.s_nr = nr;
-                    dups = nl + nr - task.count;
-                }
-            }
+            dups = spatial_decision(&d, sext);
         }
         decisions[t] = d;
         tcount[count_at(0u, t)] = dups;
-        if t == 0u {
-            tcount[count_at(0u, params.n_tasks)] = 0u;
+    }
+}
+
+// The task of big chunk g: flags holds the scanned chunk counts, so the t
+// with flags[t] <= g < flags[t + 1].
+fn chunk_task(g: u32) -> u32 {
+    var lo = 0u;
+    var hi = params.n_tasks;
+    while hi - lo > 1u {
+        let mid = (lo + hi) / 2u;
+        if flags[mid] <= g {
+            lo = mid;
+        } else {
+            hi = mid;
         }
+    }
+    return lo;
+}
+
+// Chunk g's task and its references: (t, first, end, chunk within task).
+fn chunk_of(g: u32) -> vec4<u32> {
+    let t = chunk_task(g);
+    let task = tasks[params.task_in + t];
+    let j = g - flags[t];
+    let first = params.ref_in + task.start + j * CHUNK;
+    let end = min(params.ref_in + task.start + task.count, first + CHUNK);
+    return vec4<u32>(t, first, end, j);
+}
+
+// Task t's node and centroid box, merged from its chunks' records, into w_box.
+fn merge_box(t: u32, lid: u32) {
+    for (var k = lid; k < 12u; k = k + WG) {
+        let low = k % 6u < 3u;
+        var v = select(0u, EMPTY_MIN, low);
+        for (var c = flags[t]; c < flags[t + 1u]; c = c + 1u) {
+            let x = tcount[part_at(c) + k];
+            v = select(max(v, x), min(v, x), low);
+        }
+        atomicStore(&w_box[k], v);
+    }
+}
+
+// Bin word w of task t's chunk records merged: a count summed, a box
+// word by min (`low`, a bin's first 3 of 6) or max.
+fn merged_word(t: u32, w: u32, is_box: bool, low: bool) -> u32 {
+    var v = select(0u, select(0u, EMPTY_MIN, low), is_box);
+    for (var c = flags[t]; c < flags[t + 1u]; c = c + 1u) {
+        let x = tcount[part_at(c) + 12u + w];
+        if !is_box {
+            v = v + x;
+        } else if low {
+            v = min(v, x);
+        } else {
+            v = max(v, x);
+        }
+    }
+    return v;
+}
+
+// Big tasks, pass 1: each chunk's node and centroid box.
+@compute @workgroup_size(WG)
+fn big_bounds(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let g = flat_group(wid, nwg);
+    if g >= flags[params.n_tasks] {
+        return;
+    }
+    let c = chunk_of(g);
+    for (var k = lid; k < 12u; k = k + WG) {
+        atomicStore(&w_box[k], select(0u, EMPTY_MIN, k % 6u < 3u));
+    }
+    workgroupBarrier();
+    bin_bounds(c.y, c.z, lid);
+    workgroupBarrier();
+    for (var k = lid; k < 12u; k = k + WG) {
+        tcount[part_at(g) + k] = atomicLoad(&w_box[k]);
+    }
+}
+
+// Big tasks, pass 2: each chunk's object bins over the task's centroid box.
+@compute @workgroup_size(WG)
+fn big_object_bins(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let g = flat_group(wid, nwg);
+    if g >= flags[params.n_tasks] {
+        return;
+    }
+    let c = chunk_of(g);
+    clear_bins(lid);
+    workgroupBarrier();
+    merge_box(c.x, lid);
+    workgroupBarrier();
+    let b = read_box();
+    bin_objects(c.y, c.z, lid, b[2], bin_scale(b[3] - b[2]), live_axes(b[3] - b[2]));
+    workgroupBarrier();
+    let base = part_at(g) + 12u;
+    for (var k = lid; k < 96u; k = k + WG) {
+        tcount[base + k] = atomicLoad(&w_cnt[k]);
+    }
+    for (var k = lid; k < 576u; k = k + WG) {
+        tcount[base + 96u + k] = atomicLoad(&w_obox[k]);
+    }
+}
+
+// Big tasks, pass 3, a workgroup per task (its first chunk's): the merged
+// object bins' best split and the overlap test. A task without a spatial
+// split to try is decided here; else its decision is marked mode 1 for
+// passes 4 and 5.
+@compute @workgroup_size(WG)
+fn big_object_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let g = flat_group(wid, nwg);
+    if g >= flags[params.n_tasks] {
+        return;
+    }
+    let c = chunk_of(g);
+    if c.w != 0u {
+        return;
+    }
+    let t = c.x;
+    merge_box(t, lid);
+    for (var k = lid; k < 96u; k = k + WG) {
+        atomicStore(&w_cnt[k], merged_word(t, k, false, false));
+    }
+    for (var k = lid; k < 576u; k = k + WG) {
+        atomicStore(&w_obox[k], merged_word(t, 96u + k, true, k % 6u < 3u));
+    }
+    workgroupBarrier();
+    let b = read_box();
+    let count = tasks[params.task_in + t].count;
+    let live = live_axes(b[3] - b[2]);
+    object_sweep(lid, count, live);
+    if lid == 0u {
+        var d = object_decision(count, b, bin_scale(b[3] - b[2]));
+        d.mode = w_spatial;
+        decisions[t] = d;
+        tcount[count_at(0u, t)] = 0u;
+    }
+}
+
+// Big tasks, pass 4: each chunk's spatial bins, for tasks marked in pass 3.
+@compute @workgroup_size(WG)
+fn big_spatial_bins(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let g = flat_group(wid, nwg);
+    if g >= flags[params.n_tasks] {
+        return;
+    }
+    let c = chunk_of(g);
+    let d = decisions[c.x];
+    if d.mode != 1u {
+        return;
+    }
+    clear_bins(lid);
+    workgroupBarrier();
+    bin_spatial(c.y, c.z, lid, d.bmin, d.bmax - d.bmin);
+    workgroupBarrier();
+    let base = part_at(g) + 12u;
+    for (var k = lid; k < 96u; k = k + WG) {
+        tcount[base + k] = atomicLoad(&w_enter[k]);
+        tcount[base + 96u + k] = atomicLoad(&w_exit[k]);
+    }
+    for (var k = lid; k < 576u; k = k + WG) {
+        tcount[base + 192u + k] = atomicLoad(&w_sbox[k]);
+    }
+}
+
+// Big tasks, pass 5, a workgroup per marked task: the merged spatial
+// bins' best split, and the decision.
+@compute @workgroup_size(WG)
+fn big_spatial_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let g = flat_group(wid, nwg);
+    if g >= flags[params.n_tasks] {
+        return;
+    }
+    let c = chunk_of(g);
+    let t = c.x;
+    var d = decisions[t];
+    if c.w != 0u || d.mode != 1u {
+        return;
+    }
+    for (var k = lid; k < 96u; k = k + WG) {
+        atomicStore(&w_enter[k], merged_word(t, k, false, false));
+        atomicStore(&w_exit[k], merged_word(t, 96u + k, false, false));
+    }
+    for (var k = lid; k < 576u; k = k + WG) {
+        atomicStore(&w_sbox[k], merged_word(t, 192u + k, true, k % 6u < 3u));
+    }
+    workgroupBarrier();
+    let sext = d.bmax - d.bmin;
+    spatial_sweep(lid, 1u, sext);
+    if lid == 0u {
+        d.mode = 0u;
+        let dups = spatial_decision(&d, sext);
+        decisions[t] = d;
+        tcount[count_at(0u, t)] = dups;
     }
 }
 

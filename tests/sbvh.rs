@@ -161,6 +161,27 @@ fn gpu_sbvh_equals_cpu_twin() {
     assert!(ctx.budget().peak() <= 512 << 20);
 }
 
+/// A block of 50,000 triangles: its first levels' tasks are big (a
+/// workgroup per chunk of references, bins merged). Deciding the root in
+/// one workgroup ran past lavapipe's cap of 65535 loop iterations an
+/// invocation, which ends loops early without an error, and the GPU tree
+/// differed from the twin.
+#[test]
+fn gpu_sbvh_equals_cpu_twin_on_a_large_block() {
+    let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 256 << 20, ..Default::default() })
+    else {
+        return;
+    };
+    let (mut tris, mut ids) = load("good/dragon_vrip_res2.ply.gz");
+    tris.truncate(50_000);
+    ids.truncate(50_000);
+    let opt = SbvhOptions::default();
+    let cpu = build_cpu(&tris, &ids, &opt);
+    let gpu = mlbvh::builder::sbvh::build_gpu(&ctx, &tris, &ids, &opt).unwrap();
+    bvh::validate(&gpu.nodes, &gpu.tris, Some(&ids)).unwrap();
+    assert!(gpu == cpu, "GPU tree differs from the CPU twin");
+}
+
 /// A block too large for the adapter's bindings is a typed error, not a
 /// wgpu validation failure.
 #[test]

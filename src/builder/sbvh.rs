@@ -516,6 +516,21 @@ const SCRATCH_BYTES: u64 = 4096;
 /// any block size.
 const SCAN_BYTES_PER_TRIANGLE: u64 = 4;
 
+/// Tasks of more references than this are decided a workgroup per chunk
+/// of this many references, their bins merged (`CHUNK` in `sbvh.wgsl`).
+///
+/// The chunks' partial records (`PART_WORDS` = 780 words each) follow the
+/// level's totals in the counts buffer, and always fit its `4 (r + 1)`
+/// words: with `b` big tasks of `S` references in all, the level has
+/// fewer than `2 S / 1024` chunks (each task's `⌈c / 1024⌉ < 2c / 1024`)
+/// and at most `n_refs − S + b` tasks (each holds a reference), so the
+/// sections' `4 (n_tasks + 1)` words plus `780 × 2 S / 1024 ≈ 1.52 S`
+/// stay under `4 (n_refs + 1) ≤ 4 (r + 1)`.
+///
+/// It also bounds the loop iterations of one invocation, which lavapipe
+/// caps (see `sbvh.wgsl`).
+const BIG_TASK_REFS: u64 = 1024;
+
 /// Sections of the counts buffer (`tcount` in `sbvh.wgsl`) before the
 /// level's totals: per task duplicates, references out, leaf references and
 /// splits, each `n_tasks + 1` words (a task's count, then the scanned total).
@@ -797,7 +812,22 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         // Levels of small tasks (under 256 references on average) use
         // workgroups one subgroup wide; the result is the same.
         let decide = if n_refs < 256 * n_tasks { narrow } else { sbvh::DECIDE };
+        ctx.dispatch(&mut enc, &k, sbvh::PLAN, &b, per_task)?;
+        scan::record_at(ctx, &mut enc, &flags, 0, n_tasks + 1, &mut keep)?;
         ctx.dispatch(&mut enc, &k, decide, &b, n_tasks as u32)?;
+        if n_refs > BIG_TASK_REFS {
+            // Big tasks' chunks: fewer than 2 × their references / CHUNK.
+            let chunks = GpuContext::groups(2 * n_refs, BIG_TASK_REFS);
+            for pass in [
+                sbvh::BIG_BOUNDS,
+                sbvh::BIG_OBJECT_BINS,
+                sbvh::BIG_OBJECT_SPLIT,
+                sbvh::BIG_SPATIAL_BINS,
+                sbvh::BIG_SPATIAL_SPLIT,
+            ] {
+                ctx.dispatch(&mut enc, &k, pass, &b, chunks)?;
+            }
+        }
         scan::record_at(ctx, &mut enc, &tcount, count_section(0, n_tasks), n_tasks + 1, &mut keep)?;
         ctx.dispatch(&mut enc, &k, sbvh::CHOOSE, &b, per_task)?;
         ctx.dispatch(&mut enc, &k, sbvh::MARK, &b, per_ref)?;
@@ -834,6 +864,24 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The WGSL constant `name` of the SBVH shader, a u32 literal.
+    fn wgsl_u32(name: &str) -> u32 {
+        let m = naga::front::wgsl::parse_str(&crate::gpu::shaders::SBVH.source()).unwrap();
+        let c = m.constants.iter().find(|(_, c)| c.name.as_deref() == Some(name)).unwrap().1;
+        match m.global_expressions[c.init] {
+            naga::Expression::Literal(naga::Literal::U32(v)) => v,
+            ref e => panic!("{name} is {e:?}"),
+        }
+    }
+
+    #[test]
+    fn the_shader_chunks_big_tasks_as_the_host_sizes_them() {
+        assert_eq!(wgsl_u32("CHUNK") as u64, BIG_TASK_REFS);
+        // 12 box words and the larger (spatial) bins: 3 × 32 enter, exit
+        // and 6 box words a bin.
+        assert_eq!(wgsl_u32("PART_WORDS"), 12 + 3 * 32 * (2 + 6));
+    }
 
     #[test]
     fn options_are_checked_by_range_and_bins_only_for_the_gpu() {

@@ -101,9 +101,15 @@ shaders! {
     /// Stage 5: one block's SBVH, a tree level per round of passes.
     sbvh: SBVH [U, R, W, W, W, W, W, W, W] {
         INIT_REFS = "init_refs",
+        PLAN = "plan",
         DECIDE = "decide",
         DECIDE_8 = "decide" @ 8,
         DECIDE_32 = "decide" @ 32,
+        BIG_BOUNDS = "big_bounds",
+        BIG_OBJECT_BINS = "big_object_bins",
+        BIG_OBJECT_SPLIT = "big_object_split",
+        BIG_SPATIAL_BINS = "big_spatial_bins",
+        BIG_SPATIAL_SPLIT = "big_spatial_split",
         CHOOSE = "choose",
         MARK = "mark",
         FINALIZE = "finalize",
