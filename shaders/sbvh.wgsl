@@ -324,18 +324,26 @@ fn part_at(g: u32) -> u32 {
     return totals_at() + 4u + g * PART_WORDS;
 }
 
-fn clear_bins(lid: u32) {
+// Empty object bins and boxes.
+fn clear_object_bins(lid: u32) {
     for (var k = lid; k < 576u; k = k + WG) {
         init_box(k / 6u, k % 6u);
-        atomicStore(&w_sbox[k], select(0u, EMPTY_MIN, k % 6u < 3u));
     }
     for (var k = lid; k < 96u; k = k + WG) {
         atomicStore(&w_cnt[k], 0u);
-        atomicStore(&w_enter[k], 0u);
-        atomicStore(&w_exit[k], 0u);
     }
     for (var k = lid; k < 12u; k = k + WG) {
         atomicStore(&w_box[k], select(0u, EMPTY_MIN, k % 6u < 3u));
+    }
+}
+
+fn clear_spatial_bins(lid: u32) {
+    for (var k = lid; k < 576u; k = k + WG) {
+        atomicStore(&w_sbox[k], select(0u, EMPTY_MIN, k % 6u < 3u));
+    }
+    for (var k = lid; k < 96u; k = k + WG) {
+        atomicStore(&w_enter[k], 0u);
+        atomicStore(&w_exit[k], 0u);
     }
 }
 
@@ -439,6 +447,37 @@ fn object_sweep(lid: u32, count: u32, live: vec3<bool>) {
     workgroupBarrier();
 }
 
+// How many of the sbins - 1 planes lie at or below x, and below x, as
+// builder::sbvh::bin_range: the planes are non-decreasing, so a binary
+// search over them counts exactly what a loop over all would.
+fn planes_at_or_below(lo: f32, ext: f32, x: f32) -> u32 {
+    var a = 0u;
+    var b = params.sbins - 1u;
+    while a < b {
+        let m = (a + b) / 2u;
+        if plane(lo, ext, m) <= x {
+            a = m + 1u;
+        } else {
+            b = m;
+        }
+    }
+    return a;
+}
+
+fn planes_below(lo: f32, ext: f32, x: f32) -> u32 {
+    var a = 0u;
+    var b = params.sbins - 1u;
+    while a < b {
+        let m = (a + b) / 2u;
+        if plane(lo, ext, m) < x {
+            a = m + 1u;
+        } else {
+            b = m;
+        }
+    }
+    return a;
+}
+
 // Spatial bins of refs first..end over the node box nb_lo + sext.
 fn bin_spatial(first: u32, end: u32, lid: u32, nb_lo: vec3<f32>, sext: vec3<f32>) {
     let sb = params.sbins;
@@ -448,14 +487,8 @@ fn bin_spatial(first: u32, end: u32, lid: u32, nb_lo: vec3<f32>, sext: vec3<f32>
             if !(sext[a] > 0.0) {
                 continue;
             }
-            var fb = 0u;
-            var lb = 0u;
-            for (var k = 0u; k + 1u < sb; k = k + 1u) {
-                let p = plane(nb_lo[a], sext[a], k);
-                fb = fb + select(0u, 1u, p <= r.min[a]);
-                lb = lb + select(0u, 1u, p < r.max[a]);
-            }
-            lb = max(lb, fb);
+            let fb = planes_at_or_below(nb_lo[a], sext[a], r.min[a]);
+            let lb = max(planes_below(nb_lo[a], sext[a], r.max[a]), fb);
             atomicAdd(&w_enter[a * MAXB + fb], 1u);
             atomicAdd(&w_exit[a * MAXB + lb], 1u);
             var rlo = r.min;
@@ -583,7 +616,22 @@ fn decide(
     }
     let first = params.ref_in + task.start;
     let end = first + task.count;
-    clear_bins(lid);
+    if task.count == 1u {
+        // A leaf: no split has two sides. The decision the bins would
+        // give: the ref's box, its centroid, no split.
+        if lid == 0u {
+            let r = refs[first];
+            var d: Decision;
+            d.bmin = r.min;
+            d.bmax = r.max;
+            d.count = 1u;
+            d.cmin = (r.min + r.max) * 0.5;
+            decisions[t] = d;
+            tcount[count_at(0u, t)] = 0u;
+        }
+        return;
+    }
+    clear_object_bins(lid);
     workgroupBarrier();
     bin_bounds(first, end, lid);
     workgroupBarrier();
@@ -597,6 +645,10 @@ fn decide(
     object_sweep(lid, task.count, live);
     let do_spatial = workgroupUniformLoad(&w_spatial);
     let sext = b[1] - b[0];
+    if do_spatial == 1u {
+        clear_spatial_bins(lid);
+    }
+    workgroupBarrier();
     if do_spatial == 1u {
         bin_spatial(first, end, lid, b[0], sext);
     }
@@ -696,7 +748,7 @@ fn big_object_bins(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
         return;
     }
     let c = chunk_of(g);
-    clear_bins(lid);
+    clear_object_bins(lid);
     workgroupBarrier();
     merge_box(c.x, lid);
     workgroupBarrier();
@@ -759,7 +811,7 @@ fn big_spatial_bins(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     if d.mode != 1u {
         return;
     }
-    clear_bins(lid);
+    clear_spatial_bins(lid);
     workgroupBarrier();
     bin_spatial(c.y, c.z, lid, d.bmin, d.bmax - d.bmin);
     workgroupBarrier();
