@@ -122,7 +122,9 @@ pub struct Build {
     pub backend: &'static str,
     pub adapter: String,
     pub seconds: BuildSeconds,
-    /// Time the write thread saved: `sbvh + write - sbvh_and_write_wall`.
+    /// Time saved by building blocks at once (the CPU backend: one per
+    /// core) and writing on a thread of its own:
+    /// `sbvh + write - sbvh_and_write_wall`, `sbvh` summed over the blocks.
     pub write_overlap_seconds: f64,
 }
 
@@ -149,7 +151,8 @@ impl Report for Build {
         format!(
             "{}: {} triangles in {} blocks, {} references ({:.3}x), {} nodes, SAH {:.2}, {}\n\
              seconds: load {:.2}, blocking {:.2}, distribute {:.2}, sbvh {:.2}, write {:.2} \
-             (on its own thread: sbvh+write took {:.2} wall, {:.2} s hidden), top {:.3}, total {:.2}",
+             (summed over blocks built at once, and the writer's thread: {:.2} wall, {:.2} s saved), \
+             top {:.3}, total {:.2}",
             self.output.display(),
             self.triangles,
             self.blocks,

@@ -1,7 +1,8 @@
 //! The whole build (paper Algorithm 2): blocking, the blocks' triangles
 //! distributed, one SBVH per block streamed to the file by a writer thread
-//! while the next block builds, the top-level LBVH over the block roots,
-//! and the atomic commit.
+//! while later blocks build (on the CPU backend, one block per core at
+//! once), the top-level tree over the block roots ([`top`]), and the
+//! atomic commit.
 
 use super::sbvh::{self, SbvhOptions};
 use super::{BlockOptions, block_scene_with, distribute, top};
@@ -38,10 +39,11 @@ pub struct BuildReport {
     pub seconds: BuildSeconds,
 }
 
-/// Seconds per phase. `write` runs on its own thread, overlapping `sbvh`;
-/// `build_write` is the wall time of the two together, so
-/// `sbvh + write - build_write` is the time the overlap saved. `total` is
-/// wall time.
+/// Seconds per phase. `sbvh` is the blocks' build times summed (on the
+/// CPU backend blocks build on every core at once, so it can pass the wall
+/// time); `write` runs on its own thread, overlapping `sbvh`;
+/// `build_write` is the wall time of the two together. `total` is wall
+/// time.
 #[derive(Clone, Copy, Debug, Default)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize))]
 pub struct BuildSeconds {

@@ -966,8 +966,13 @@ fn split_box(v: &[Vec3; 3], b: Aabb, axis: usize, p: f32) -> (Aabb, Aabb) {
             let (mut xl, mut xh) = (x - e, x + e);
             xl[axis] = p;
             xh[axis] = p;
-            l = l.grow(xl).grow(xh);
-            r = r.grow(xl).grow(xh);
+            // `xl <= xh` lane by lane (or NaN in both, or NaN in one where
+            // the other is infinite, which the NaN-ignoring min and max
+            // skip alike), so growing by both moves the minimum only by
+            // `xl` and the maximum only by `xh`: the same box in half the
+            // work.
+            l = Aabb { min: l.min.min(xl), max: l.max.max(xh) };
+            r = Aabb { min: r.min.min(xl), max: r.max.max(xh) };
         }
     }
     let mut l = l.intersection(b);
