@@ -478,6 +478,20 @@ fn planes_below(lo: f32, ext: f32, x: f32) -> u32 {
     return a;
 }
 
+// A node's extent kept on its longest axis only (the first of equals),
+// the others 0 so they are neither binned nor swept: spatial splits are
+// tried on that axis alone, as `spatial_split` in builder/sbvh.rs does.
+fn longest_only(e: vec3<f32>) -> vec3<f32> {
+    let m = max(e.x, max(e.y, e.z));
+    if e.x == m {
+        return vec3<f32>(e.x, 0.0, 0.0);
+    }
+    if e.y == m {
+        return vec3<f32>(0.0, e.y, 0.0);
+    }
+    return vec3<f32>(0.0, 0.0, e.z);
+}
+
 // Spatial bins of refs first..end over the node box nb_lo + sext.
 fn bin_spatial(first: u32, end: u32, lid: u32, nb_lo: vec3<f32>, sext: vec3<f32>) {
     let sb = params.sbins;
@@ -644,7 +658,7 @@ fn decide(
     workgroupBarrier();
     object_sweep(lid, task.count, live);
     let do_spatial = workgroupUniformLoad(&w_spatial);
-    let sext = b[1] - b[0];
+    let sext = longest_only(b[1] - b[0]);
     if do_spatial == 1u {
         clear_spatial_bins(lid);
     }
@@ -813,7 +827,7 @@ fn big_spatial_bins(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgrou
     }
     clear_spatial_bins(lid);
     workgroupBarrier();
-    bin_spatial(c.y, c.z, lid, d.bmin, d.bmax - d.bmin);
+    bin_spatial(c.y, c.z, lid, d.bmin, longest_only(d.bmax - d.bmin));
     workgroupBarrier();
     let base = part_at(g) + 12u;
     for (var k = lid; k < 96u; k = k + WG) {
@@ -847,7 +861,7 @@ fn big_spatial_split(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgro
         atomicStore(&w_sbox[k], merged_word(t, 192u + k, true, k % 6u < 3u));
     }
     workgroupBarrier();
-    let sext = d.bmax - d.bmin;
+    let sext = longest_only(d.bmax - d.bmin);
     spatial_sweep(lid, 1u, sext);
     if lid == 0u {
         d.mode = 0u;

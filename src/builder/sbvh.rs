@@ -1,7 +1,8 @@
 //! Stage 5 (paper §2.3; Stich, Friedrich, Dietrich 2009): one block's SBVH,
-//! the CPU twin. Binned SAH over centroid bounds (object splits) and over
-//! node bounds with triangles clipped to the bin planes (spatial splits,
-//! chopped boxes from the actual triangle), the SBVH overlap test (a
+//! the CPU twin. Binned SAH over centroid bounds (object splits, every
+//! axis) and over node bounds on the node's longest axis with triangles
+//! clipped to the bin planes (spatial splits, chopped boxes from the
+//! actual triangle), the SBVH overlap test (a
 //! spatial split is tried only when the best object split's children
 //! overlap by more than α × the root's area), reference unsplitting, and a
 //! duplication budget (at most `split_budget` × the block's triangles in
@@ -716,8 +717,15 @@ impl Ctx<'_> {
     /// Best binned spatial split over the node bounds `nb`.
     fn spatial_split(&self, r: &[Ref], nb: Aabb) -> Option<Split> {
         let bins = self.sbins;
+        // Only the node's longest axis (the first of equals), if it has
+        // extent: on the bench's scans and building, a third of the
+        // spatial binning's work for SAH within 0.3% (dragon x5 at 64 MiB
+        // 25.069 -> 25.154; architecture 64.690 -> 64.629 at 64 MiB and
+        // 71.306 -> 71.294 at 4 MiB).
+        let e = nb.max - nb.min;
+        let longest = (0..3).find(|&a| e[a] == e.max_element()).unwrap_or(0);
         let live: [bool; 3] = std::array::from_fn(|a| {
-            (nb.max[a] - nb.min[a]).partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater)
+            a == longest && e[a].partial_cmp(&0.0) == Some(std::cmp::Ordering::Greater)
         });
         if !live.iter().any(|&l| l) {
             return None;
