@@ -16,6 +16,13 @@
 //! Equal codes cannot be cut by any prefix: a cell at level 63 still over
 //! budget is split into equal runs by count (`forced_splits`).
 //!
+//! **Large triangles apart.** Keys with [`morton::LARGE_BIT`] (a triangle
+//! spanning a quarter of the scene on some axis) sort last; the sorted
+//! keys are cut there first and each part is blocked on its own, so no
+//! block holds both kinds and merging never crosses the cut. The prefix
+//! lengths within a part are those of the 63-bit codes (the shared top bit
+//! cancels), so GPU and CPU twin run unchanged on each part.
+//!
 //! **Merging.** Blocks at a global level come out uneven (sparse regions
 //! give tiny cells), which would cost one I/O transfer each. So, top down,
 //! a Morton cell of any coarser level that fits the budget becomes one
@@ -44,6 +51,7 @@
 //! is an upper bound: the build charges what it really allocates to the
 //! same budget and fails, rather than overrun it.
 
+use super::morton;
 use super::sbvh::{self, SbvhOptions};
 use crate::error::Result;
 use crate::gpu::shaders::{self, blocks};
@@ -127,6 +135,9 @@ pub struct Blocking {
     pub blocks_at_level: u64,
     /// Cells of equal codes split by count because they exceeded the budget.
     pub forced_splits: u64,
+    /// Large triangles ([`morton::LARGE_BIT`]): the last `large` in sorted
+    /// order, blocked apart from the others.
+    pub large: u64,
     pub blocks: Vec<Block>,
 }
 
@@ -312,22 +323,43 @@ fn fits(n: u64, boundaries: &[Boundary], level: u32, cap: u64) -> bool {
 }
 
 /// CPU twin of the stage: cuts the sorted `keys` into blocks of at most
-/// `cap` triangles.
+/// `cap` triangles, the large triangles apart.
 pub fn cpu(keys: &[u64], cap: u64) -> Result<Blocking> {
-    plan(keys.len() as u64, &mut CpuBoundaries(keys), cap)
+    plan_apart(keys, &mut |part| plan(part.len() as u64, &mut CpuBoundaries(part), cap))
 }
 
 /// GPU stage: the same blocking, its levels and boundaries from
 /// `shaders/blocks.wgsl`.
 pub fn gpu(ctx: &GpuContext, keys: &[u64], cap: u64) -> Result<Blocking> {
-    plan(keys.len() as u64, &mut GpuBoundaries { ctx, keys }, cap)
+    plan_apart(keys, &mut |part| plan(part.len() as u64, &mut GpuBoundaries { ctx, keys: part }, cap))
+}
+
+/// Blocks the small triangles' keys and the large ones' (module doc) with
+/// `plan_part` each, the large ones' blocks after the others. The level
+/// reported is the finer of the two.
+fn plan_apart(keys: &[u64], plan_part: &mut dyn FnMut(&[u64]) -> Result<Blocking>) -> Result<Blocking> {
+    let split = keys.partition_point(|&k| k & morton::LARGE_BIT == 0);
+    let small = plan_part(&keys[..split])?;
+    if split == keys.len() {
+        return Ok(small);
+    }
+    let large = plan_part(&keys[split..])?;
+    let mut blocks = small.blocks;
+    blocks.extend(large.blocks.iter().map(|b| Block { start: b.start + split as u64, len: b.len }));
+    Ok(Blocking {
+        level: small.level.max(large.level),
+        blocks_at_level: small.blocks_at_level + large.blocks_at_level,
+        forced_splits: small.forced_splits + large.forced_splits,
+        large: (keys.len() - split) as u64,
+        blocks,
+    })
 }
 
 /// Cuts `n` sorted triangles into blocks of at most `cap` triangles.
 pub fn plan(n: u64, src: &mut dyn BoundarySource, cap: u64) -> Result<Blocking> {
     let cap = cap.max(1);
     if n == 0 {
-        return Ok(Blocking { level: 0, blocks_at_level: 0, forced_splits: 0, blocks: Vec::new() });
+        return Ok(Blocking { level: 0, blocks_at_level: 0, forced_splits: 0, large: 0, blocks: Vec::new() });
     }
     let hist = src.histogram()?;
     let below = |h: u32| hist[..h as usize].iter().sum::<u64>();
@@ -359,7 +391,7 @@ pub fn plan(n: u64, src: &mut dyn BoundarySource, cap: u64) -> Result<Blocking> 
     let mut cells = Vec::new();
     let mut forced = 0;
     cut(&starts, &prefix, 0, starts.len() - 1, cap, &mut cells, &mut forced);
-    Ok(Blocking { level, blocks_at_level, forced_splits: forced, blocks: merge_small(cells, cap) })
+    Ok(Blocking { level, blocks_at_level, forced_splits: forced, large: 0, blocks: merge_small(cells, cap) })
 }
 
 /// Top-down: the cell over fine blocks a..b becomes one block if it fits,

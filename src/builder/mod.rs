@@ -9,7 +9,8 @@
 //!
 //! [`block_scene`] runs them on the chosen [`Device`] and returns the
 //! [`Blocked`] scene: triangle ids in Morton order cut into blocks sized
-//! for the device's budget ([`Device::budget`]). On the GPU every buffer
+//! for the device's budget ([`Device::budget`]), the triangles that span a
+//! quarter of the scene last and in blocks of their own. On the GPU every buffer
 //! stays within that budget: scenes whose keys exceed one binding or the
 //! budget are sorted in segments on the GPU and merged on the host.
 
@@ -56,7 +57,8 @@ pub struct StageSeconds {
 pub struct Blocked {
     /// Centroid bounds.
     pub bounds: Aabb,
-    /// Morton codes in sorted order.
+    /// Sort keys in sorted order: Morton codes, with
+    /// [`morton::LARGE_BIT`] on the large triangles (sorted last).
     pub keys: Vec<u64>,
     /// Triangle ids in sorted order; block `b` is `ids[b.start..][..b.len]`.
     pub ids: Vec<u32>,

@@ -15,6 +15,23 @@
 //! `pre` is 0.5 when an axis's extent overflows f32, so the difference
 //! cannot overflow; a flat axis gets `scale = 0`. Written as `(a - b) * s`,
 //! the expression leaves no room for an FMA contraction to change bits.
+//!
+//! **Large triangles: key bit 63.** A triangle whose box, clamped to the
+//! centroid bounds and quantised the same way, spans at least
+//! [`LARGE_CELLS`] cells (a quarter of the grid) on some axis gets the free
+//! top bit set ([`LARGE_BIT`]): it sorts after every other triangle, in
+//! Morton order among the large ones, and the blocking cuts there
+//! ([`super::blocks`]), so no such triangle stretches a block of small
+//! ones over a quarter of the scene. The SAH top level then places the
+//! large triangles' blocks near its root. Measured on
+//! `architecture:1000000` (CPU backend, SAH against obvhs `medium_build()`;
+//! README, "Top level"): without the flag 1.075× at 4 MiB and 0.975× at
+//! 64 MiB; with it 1.011× and 0.940× (180 triangles, the plaza's and the
+//! roof's fans, in a block of their own). A quarter is the measured best:
+//! at a half the flag takes 152 triangles (1.022×, 0.950×); at an eighth
+//! it takes the 60k walls and slabs that span a floor, which then form
+//! blocks spanning the building among themselves (1.117×, 1.013×). Scans
+//! have no such triangle (5 dragons: none flagged, SAH unchanged).
 
 use super::GpuPlan;
 use super::bounds::centroid;
@@ -32,19 +49,27 @@ use std::time::Instant;
 pub const AXIS_BITS: u32 = 21;
 /// Bits of a code.
 pub const CODE_BITS: u32 = 3 * AXIS_BITS;
+/// The key bit that marks a large triangle (above the code's bits).
+pub const LARGE_BIT: u64 = 1 << CODE_BITS;
+/// A triangle whose quantised box spans at least this many cells on some
+/// axis (a quarter of the grid) is large.
+pub const LARGE_CELLS: u32 = 1 << (AXIS_BITS - 2);
 
 /// Maps centroids to integer grid coordinates in the scene bounds.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Quantizer {
     pub pre: f32,
     pub lo: Vec3,
+    /// The bounds' maximum times `pre`: triangle boxes are clamped to
+    /// `lo..=hi` before they are quantised, so their extent stays finite.
+    pub hi: Vec3,
     pub scale: Vec3,
 }
 
 impl Quantizer {
     pub fn new(b: &Aabb) -> Quantizer {
         if b.is_empty() {
-            return Quantizer { pre: 1.0, lo: Vec3::ZERO, scale: Vec3::ZERO };
+            return Quantizer { pre: 1.0, lo: Vec3::ZERO, hi: Vec3::ZERO, scale: Vec3::ZERO };
         }
         let ext = |i: usize| b.max[i] as f64 - b.min[i] as f64;
         let pre = if (0..3).any(|i| ext(i) > f32::MAX as f64) { 0.5f32 } else { 1.0 };
@@ -54,7 +79,7 @@ impl Quantizer {
             let e = (b.max[i] * pre) as f64 - lo[i] as f64;
             if e > 0.0 { (cells / e).min(f32::MAX as f64) as f32 } else { 0.0 }
         }));
-        Quantizer { pre, lo, scale }
+        Quantizer { pre, lo, hi: b.max * pre, scale }
     }
 
     pub fn quantise(&self, c: Vec3) -> [u32; 3] {
@@ -67,6 +92,27 @@ impl Quantizer {
     pub fn code(&self, c: Vec3) -> u64 {
         let [x, y, z] = self.quantise(c);
         (spread(x) << 2) | (spread(y) << 1) | spread(z)
+    }
+
+    /// Whether `t` is large (module doc): its box, each corner clamped to
+    /// the bounds and flushed as [`centroid`] flushes, spans at least
+    /// [`LARGE_CELLS`] cells of the grid on some axis.
+    pub fn is_large(&self, t: &Triangle) -> bool {
+        let (a, b, c) = (t.vertex(0), t.vertex(1), t.vertex(2));
+        let cell = |v: Vec3| {
+            let m = (v * self.pre).clamp(self.lo, self.hi);
+            let m = Vec3::select(m.abs().cmplt(Vec3::splat(f32::MIN_POSITIVE)), Vec3::ZERO, m);
+            let max = ((1u32 << AXIS_BITS) - 1) as f32;
+            ((m - self.lo) * self.scale).to_array().map(|x| x.clamp(0.0, max) as u32)
+        };
+        let (lo, hi) = (cell(a.min(b).min(c)), cell(a.max(b).max(c)));
+        (0..3).any(|i| hi[i] - lo[i] >= LARGE_CELLS)
+    }
+
+    /// The sort key of `t`: its centroid's code, with [`LARGE_BIT`] set
+    /// when it is large.
+    pub fn key(&self, t: &Triangle) -> u64 {
+        self.code(centroid(t)) | if self.is_large(t) { LARGE_BIT } else { 0 }
     }
 }
 
@@ -81,13 +127,14 @@ fn spread(v: u32) -> u64 {
     x
 }
 
-/// CPU twin: (code, id) pairs of every triangle, in input order.
+/// CPU twin: (key, id) pairs of every triangle ([`Quantizer::key`]), in
+/// input order.
 pub fn cpu(source: &dyn TriangleSource, q: &Quantizer) -> Result<(Vec<u64>, Vec<u32>)> {
     let mut keys = Vec::with_capacity(source.len() as usize);
     let mut ids = Vec::with_capacity(source.len() as usize);
     source.for_each_chunk(&mut |chunk| {
         use rayon::prelude::*;
-        keys.par_extend(chunk.triangles.par_iter().map(|t| q.code(centroid(t))));
+        keys.par_extend(chunk.triangles.par_iter().map(|t| q.key(t)));
         ids.extend_from_slice(chunk.ids);
         Ok(())
     })?;
@@ -103,8 +150,9 @@ pub(crate) struct Params {
     pub(crate) _pad: u32,
     pub(crate) lo: [f32; 4],
     pub(crate) scale: [f32; 4],
+    pub(crate) hi: [f32; 4],
 }
-const _: () = assert!(std::mem::size_of::<Params>() == 48);
+const _: () = assert!(std::mem::size_of::<Params>() == 64);
 
 /// Triangles uploaded for [`record`]: `count` of them and their ids.
 pub(crate) struct Uploaded<'a> {
@@ -133,6 +181,7 @@ pub(crate) fn record(
             _pad: 0,
             lo: q.lo.extend(0.0).to_array(),
             scale: q.scale.extend(0.0).to_array(),
+            hi: q.hi.extend(0.0).to_array(),
         },
     )?;
     let b = [&params, src.tris, src.ids, dst.keys, dst.vals];

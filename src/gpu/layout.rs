@@ -152,7 +152,7 @@ layouts! {
 
     // One pass's own, in its shader.
     "Params" in [BOUNDS] => crate::builder::bounds::Params { count, groups, _pad0 = _pad[0], _pad1 = _pad[1] }
-    "Params" in [MORTON] => crate::builder::morton::Params { count, dst_offset, pre, _pad, lo, scale }
+    "Params" in [MORTON] => crate::builder::morton::Params { count, dst_offset, pre, _pad, lo, scale, hi }
     "Params" in [SCAN] => super::scan::Params { n, add_offsets, offset, _pad }
     "Params" in [SORT] => super::sort::Params { n, shift, tiles, _pad }
     "Params" in [BLOCKS] => crate::builder::blocks::Params { n, level, base, _pad }
