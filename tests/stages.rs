@@ -67,6 +67,56 @@ fn stages_match_cpu(ctx: &GpuContext) {
     }
 }
 
+/// Large triangles (key bit 63): the building's plaza and roof fans, and
+/// boxes reaching beyond the centroid bounds by up to f32's range, which
+/// the large test clamps. Morton keys and the whole blocking, large
+/// triangles apart, match the CPU twin.
+#[test]
+fn large_triangles_match_cpu() {
+    let Some(ctx) = common::gpu_with(GpuOptions { budget_bytes: 4 << 20, ..Default::default() }) else {
+        return;
+    };
+    let building = mlbvh::scene::synthetic::Architecture::new(60_000, 2);
+    let mut b = mlbvh::SceneBuilder::new();
+    let soup = Soup::new(20_000, 7);
+    for i in 0..20_000 {
+        let t = soup.triangle(i);
+        b.push_triangle(t).unwrap();
+        // Every 97th triangle again with one vertex far out (even at
+        // ±f32::MAX): large, its centroid clamped or not.
+        if i % 97 == 0 {
+            let far = [1e3f32, 1e30, -f32::MAX, f32::MAX][(i / 97) as usize % 4];
+            let mut v = t.v;
+            v[2][(i % 3) as usize] = far;
+            b.push_triangle(mlbvh::Triangle { v }).unwrap();
+        }
+    }
+    let mixed = b.finish().unwrap();
+    let device = mlbvh::Device::Gpu(Box::new(ctx));
+    let ctx = device.gpu().unwrap();
+    for scene in [&building as &dyn TriangleSource, &mixed] {
+        let b_cpu = bounds::cpu(scene).unwrap();
+        let q = Quantizer::new(&b_cpu);
+        let cpu = morton::cpu(scene, &q).unwrap();
+        let large = cpu.0.iter().filter(|&&k| k & morton::LARGE_BIT != 0).count();
+        assert!(large > 10 && large < scene.len() as usize / 10, "{large} large of {}", scene.len());
+        assert!(morton::gpu(ctx, scene, &q).unwrap() == cpu, "keys differ");
+        let options = mlbvh::builder::BlockOptions::default();
+        let gpu = mlbvh::builder::block_scene(&device, scene, &options).unwrap();
+        let cpu = mlbvh::builder::block_scene(&mlbvh::Device::cpu(4 << 20), scene, &options).unwrap();
+        assert!(gpu.keys == cpu.keys && gpu.ids == cpu.ids);
+        assert_eq!(gpu.blocking, cpu.blocking);
+        assert_eq!(cpu.blocking.large, large as u64);
+        // The large triangles are the last blocks, and only theirs.
+        let first_large = cpu.ids.len() - large;
+        assert!(
+            cpu.blocks()
+                .iter()
+                .all(|b| b.start + b.len <= first_large as u64 || b.start >= first_large as u64)
+        );
+    }
+}
+
 #[test]
 fn sort_matches_cpu() {
     let Some(ctx) = common::gpu() else { return };

@@ -492,6 +492,26 @@ mod tests {
     }
 
     #[test]
+    fn large_triangles_are_blocked_apart() {
+        // Keys 0..90 and, large, 10 keys between them in code order: the
+        // ten form a block of their own, last, though all 100 fit one.
+        let mut keys: Vec<u64> = (0..90).collect();
+        keys.extend((0..10u64).map(|i| morton::LARGE_BIT | (i * 9)));
+        let b = cpu(&keys, 1000).unwrap();
+        assert_eq!(b.blocks, vec![Block { start: 0, len: 90 }, Block { start: 90, len: 10 }]);
+        assert_eq!(b.large, 10);
+        // Each part cut by its own prefixes, at most `cap` a block.
+        let b = cpu(&keys, 8).unwrap();
+        assert!(b.blocks.iter().all(|x| x.len <= 8 && (x.start + x.len <= 90 || x.start >= 90)));
+        assert_eq!(b.blocks.iter().map(|x| x.len).sum::<u64>(), 100);
+        // All large: one part, as without the flag.
+        let all: Vec<u64> = keys[90..].to_vec();
+        let unflagged: Vec<u64> = all.iter().map(|k| k & !morton::LARGE_BIT).collect();
+        assert_eq!(cpu(&all, 3).unwrap().blocks, cpu(&unflagged, 3).unwrap().blocks);
+        assert_eq!(cpu(&unflagged, 3).unwrap().large, 0);
+    }
+
+    #[test]
     fn small_cells_merge_within_capacity() {
         // One dense cell and many single far keys: the singles merge.
         let mut keys: Vec<u64> = (0..90).collect();

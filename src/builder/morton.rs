@@ -282,6 +282,24 @@ mod tests {
     }
 
     #[test]
+    fn large_means_a_quarter_of_the_grid_on_some_axis() {
+        let q = Quantizer::new(&Aabb { min: Vec3::ZERO, max: Vec3::new(1.0, 4.0, 1.0) });
+        let tri = |a: [f32; 3], b: [f32; 3], c: [f32; 3]| Triangle { v: [a, b, c] };
+        // A quarter of x, of y (4 long), a bit less; far outside, clamped.
+        assert!(q.is_large(&tri([0.0; 3], [0.25, 0.0, 0.0], [0.0; 3])));
+        assert!(q.is_large(&tri([0.0, 1.0, 0.0], [0.0, 2.0, 0.0], [0.0; 3])));
+        assert!(!q.is_large(&tri([0.0; 3], [0.2499, 0.0, 0.0], [0.0, 0.9, 0.2499])));
+        assert!(!q.is_large(&tri([-1e30, 0.0, 0.0], [-0.1, 0.0, 0.0], [-1.0, 0.0, 0.0])));
+        assert!(q.is_large(&tri([f32::MAX, 0.0, 0.0], [0.5, 0.0, 0.0], [0.5, 0.1, 0.0])));
+        let t = tri([0.0; 3], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]);
+        assert_eq!(q.key(&t), q.code(centroid(&t)) | LARGE_BIT);
+        assert_eq!(LARGE_BIT, 1 << 63);
+        // The shader's copy of the threshold.
+        let wgsl = include_str!("../../shaders/morton.wgsl");
+        assert!(wgsl.contains(&format!("const LARGE_CELLS: u32 = {LARGE_CELLS}u;")));
+    }
+
+    #[test]
     fn overflowing_extent_uses_half_scale() {
         let b = Aabb { min: Vec3::splat(-3e38), max: Vec3::splat(3e38) };
         let q = Quantizer::new(&b);
