@@ -111,6 +111,16 @@ impl Quantizer {
 
     /// The sort key of `t`: its centroid's code, with [`LARGE_BIT`] set
     /// when it is large.
+    ///
+    /// ```
+    /// use mlbvh::builder::morton::{LARGE_BIT, Quantizer};
+    /// use mlbvh::{Triangle, bvh::Aabb}; use glam::Vec3;
+    /// let q = Quantizer::new(&Aabb { min: Vec3::ZERO, max: Vec3::splat(10.0) });
+    /// let small = Triangle { v: [[1.0, 1.0, 1.0], [1.5, 1.0, 1.0], [1.0, 1.5, 1.0]] };
+    /// let long = Triangle { v: [[1.0, 1.0, 1.0], [9.0, 1.0, 1.0], [1.0, 1.5, 1.0]] };
+    /// assert_eq!(q.key(&small) & LARGE_BIT, 0);
+    /// assert_eq!(q.key(&long) & LARGE_BIT, LARGE_BIT);
+    /// ```
     pub fn key(&self, t: &Triangle) -> u64 {
         self.code(centroid(t)) | if self.is_large(t) { LARGE_BIT } else { 0 }
     }
