@@ -325,24 +325,37 @@ fn fits(n: u64, boundaries: &[Boundary], level: u32, cap: u64) -> bool {
 /// CPU twin of the stage: cuts the sorted `keys` into blocks of at most
 /// `cap` triangles, the large triangles apart.
 pub fn cpu(keys: &[u64], cap: u64) -> Result<Blocking> {
-    plan_apart(keys, &mut |part| plan(part.len() as u64, &mut CpuBoundaries(part), cap))
+    plan_apart(keys, cap, &mut |part| plan(part.len() as u64, &mut CpuBoundaries(part), cap))
 }
 
 /// GPU stage: the same blocking, its levels and boundaries from
 /// `shaders/blocks.wgsl`.
 pub fn gpu(ctx: &GpuContext, keys: &[u64], cap: u64) -> Result<Blocking> {
-    plan_apart(keys, &mut |part| plan(part.len() as u64, &mut GpuBoundaries { ctx, keys: part }, cap))
+    plan_apart(keys, cap, &mut |part| plan(part.len() as u64, &mut GpuBoundaries { ctx, keys: part }, cap))
 }
 
 /// Blocks the small triangles' keys and the large ones' (module doc) with
 /// `plan_part` each, the large ones' blocks after the others. The level
-/// reported is the finer of the two.
-fn plan_apart(keys: &[u64], plan_part: &mut dyn FnMut(&[u64]) -> Result<Blocking>) -> Result<Blocking> {
+/// reported is the finer of the two. A scene that fits one block stays
+/// one: apart, the large triangles would only add a block over the whole
+/// scene (`architecture:60000` at 64 MiB: SAH 34.76 in one block, 36.18
+/// in two).
+fn plan_apart(
+    keys: &[u64],
+    cap: u64,
+    plan_part: &mut dyn FnMut(&[u64]) -> Result<Blocking>,
+) -> Result<Blocking> {
     let split = keys.partition_point(|&k| k & morton::LARGE_BIT == 0);
-    let small = plan_part(&keys[..split])?;
     if split == keys.len() {
-        return Ok(small);
+        return plan_part(keys);
     }
+    if keys.len() as u64 <= cap.max(1) {
+        // What `plan` gives a scene that fits, without running the passes
+        // over keys whose flag differs (their 63-bit prefixes are not).
+        let blocks = vec![Block { start: 0, len: keys.len() as u64 }];
+        return Ok(Blocking { level: 0, blocks_at_level: 1, forced_splits: 0, large: 0, blocks });
+    }
+    let small = plan_part(&keys[..split])?;
     let large = plan_part(&keys[split..])?;
     let mut blocks = small.blocks;
     blocks.extend(large.blocks.iter().map(|b| Block { start: b.start + split as u64, len: b.len }));
@@ -494,12 +507,15 @@ mod tests {
     #[test]
     fn large_triangles_are_blocked_apart() {
         // Keys 0..90 and, large, 10 keys between them in code order: the
-        // ten form a block of their own, last, though all 100 fit one.
+        // ten form a block of their own, last, when all 100 do not fit one.
         let mut keys: Vec<u64> = (0..90).collect();
         keys.extend((0..10u64).map(|i| morton::LARGE_BIT | (i * 9)));
-        let b = cpu(&keys, 1000).unwrap();
+        let b = cpu(&keys, 99).unwrap();
         assert_eq!(b.blocks, vec![Block { start: 0, len: 90 }, Block { start: 90, len: 10 }]);
         assert_eq!(b.large, 10);
+        // A scene that fits one block stays one.
+        let b = cpu(&keys, 100).unwrap();
+        assert_eq!((b.blocks, b.large), (vec![Block { start: 0, len: 100 }], 0));
         // Each part cut by its own prefixes, at most `cap` a block.
         let b = cpu(&keys, 8).unwrap();
         assert!(b.blocks.iter().all(|x| x.len <= 8 && (x.start + x.len <= 90 || x.start >= 90)));
