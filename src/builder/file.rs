@@ -138,11 +138,12 @@ pub fn build_file(
         for _ in 0..workers {
             let (queue, slots, done_tx) = (&queue, &slots, done_tx.clone());
             scope.spawn(move || {
+                let mut ws = sbvh::Workspace::default();
                 while let Some(b) = queue.claim() {
                     let (tris, ids) =
                         std::mem::take(&mut *slots[b].lock().unwrap_or_else(|e| e.into_inner()));
                     let tb = Instant::now();
-                    let tree = sbvh::build(device, &tris, &ids, o);
+                    let tree = sbvh::build_in(&mut ws, device, &tris, &ids, o);
                     drop((tris, ids));
                     if done_tx.send((b, tree, tb.elapsed().as_secs_f64())).is_err() {
                         break;

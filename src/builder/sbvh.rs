@@ -155,10 +155,30 @@ impl Area {
 
 /// Builds the SBVH of one block on `device`: [`build_gpu`] or [`build_cpu`].
 pub fn build(device: &Device, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> Result<BlockTree> {
+    build_in(&mut Workspace::default(), device, tris, ids, opt)
+}
+
+/// The CPU build's reference buffers, kept from one block to the next by
+/// a caller that builds many ([`build_in`]): fresh buffers of a block's
+/// size are fresh pages, which the kernel faults in and zeroes each time.
+#[derive(Debug, Default)]
+pub struct Workspace {
+    refs: Vec<Ref>,
+    next: Vec<Ref>,
+}
+
+/// [`build`], reusing `ws`'s buffers on the CPU.
+pub fn build_in(
+    ws: &mut Workspace,
+    device: &Device,
+    tris: &[Triangle],
+    ids: &[u32],
+    opt: &SbvhOptions,
+) -> Result<BlockTree> {
     opt.check(device.gpu().is_some())?;
     match device {
         Device::Gpu(ctx) => build_gpu(ctx, tris, ids, opt),
-        Device::Cpu { .. } => Ok(build_cpu(tris, ids, opt)),
+        Device::Cpu { .. } => Ok(build_cpu_in(ws, tris, ids, opt)),
     }
 }
 
@@ -179,18 +199,25 @@ pub fn build(device: &Device, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions)
 /// with the same decisions. The tree is then laid out breadth first, the
 /// order the level loop (and the GPU) emits nodes and leaves in.
 pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree {
+    build_cpu_in(&mut Workspace::default(), tris, ids, opt)
+}
+
+/// [`build_cpu`] in `ws`'s buffers.
+fn build_cpu_in(ws: &mut Workspace, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree {
     let n = tris.len();
     if n == 0 {
         return BlockTree::default();
     }
     let verts: Vec<[Vec3; 3]> = tris.iter().map(|t| [t.vertex(0), t.vertex(1), t.vertex(2)]).collect();
     let max_refs = bvh::max_refs(n, opt.split_budget);
-    let mut refs: Vec<Ref> = Vec::with_capacity(max_refs);
+    let (mut refs, mut next) = (std::mem::take(&mut ws.refs), std::mem::take(&mut ws.next));
+    refs.clear();
     refs.extend(verts.iter().enumerate().map(|(i, v)| Ref { b: Aabb::of_points(v), tri: i as u32 }));
     let root_bounds = refs.iter().fold(Aabb::EMPTY, |a, r| a.union(r.b));
     let root_centroids = refs.iter().fold(Aabb::EMPTY, |a, r| a.grow(r.b.centroid()));
     refs.resize(max_refs, Ref::UNUSED);
-    let mut next = vec![Ref::UNUSED; max_refs];
+    next.clear();
+    next.resize(max_refs, Ref::UNUSED);
     let area = Area::of_block(&root_bounds);
     let min_overlap = opt.alpha * area.of(&root_bounds);
     let bins = opt.bins.clamp(2, 256) as usize;
@@ -309,7 +336,7 @@ pub fn build_cpu(tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> BlockTree
         pending = next_tasks;
         level += 1;
     }
-    drop((refs, next));
+    (ws.refs, ws.next) = (refs, next);
     let subs: Vec<Subtree> = frozen.into_par_iter().map(|(r, t)| ctx.subtree(r, t)).collect();
     let (nodes, leaf_refs) = lay_out(&shaped, &leaf_refs, &subs);
     let tris_out =
@@ -620,33 +647,37 @@ impl Ctx<'_> {
     /// The subtree of frozen task `root` over its references `refs`, depth
     /// first: object splits only (see [`build_cpu`]), each partition
     /// through a scratch buffer and back, so it stays stable.
-    fn subtree(&self, mut refs: Vec<Ref>, root: Task) -> Subtree {
+    fn subtree(&self, refs: Vec<Ref>, root: Task) -> Subtree {
         let n = refs.len();
         let mut nodes = vec![Shaped::new(root.bounds)];
         let mut leaves = Vec::with_capacity(n);
-        let mut scratch = vec![Ref::UNUSED; n];
-        let mut stack = vec![Task { node: 0, start: 0, ..root }];
-        while let Some(t) = stack.pop() {
-            let r = &refs[t.start..t.start + t.count];
+        // A task's refs lie in buffer `depth % 2` and its children's, at the
+        // same offsets, in the other: a partition is stable without a copy
+        // back.
+        let mut bufs = [refs, vec![Ref::UNUSED; n]];
+        let mut stack = vec![(Task { node: 0, start: 0, ..root }, 0usize)];
+        while let Some((t, b)) = stack.pop() {
+            let [a, z] = &mut bufs;
+            let (src, dst) = if b == 0 { (a, z) } else { (z, a) };
+            let r = &src[t.start..t.start + t.count];
             let best = if t.count > 1 { self.object_split(r, &t.centroids) } else { None };
             if self.is_leaf(&t, best) {
                 nodes[t.node as usize].shape = Shape::leaf(&mut leaves, r);
                 continue;
             }
-            let out = &mut scratch[..t.count];
-            let p = self.partition(r, &t, best, out);
-            refs[t.start..t.start + t.count].copy_from_slice(out);
+            let p = self.partition(r, &t, best, &mut dst[t.start..t.start + t.count]);
             let c = nodes.len() as u32;
             nodes[t.node as usize].shape = Shape::Inner { left: c };
             for (k, side) in p.sides.iter().enumerate() {
                 nodes.push(Shaped::new(side.bounds));
-                stack.push(Task {
+                let child = Task {
                     node: c + k as u32,
                     start: t.start + side.start,
                     count: side.count,
                     bounds: side.bounds,
                     centroids: side.centroids,
-                });
+                };
+                stack.push((child, 1 - b));
             }
         }
         Subtree { nodes, leaves }
@@ -879,6 +910,13 @@ impl<'a> Sink<'a> {
         self.bounds = self.bounds.union(r.b);
         self.centroids = self.centroids.grow(r.b.centroid());
     }
+    /// [`push`](Self::push) for a ref whose side's bounds are known: only
+    /// its centroid `c` is gathered.
+    fn push_centroid(&mut self, r: Ref, c: Vec3) {
+        self.out[self.count] = r;
+        self.count += 1;
+        self.centroids = self.centroids.grow(c);
+    }
     fn side(self) -> Side {
         Side { start: self.start, count: self.count, bounds: self.bounds, centroids: self.centroids }
     }
@@ -891,10 +929,15 @@ fn partition_object(r: &[Ref], s: &Split, out: &mut [Ref]) -> Parts {
     let (left, right) = out[..r.len()].split_at_mut(s.n_left as usize);
     let mut sides = [Sink::new(left, 0), Sink::new(right, s.n_left as usize)];
     for x in r {
-        let k = object_bin(x.b.centroid()[s.axis], s.lo, s.scale, last);
-        sides[(k > s.bin as usize) as usize].push(*x);
+        let c = x.b.centroid();
+        let k = object_bin(c[s.axis], s.lo, s.scale, last);
+        sides[(k > s.bin as usize) as usize].push_centroid(*x, c);
     }
-    Parts { sides: sides.map(|s| s.side()) }
+    // The split's side boxes are the unions of these refs' boxes (the same
+    // bins, merged exactly).
+    let [mut l, mut rr] = sides.map(|s| s.side());
+    (l.bounds, rr.bounds) = (s.left, s.right);
+    Parts { sides: [l, rr] }
 }
 
 /// The refs in order, cut in half.
