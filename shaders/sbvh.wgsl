@@ -1,9 +1,12 @@
 // Stage 5: one block's SBVH, one tree level per round of these passes; the
 // same algorithm as builder::sbvh on the CPU (see its module doc).
-//   plan      per task: its chunk count when it is big (see CHUNK).
-//   decide    one workgroup per small task: bounds, centroid bounds, object bins,
-//             the best object split, the overlap test, spatial bins with
-//             triangles clipped to the planes, the best spatial split.
+//   plan      per task: its chunk count when it is big (see CHUNK), and
+//             whether `decide` takes it.
+//   decide_small  one invocation per small task (see SMALL): the decision
+//             of `decide` from bins in private memory, without atomics.
+//   decide    one workgroup per medium task: bounds, centroid bounds, object
+//             bins, the best object split, the overlap test, spatial bins
+//             with triangles clipped to the planes, the best spatial split.
 //             Bins are workgroup atomics (counts, and min/max of
 //             order-preserving integer encodings), so the result does not
 //             depend on thread order. Writes its estimated duplicates.
@@ -583,13 +586,16 @@ fn spatial_decision(d: ptr<function, Decision>, sext: vec3<f32>) -> u32 {
     return nl + nr - count;
 }
 
-// Per task, before the deciding passes: its chunk count (0 for a task
-// `decide` takes) into flags, scanned next.
+// Per task, before the deciding passes, into two sections of flags of
+// n_tasks + 1 words each, scanned next (as one array): its chunk count (0
+// unless it is big), and 1 for a medium task, which `decide` takes.
 @compute @workgroup_size(256)
 fn plan(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let t = flat_group(wid, nwg) * 256u + lid;
+    let n1 = params.n_tasks + 1u;
     if t == 0u {
         flags[params.n_tasks] = 0u;
+        flags[n1 + params.n_tasks] = 0u;
         tcount[count_at(0u, params.n_tasks)] = 0u;
     }
     if t >= params.n_tasks {
@@ -597,40 +603,46 @@ fn plan(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     }
     let c = tasks[params.task_in + t].count;
     flags[t] = select(0u, (c + CHUNK - 1u) / CHUNK, c > CHUNK);
+    flags[n1 + t] = select(0u, 1u, c > SMALL && c <= CHUNK);
 }
 
-// One workgroup per task of at most CHUNK references; bigger tasks return.
+// The medium task of rank g, as chunk_task: the scanned flags of plan's
+// second section hold each task's rank among them; none past their count.
+fn medium_task(g: u32) -> u32 {
+    let n1 = params.n_tasks + 1u;
+    let base = flags[n1];
+    if g >= flags[n1 + params.n_tasks] - base {
+        return 0xffffffffu;
+    }
+    var lo = 0u;
+    var hi = params.n_tasks;
+    while hi - lo > 1u {
+        let mid = (lo + hi) / 2u;
+        if flags[n1 + mid] - base <= g {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    return lo;
+}
+
+// One workgroup per medium task (more than SMALL, at most CHUNK
+// references), by rank: the host dispatches at least as many workgroups as
+// there can be medium tasks, the rest return.
 @compute @workgroup_size(WG)
 fn decide(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
-    let t = flat_group(wid, nwg);
-    if t >= params.n_tasks {
+    let t = medium_task(flat_group(wid, nwg));
+    if t == 0xffffffffu {
         return;
     }
     let task = tasks[params.task_in + t];
-    if task.count > CHUNK {
-        return;
-    }
     let first = params.ref_in + task.start;
     let end = first + task.count;
-    if task.count == 1u {
-        // A leaf: no split has two sides. The decision the bins would
-        // give: the ref's box, its centroid, no split.
-        if lid == 0u {
-            let r = refs[first];
-            var d: Decision;
-            d.bmin = r.min;
-            d.bmax = r.max;
-            d.count = 1u;
-            d.cmin = (r.min + r.max) * 0.5;
-            decisions[t] = d;
-            tcount[count_at(0u, t)] = 0u;
-        }
-        return;
-    }
     clear_object_bins(lid);
     workgroupBarrier();
     bin_bounds(first, end, lid);
@@ -663,6 +675,276 @@ fn decide(
         decisions[t] = d;
         tcount[count_at(0u, t)] = dups;
     }
+}
+
+// Tasks of at most this many references are decided by `decide_small`,
+// one invocation each, with the bins of one axis at a time in private
+// memory: no workgroup to set up, no atomics, no barriers. It sweeps only
+// the bins it touched (a bit each in a mask): past an untouched bin both
+// sides, and so the cost, are the previous plane's, bit for bit, and a
+// split is taken only at a strictly lower cost, so the first of equal
+// planes wins either way (builder::sbvh::sweep). Boxes are merged as
+// `decide` merges them: within a bin by min/max of the order-preserving
+// encodings, across bins by f32 min/max in the same order, skipping empty
+// bins. Its loops run at most 14,000 iterations at SMALL = 32, well under
+// lavapipe's cap of 65535 an invocation (see CHUNK): a reference costs at
+// most 3 + 3 × (2 × 5 plane searches + 31 clips of 4), and each of the 6
+// binnings at most 3 × 32 for clearing and sweeping.
+const SMALL: u32 = 32u;
+
+// One axis's bins of the task `decide_small` runs: ordered-encoded boxes,
+// counts (object) or enters and exits (spatial), and the suffix tables
+// (the union and exits of a touched bin and every touched bin after it).
+var<private> b_lo: array<vec3<u32>, 32>;
+var<private> b_hi: array<vec3<u32>, 32>;
+var<private> b_enter: array<u32, 32>;
+var<private> b_exit: array<u32, 32>;
+var<private> q_lo_p: array<vec3<f32>, 32>;
+var<private> q_hi_p: array<vec3<f32>, 32>;
+var<private> q_n_p: array<u32, 32>;
+
+fn to_ordered3(v: vec3<f32>) -> vec3<u32> {
+    return vec3<u32>(to_ordered(v.x), to_ordered(v.y), to_ordered(v.z));
+}
+
+fn from_ordered3(u: vec3<u32>) -> vec3<f32> {
+    return vec3<f32>(from_ordered(u.x), from_ordered(u.y), from_ordered(u.z));
+}
+
+// Empties the bins in `bits` (newly touched).
+fn clear_private_bins(bits: u32) {
+    var m = bits;
+    while m != 0u {
+        let k = firstTrailingBit(m);
+        m = m & (m - 1u);
+        b_lo[k] = vec3<u32>(EMPTY_MIN);
+        b_hi[k] = vec3<u32>(0u);
+        b_enter[k] = 0u;
+        b_exit[k] = 0u;
+    }
+}
+
+fn grow_private(k: u32, lo: vec3<f32>, hi: vec3<f32>) {
+    if lo.x > hi.x || lo.y > hi.y || lo.z > hi.z {
+        return; // an empty part adds nothing (grow_sp)
+    }
+    b_lo[k] = min(b_lo[k], to_ordered3(lo));
+    b_hi[k] = max(b_hi[k], to_ordered3(hi));
+}
+
+// The best plane of one axis's touched bins `mask`, as build_tables and
+// cand_cost compute it: (found, last left bin, left box, its count, right
+// box, its count, cost) in Sweep.
+struct Sweep {
+    found: bool,
+    bin: u32,
+    cost: f32,
+    lo: vec3<f32>,
+    hi: vec3<f32>,
+    n: u32,
+    rlo: vec3<f32>,
+    rhi: vec3<f32>,
+    rn: u32,
+}
+
+fn sweep_private(mask: u32) -> Sweep {
+    var lo = vec3<f32>(F32_MAX);
+    var hi = vec3<f32>(-F32_MAX);
+    var n = 0u;
+    var m = mask;
+    while m != 0u {
+        let k = firstLeadingBit(m);
+        m = m & ~(1u << k);
+        if b_lo[k].x != EMPTY_MIN {
+            lo = min(lo, from_ordered3(b_lo[k]));
+            hi = max(hi, from_ordered3(b_hi[k]));
+        }
+        n = n + b_exit[k];
+        q_lo_p[k] = lo;
+        q_hi_p[k] = hi;
+        q_n_p[k] = n;
+    }
+    var s: Sweep;
+    s.found = false;
+    lo = vec3<f32>(F32_MAX);
+    hi = vec3<f32>(-F32_MAX);
+    n = 0u;
+    m = mask;
+    while m != 0u {
+        let k = firstTrailingBit(m);
+        m = m & (m - 1u);
+        if m == 0u {
+            break; // the last touched bin: nothing right of its plane
+        }
+        if b_lo[k].x != EMPTY_MIN {
+            lo = min(lo, from_ordered3(b_lo[k]));
+            hi = max(hi, from_ordered3(b_hi[k]));
+        }
+        n = n + b_enter[k];
+        let r = firstTrailingBit(m);
+        let rn = q_n_p[r];
+        if n > 0u && rn > 0u {
+            let cost = half_area(lo, hi) * f32(n) + half_area(q_lo_p[r], q_hi_p[r]) * f32(rn);
+            if !s.found || cost < s.cost {
+                s = Sweep(true, k, cost, lo, hi, n, q_lo_p[r], q_hi_p[r], rn);
+            }
+        }
+    }
+    return s;
+}
+
+// One invocation per task of at most SMALL references (a leaf for one);
+// the others return. The same decision and duplicates as `decide`.
+@compute @workgroup_size(64)
+fn decide_small(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let t = flat_group(wid, nwg) * 64u + lid;
+    if t >= params.n_tasks {
+        return;
+    }
+    let task = tasks[params.task_in + t];
+    if task.count > SMALL {
+        return;
+    }
+    let first = params.ref_in + task.start;
+    let end = first + task.count;
+    var d: Decision;
+    if task.count == 1u {
+        // A leaf: no split has two sides. The decision the bins would
+        // give: the ref's box, its centroid, no split.
+        let r = refs[first];
+        d.bmin = r.min;
+        d.bmax = r.max;
+        d.count = 1u;
+        d.cmin = (r.min + r.max) * 0.5;
+        decisions[t] = d;
+        tcount[count_at(0u, t)] = 0u;
+        return;
+    }
+    // Node and centroid box (bin_bounds).
+    var nlo = vec3<u32>(EMPTY_MIN);
+    var nhi = vec3<u32>(0u);
+    var clo = vec3<u32>(EMPTY_MIN);
+    var chi = vec3<u32>(0u);
+    for (var i = first; i < end; i = i + 1u) {
+        let r = refs[i];
+        let c = to_ordered3((r.min + r.max) * 0.5);
+        nlo = min(nlo, to_ordered3(r.min));
+        nhi = max(nhi, to_ordered3(r.max));
+        clo = min(clo, c);
+        chi = max(chi, c);
+    }
+    let b = array<vec3<f32>, 4>(from_ordered3(nlo), from_ordered3(nhi), from_ordered3(clo), from_ordered3(chi));
+    let live = live_axes(b[3] - b[2]);
+    let scale = bin_scale(b[3] - b[2]);
+    d.bmin = b[0];
+    d.bmax = b[1];
+    d.count = task.count;
+    d.cmin = b[2];
+    // Object bins (bin_objects), an axis at a time; the first best plane.
+    let bins = params.bins;
+    var ob: Sweep;
+    ob.found = false;
+    var oaxis = 0u;
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        if !live[a] {
+            continue;
+        }
+        var mask = 0u;
+        for (var i = first; i < end; i = i + 1u) {
+            let r = refs[i];
+            let c = (r.min + r.max) * 0.5;
+            let k = min(bins - 1u, u32((c[a] - b[2][a]) * scale[a]));
+            let bit = 1u << k;
+            if (mask & bit) == 0u {
+                mask = mask | bit;
+                b_lo[k] = to_ordered3(r.min);
+                b_hi[k] = to_ordered3(r.max);
+                b_enter[k] = 1u;
+            } else {
+                b_lo[k] = min(b_lo[k], to_ordered3(r.min));
+                b_hi[k] = max(b_hi[k], to_ordered3(r.max));
+                b_enter[k] = b_enter[k] + 1u;
+            }
+            b_exit[k] = b_enter[k];
+        }
+        let s = sweep_private(mask);
+        if s.found && (!ob.found || s.cost < ob.cost) {
+            ob = s;
+            oaxis = a;
+        }
+    }
+    var dups = 0u;
+    if ob.found {
+        d.o_valid = 1u;
+        d.o_axis = oaxis;
+        d.o_bin = ob.bin;
+        d.o_scale = scale[oaxis];
+        d.o_cost = ob.cost;
+        // The overlap test (object_sweep).
+        let olo = max(ob.lo, ob.rlo);
+        let ohi = min(ob.hi, ob.rhi);
+        if params.spatial_allowed != 0u && half_area(olo, ohi) > params.min_overlap {
+            dups = small_spatial(&d, first, end);
+        }
+    }
+    decisions[t] = d;
+    tcount[count_at(0u, t)] = dups;
+}
+
+// decide_small's spatial bins (bin_spatial) and best spatial split
+// (spatial_decision) into d; returns its estimated duplicates.
+fn small_spatial(d: ptr<function, Decision>, first: u32, end: u32) -> u32 {
+    let nb_lo = (*d).bmin;
+    let sext = (*d).bmax - (*d).bmin;
+    var sb: Sweep;
+    sb.found = false;
+    var saxis = 0u;
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        if !(sext[a] > 0.0) {
+            continue;
+        }
+        var mask = 0u;
+        for (var i = first; i < end; i = i + 1u) {
+            let r = refs[i];
+            let fb = planes_at_or_below(nb_lo[a], sext[a], r.min[a]);
+            let lb = max(planes_below(nb_lo[a], sext[a], r.max[a]), fb);
+            // Bins fb..=lb are touched (some perhaps left empty).
+            let span = (0xffffffffu >> (31u - lb)) & (0xffffffffu << fb);
+            clear_private_bins(span & ~mask);
+            mask = mask | span;
+            b_enter[fb] = b_enter[fb] + 1u;
+            b_exit[lb] = b_exit[lb] + 1u;
+            var rlo = r.min;
+            var rhi = r.max;
+            for (var k = fb; k < lb; k = k + 1u) {
+                let parts = split_box(r.tri, rlo, rhi, a, plane(nb_lo[a], sext[a], k));
+                grow_private(k, parts[0], parts[1]);
+                rlo = parts[2];
+                rhi = parts[3];
+            }
+            grow_private(lb, rlo, rhi);
+        }
+        let s = sweep_private(mask);
+        if s.found && (!sb.found || s.cost < sb.cost) {
+            sb = s;
+            saxis = a;
+        }
+    }
+    let count = (*d).count;
+    if !sb.found || !(sb.cost < (*d).o_cost && sb.n < count && sb.rn < count) {
+        return 0u;
+    }
+    (*d).s_valid = 1u;
+    (*d).s_axis = saxis;
+    (*d).s_plane = plane(nb_lo[saxis], sext[saxis], sb.bin);
+    (*d).s_cost = sb.cost;
+    (*d).s_lmin = sb.lo;
+    (*d).s_lmax = sb.hi;
+    (*d).s_rmin = sb.rlo;
+    (*d).s_rmax = sb.rhi;
+    (*d).s_nl = sb.n;
+    (*d).s_nr = sb.rn;
+    return sb.n + sb.rn - count;
 }
 
 // The task of big chunk g: flags holds the scanned chunk counts, so the t

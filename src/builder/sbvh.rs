@@ -1001,6 +1001,11 @@ const SCAN_BYTES_PER_TRIANGLE: u64 = 4;
 /// caps (see `sbvh.wgsl`).
 const BIG_TASK_REFS: u64 = 1024;
 
+/// Tasks of at most this many references are decided one invocation each
+/// (`decide_small`, `SMALL` in `sbvh.wgsl`), bigger ones up to
+/// [`BIG_TASK_REFS`] a workgroup each (`decide`).
+const SMALL_TASK_REFS: u64 = 32;
+
 /// Sections of the counts buffer (`tcount` in `sbvh.wgsl`) before the
 /// level's totals: per task duplicates, references out, leaf references and
 /// splits, each `n_tasks + 1` words (a task's count, then the scanned total).
@@ -1283,8 +1288,13 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         // workgroups one subgroup wide; the result is the same.
         let decide = if n_refs < 256 * n_tasks { narrow } else { sbvh::DECIDE };
         ctx.dispatch(&mut enc, &k, sbvh::PLAN, &b, per_task)?;
-        scan::record_at(ctx, &mut enc, &flags, 0, n_tasks + 1, &mut keep)?;
-        ctx.dispatch(&mut enc, &k, decide, &b, n_tasks as u32)?;
+        // Both of plan's sections: big tasks' chunks, medium tasks' ranks.
+        scan::record_at(ctx, &mut enc, &flags, 0, 2 * (n_tasks + 1), &mut keep)?;
+        ctx.dispatch(&mut enc, &k, sbvh::DECIDE_SMALL, &b, GpuContext::groups(n_tasks, 64))?;
+        // A workgroup per medium task, of more than SMALL_TASK_REFS
+        // references each: no more of them than this.
+        let medium = n_tasks.min(n_refs / (SMALL_TASK_REFS + 1));
+        ctx.dispatch(&mut enc, &k, decide, &b, medium as u32)?;
         if n_refs > BIG_TASK_REFS {
             // Big tasks' chunks: fewer than 2 × their references / CHUNK.
             let chunks = GpuContext::groups(2 * n_refs, BIG_TASK_REFS);
@@ -1348,6 +1358,7 @@ mod tests {
     #[test]
     fn the_shader_chunks_big_tasks_as_the_host_sizes_them() {
         assert_eq!(wgsl_u32("CHUNK") as u64, BIG_TASK_REFS);
+        assert_eq!(wgsl_u32("SMALL") as u64, SMALL_TASK_REFS);
         // 12 box words and the larger (spatial) bins: 3 × 32 enter, exit
         // and 6 box words a bin.
         assert_eq!(wgsl_u32("PART_WORDS"), 12 + 3 * 32 * (2 + 6));

@@ -102,6 +102,7 @@ shaders! {
     sbvh: SBVH [U, R, W, W, W, W, W, W, W] {
         INIT_REFS = "init_refs",
         PLAN = "plan",
+        DECIDE_SMALL = "decide_small",
         DECIDE = "decide",
         DECIDE_8 = "decide" @ 8,
         DECIDE_32 = "decide" @ 32,
