@@ -166,44 +166,49 @@ fn grow_sp(slot: u32, lo: vec3<f32>, hi: vec3<f32>) {
 // builder::sbvh::CLIP_PAD, 2^-20.
 const CLIP_PAD: f32 = 0.00000095367431640625;
 
-fn split_box(t: u32, lo: vec3<f32>, hi: vec3<f32>, axis: u32, p: f32) -> array<vec3<f32>, 4> {
-    var lmin = vec3<f32>(F32_MAX);
-    var lmax = vec3<f32>(-F32_MAX);
-    var rmin = vec3<f32>(F32_MAX);
-    var rmax = vec3<f32>(-F32_MAX);
-    for (var e = 0u; e < 3u; e = e + 1u) {
-        let u = vert(t, e);
-        let w = vert(t, (e + 1u) % 3u);
-        let cu = u[axis];
-        let cw = w[axis];
-        if cu <= p {
-            lmin = min(lmin, u);
-            lmax = max(lmax, u);
-        }
-        if cu >= p {
-            rmin = min(rmin, u);
-            rmax = max(rmax, u);
-        }
-        if (cu < p && cw > p) || (cu > p && cw < p) {
-            var x = u + (w - u) * ((p - cu) / (cw - cu));
-            x[axis] = p;
-            // Widened past its rounding error so the clipped boxes cover
-            // the exact parts (builder::sbvh::split_box).
-            let e = (abs(u) + abs(w)) * CLIP_PAD;
-            var xl = x - e;
-            var xh = x + e;
-            xl[axis] = p;
-            xh[axis] = p;
-            lmin = min(lmin, xl);
-            lmax = max(lmax, xh);
-            rmin = min(rmin, xl);
-            rmax = max(rmax, xh);
-        }
+// Edge u→w of split_box: its start on either side, its crossing on both.
+// (No loop over the three edges: loops count against lavapipe's cap, see
+// CHUNK.)
+fn clip_edge(u: vec3<f32>, w: vec3<f32>, axis: u32, p: f32, b: ptr<function, array<vec3<f32>, 4>>) {
+    let cu = u[axis];
+    let cw = w[axis];
+    if cu <= p {
+        (*b)[0] = min((*b)[0], u);
+        (*b)[1] = max((*b)[1], u);
     }
-    lmin = max(lmin, lo);
-    lmax = min(lmax, hi);
-    rmin = max(rmin, lo);
-    rmax = min(rmax, hi);
+    if cu >= p {
+        (*b)[2] = min((*b)[2], u);
+        (*b)[3] = max((*b)[3], u);
+    }
+    if (cu < p && cw > p) || (cu > p && cw < p) {
+        var x = u + (w - u) * ((p - cu) / (cw - cu));
+        x[axis] = p;
+        // Widened past its rounding error so the clipped boxes cover
+        // the exact parts (builder::sbvh::split_box).
+        let e = (abs(u) + abs(w)) * CLIP_PAD;
+        var xl = x - e;
+        var xh = x + e;
+        xl[axis] = p;
+        xh[axis] = p;
+        (*b)[0] = min((*b)[0], xl);
+        (*b)[1] = max((*b)[1], xh);
+        (*b)[2] = min((*b)[2], xl);
+        (*b)[3] = max((*b)[3], xh);
+    }
+}
+
+fn split_box(t: u32, lo: vec3<f32>, hi: vec3<f32>, axis: u32, p: f32) -> array<vec3<f32>, 4> {
+    var b = array<vec3<f32>, 4>(vec3<f32>(F32_MAX), vec3<f32>(-F32_MAX), vec3<f32>(F32_MAX), vec3<f32>(-F32_MAX));
+    let v0 = vert(t, 0u);
+    let v1 = vert(t, 1u);
+    let v2 = vert(t, 2u);
+    clip_edge(v0, v1, axis, p, &b);
+    clip_edge(v1, v2, axis, p, &b);
+    clip_edge(v2, v0, axis, p, &b);
+    var lmin = max(b[0], lo);
+    var lmax = min(b[1], hi);
+    var rmin = max(b[2], lo);
+    var rmax = min(b[3], hi);
     lmax[axis] = min(lmax[axis], p);
     rmin[axis] = max(rmin[axis], p);
     return array<vec3<f32>, 4>(lmin, lmax, rmin, rmax);
@@ -686,11 +691,11 @@ fn decide(
 // planes wins either way (builder::sbvh::sweep). Boxes are merged as
 // `decide` merges them: within a bin by min/max of the order-preserving
 // encodings, across bins by f32 min/max in the same order, skipping empty
-// bins. Its loops run at most 14,000 iterations at SMALL = 32, well under
+// bins. Its loops run at most 33,100 iterations at SMALL = 256, well under
 // lavapipe's cap of 65535 an invocation (see CHUNK): a reference costs at
-// most 3 + 3 × (2 × 5 plane searches + 31 clips of 4), and each of the 6
-// binnings at most 3 × 32 for clearing and sweeping.
-const SMALL: u32 = 32u;
+// most 4 + 3 × (2 × 5 plane searches + 31 clips), and each of the 6
+// binnings at most 32 + 2 × 32 for clearing and sweeping.
+const SMALL: u32 = 256u;
 
 // One axis's bins of the task `decide_small` runs: ordered-encoded boxes,
 // counts (object) or enters and exits (spatial), and the suffix tables

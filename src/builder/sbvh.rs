@@ -1004,7 +1004,7 @@ const BIG_TASK_REFS: u64 = 1024;
 /// Tasks of at most this many references are decided one invocation each
 /// (`decide_small`, `SMALL` in `sbvh.wgsl`), bigger ones up to
 /// [`BIG_TASK_REFS`] a workgroup each (`decide`).
-const SMALL_TASK_REFS: u64 = 32;
+const SMALL_TASK_REFS: u64 = 256;
 
 /// Sections of the counts buffer (`tcount` in `sbvh.wgsl`) before the
 /// level's totals: per task duplicates, references out, leaf references and
