@@ -355,17 +355,45 @@ fn clear_spatial_bins(lid: u32) {
     }
 }
 
+// Invocation lid's share of refs first..end: a contiguous run, so that its
+// refs (in Morton order, near each other) mostly share bins and it merges
+// each touched bin into the workgroup's once, not each ref.
+fn run_of(first: u32, end: u32, lid: u32) -> vec2<u32> {
+    let per = (end - first + WG - 1u) / WG;
+    let a = min(first + lid * per, end);
+    return vec2<u32>(a, min(a + per, end));
+}
+
+// Node box and centroid box of refs first..end, as ordered encodings:
+// node min, node max, centroid min, centroid max.
+fn bounds_private(first: u32, end: u32) -> array<vec3<u32>, 4> {
+    var nlo = vec3<u32>(EMPTY_MIN);
+    var nhi = vec3<u32>(0u);
+    var clo = vec3<u32>(EMPTY_MIN);
+    var chi = vec3<u32>(0u);
+    for (var i = first; i < end; i = i + 1u) {
+        let r = refs[i];
+        let c = to_ordered3((r.min + r.max) * 0.5);
+        nlo = min(nlo, to_ordered3(r.min));
+        nhi = max(nhi, to_ordered3(r.max));
+        clo = min(clo, c);
+        chi = max(chi, c);
+    }
+    return array<vec3<u32>, 4>(nlo, nhi, clo, chi);
+}
+
 // Node box and centroid box of refs first..end into w_box.
 fn bin_bounds(first: u32, end: u32, lid: u32) {
-    for (var i = first + lid; i < end; i = i + WG) {
-        let r = refs[i];
-        let c = (r.min + r.max) * 0.5;
-        for (var a = 0u; a < 3u; a = a + 1u) {
-            atomicMin(&w_box[a], to_ordered(r.min[a]));
-            atomicMax(&w_box[3u + a], to_ordered(r.max[a]));
-            atomicMin(&w_box[6u + a], to_ordered(c[a]));
-            atomicMax(&w_box[9u + a], to_ordered(c[a]));
-        }
+    let run = run_of(first, end, lid);
+    if run.x >= run.y {
+        return;
+    }
+    let b = bounds_private(run.x, run.y);
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        atomicMin(&w_box[a], b[0][a]);
+        atomicMax(&w_box[3u + a], b[1][a]);
+        atomicMin(&w_box[6u + a], b[2][a]);
+        atomicMax(&w_box[9u + a], b[3][a]);
     }
 }
 
@@ -395,16 +423,46 @@ fn bin_scale(ext: vec3<f32>) -> vec3<f32> {
     return scale;
 }
 
-fn bin_objects(first: u32, end: u32, lid: u32, cb_lo: vec3<f32>, scale: vec3<f32>, live: vec3<bool>) {
+// Object bins of refs first..end on axis a, into the private bins;
+// returns the touched bins.
+fn objects_private(first: u32, end: u32, a: u32, cb_lo: f32, scale: f32) -> u32 {
     let bins = params.bins;
-    for (var i = first + lid; i < end; i = i + WG) {
+    var mask = 0u;
+    for (var i = first; i < end; i = i + 1u) {
         let r = refs[i];
         let c = (r.min + r.max) * 0.5;
-        for (var a = 0u; a < 3u; a = a + 1u) {
-            if live[a] {
-                let k = min(bins - 1u, u32((c[a] - cb_lo[a]) * scale[a]));
-                atomicAdd(&w_cnt[a * MAXB + k], 1u);
-                grow_obj(a * MAXB + k, r.min, r.max);
+        let k = min(bins - 1u, u32((c[a] - cb_lo) * scale));
+        let bit = 1u << k;
+        if (mask & bit) == 0u {
+            mask = mask | bit;
+            b_lo[k] = to_ordered3(r.min);
+            b_hi[k] = to_ordered3(r.max);
+            b_enter[k] = 1u;
+        } else {
+            b_lo[k] = min(b_lo[k], to_ordered3(r.min));
+            b_hi[k] = max(b_hi[k], to_ordered3(r.max));
+            b_enter[k] = b_enter[k] + 1u;
+        }
+        b_exit[k] = b_enter[k];
+    }
+    return mask;
+}
+
+fn bin_objects(first: u32, end: u32, lid: u32, cb_lo: vec3<f32>, scale: vec3<f32>, live: vec3<bool>) {
+    let run = run_of(first, end, lid);
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        if !live[a] || run.x >= run.y {
+            continue;
+        }
+        var m = objects_private(run.x, run.y, a, cb_lo[a], scale[a]);
+        while m != 0u {
+            let k = firstTrailingBit(m);
+            m = m & (m - 1u);
+            let slot = a * MAXB + k;
+            atomicAdd(&w_cnt[slot], b_enter[k]);
+            for (var c = 0u; c < 3u; c = c + 1u) {
+                atomicMin(&w_obox[slot * 6u + c], b_lo[k][c]);
+                atomicMax(&w_obox[slot * 6u + 3u + c], b_hi[k][c]);
             }
         }
     }
@@ -486,28 +544,53 @@ fn planes_below(lo: f32, ext: f32, x: f32) -> u32 {
     return a;
 }
 
+// Spatial bins of refs first..end on axis a over the node box's [lo,
+// lo + ext] (ext > 0), into the private bins; returns the touched bins
+// (some perhaps left empty by their clipped parts).
+fn spatial_private(first: u32, end: u32, a: u32, lo: f32, ext: f32) -> u32 {
+    var mask = 0u;
+    for (var i = first; i < end; i = i + 1u) {
+        let r = refs[i];
+        let fb = planes_at_or_below(lo, ext, r.min[a]);
+        let lb = max(planes_below(lo, ext, r.max[a]), fb);
+        let span = (0xffffffffu >> (31u - lb)) & (0xffffffffu << fb);
+        clear_private_bins(span & ~mask);
+        mask = mask | span;
+        b_enter[fb] = b_enter[fb] + 1u;
+        b_exit[lb] = b_exit[lb] + 1u;
+        var rlo = r.min;
+        var rhi = r.max;
+        for (var k = fb; k < lb; k = k + 1u) {
+            let parts = split_box(r.tri, rlo, rhi, a, plane(lo, ext, k));
+            grow_private(k, parts[0], parts[1]);
+            rlo = parts[2];
+            rhi = parts[3];
+        }
+        grow_private(lb, rlo, rhi);
+    }
+    return mask;
+}
+
 // Spatial bins of refs first..end over the node box nb_lo + sext.
 fn bin_spatial(first: u32, end: u32, lid: u32, nb_lo: vec3<f32>, sext: vec3<f32>) {
-    let sb = params.sbins;
-    for (var i = first + lid; i < end; i = i + WG) {
-        let r = refs[i];
-        for (var a = 0u; a < 3u; a = a + 1u) {
-            if !(sext[a] > 0.0) {
-                continue;
+    let run = run_of(first, end, lid);
+    for (var a = 0u; a < 3u; a = a + 1u) {
+        if !(sext[a] > 0.0) || run.x >= run.y {
+            continue;
+        }
+        var m = spatial_private(run.x, run.y, a, nb_lo[a], sext[a]);
+        while m != 0u {
+            let k = firstTrailingBit(m);
+            m = m & (m - 1u);
+            let slot = a * MAXB + k;
+            atomicAdd(&w_enter[slot], b_enter[k]);
+            atomicAdd(&w_exit[slot], b_exit[k]);
+            if b_lo[k].x != EMPTY_MIN {
+                for (var c = 0u; c < 3u; c = c + 1u) {
+                    atomicMin(&w_sbox[slot * 6u + c], b_lo[k][c]);
+                    atomicMax(&w_sbox[slot * 6u + 3u + c], b_hi[k][c]);
+                }
             }
-            let fb = planes_at_or_below(nb_lo[a], sext[a], r.min[a]);
-            let lb = max(planes_below(nb_lo[a], sext[a], r.max[a]), fb);
-            atomicAdd(&w_enter[a * MAXB + fb], 1u);
-            atomicAdd(&w_exit[a * MAXB + lb], 1u);
-            var rlo = r.min;
-            var rhi = r.max;
-            for (var k = fb; k < lb; k = k + 1u) {
-                let parts = split_box(r.tri, rlo, rhi, a, plane(nb_lo[a], sext[a], k));
-                grow_sp(a * MAXB + k, parts[0], parts[1]);
-                rlo = parts[2];
-                rhi = parts[3];
-            }
-            grow_sp(a * MAXB + lb, rlo, rhi);
         }
     }
 }
@@ -826,19 +909,8 @@ fn decide_small(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     // Node and centroid box (bin_bounds).
-    var nlo = vec3<u32>(EMPTY_MIN);
-    var nhi = vec3<u32>(0u);
-    var clo = vec3<u32>(EMPTY_MIN);
-    var chi = vec3<u32>(0u);
-    for (var i = first; i < end; i = i + 1u) {
-        let r = refs[i];
-        let c = to_ordered3((r.min + r.max) * 0.5);
-        nlo = min(nlo, to_ordered3(r.min));
-        nhi = max(nhi, to_ordered3(r.max));
-        clo = min(clo, c);
-        chi = max(chi, c);
-    }
-    let b = array<vec3<f32>, 4>(from_ordered3(nlo), from_ordered3(nhi), from_ordered3(clo), from_ordered3(chi));
+    let e = bounds_private(first, end);
+    let b = array<vec3<f32>, 4>(from_ordered3(e[0]), from_ordered3(e[1]), from_ordered3(e[2]), from_ordered3(e[3]));
     let live = live_axes(b[3] - b[2]);
     let scale = bin_scale(b[3] - b[2]);
     d.bmin = b[0];
@@ -846,7 +918,6 @@ fn decide_small(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     d.count = task.count;
     d.cmin = b[2];
     // Object bins (bin_objects), an axis at a time; the first best plane.
-    let bins = params.bins;
     var ob: Sweep;
     ob.found = false;
     var oaxis = 0u;
@@ -854,24 +925,7 @@ fn decide_small(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
         if !live[a] {
             continue;
         }
-        var mask = 0u;
-        for (var i = first; i < end; i = i + 1u) {
-            let r = refs[i];
-            let c = (r.min + r.max) * 0.5;
-            let k = min(bins - 1u, u32((c[a] - b[2][a]) * scale[a]));
-            let bit = 1u << k;
-            if (mask & bit) == 0u {
-                mask = mask | bit;
-                b_lo[k] = to_ordered3(r.min);
-                b_hi[k] = to_ordered3(r.max);
-                b_enter[k] = 1u;
-            } else {
-                b_lo[k] = min(b_lo[k], to_ordered3(r.min));
-                b_hi[k] = max(b_hi[k], to_ordered3(r.max));
-                b_enter[k] = b_enter[k] + 1u;
-            }
-            b_exit[k] = b_enter[k];
-        }
+        let mask = objects_private(first, end, a, b[2][a], scale[a]);
         let s = sweep_private(mask);
         if s.found && (!ob.found || s.cost < ob.cost) {
             ob = s;
@@ -908,27 +962,7 @@ fn small_spatial(d: ptr<function, Decision>, first: u32, end: u32) -> u32 {
         if !(sext[a] > 0.0) {
             continue;
         }
-        var mask = 0u;
-        for (var i = first; i < end; i = i + 1u) {
-            let r = refs[i];
-            let fb = planes_at_or_below(nb_lo[a], sext[a], r.min[a]);
-            let lb = max(planes_below(nb_lo[a], sext[a], r.max[a]), fb);
-            // Bins fb..=lb are touched (some perhaps left empty).
-            let span = (0xffffffffu >> (31u - lb)) & (0xffffffffu << fb);
-            clear_private_bins(span & ~mask);
-            mask = mask | span;
-            b_enter[fb] = b_enter[fb] + 1u;
-            b_exit[lb] = b_exit[lb] + 1u;
-            var rlo = r.min;
-            var rhi = r.max;
-            for (var k = fb; k < lb; k = k + 1u) {
-                let parts = split_box(r.tri, rlo, rhi, a, plane(nb_lo[a], sext[a], k));
-                grow_private(k, parts[0], parts[1]);
-                rlo = parts[2];
-                rhi = parts[3];
-            }
-            grow_private(lb, rlo, rhi);
-        }
+        let mask = spatial_private(first, end, a, nb_lo[a], sext[a]);
         let s = sweep_private(mask);
         if s.found && (!sb.found || s.cost < sb.cost) {
             sb = s;
