@@ -1042,7 +1042,8 @@ struct GpuBuffers {
     tasks: u64,
     /// One decision per task: the largest buffer, which must fit one binding.
     decisions: u64,
-    /// Two side flags per reference and a total, for the partition's scan.
+    /// Two side flags per reference and a total, for the partition's scan;
+    /// before it, `plan`'s two sections of a word per task and a total.
     flags: u64,
     /// Four counts per task and a total each, for the per-task scans, and
     /// the level's [`LevelTotals`].
