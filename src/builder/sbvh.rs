@@ -19,7 +19,7 @@ use crate::error::{Error, Result};
 use crate::gpu::shaders::{self, sbvh};
 use crate::gpu::{GpuContext, bytes_of, scan};
 use crate::scene::Triangle;
-use glam::Vec3;
+use glam::{Vec3, Vec3A};
 use rayon::prelude::*;
 
 /// Options of the per-block SBVH build.
@@ -146,6 +146,43 @@ impl Area {
     /// extent.
     fn of(self, b: &Aabb) -> f32 {
         if b.is_empty() {
+            return 0.0;
+        }
+        let d = b.max * self.0 - b.min * self.0;
+        d.x * d.y + d.y * d.z + d.z * d.x
+    }
+}
+
+/// A box in SIMD lanes (glam's `Vec3A`) for the bins and sweeps: glam
+/// computes `Vec3A` and `Vec3` min, max, products and differences by the
+/// same rule lane by lane (ties and NaN included), so every bit is
+/// [`Aabb`]'s; one instruction where `Vec3`'s takes several.
+#[derive(Clone, Copy, Debug)]
+struct Box4 {
+    min: Vec3A,
+    max: Vec3A,
+}
+
+impl Box4 {
+    const EMPTY: Box4 = Box4 { min: Vec3A::splat(f32::INFINITY), max: Vec3A::splat(f32::NEG_INFINITY) };
+    fn union(self, o: Box4) -> Box4 {
+        Box4 { min: self.min.min(o.min), max: self.max.max(o.max) }
+    }
+    fn aabb(self) -> Aabb {
+        Aabb { min: self.min.into(), max: self.max.into() }
+    }
+}
+
+impl From<Aabb> for Box4 {
+    fn from(b: Aabb) -> Box4 {
+        Box4 { min: b.min.into(), max: b.max.into() }
+    }
+}
+
+impl Area {
+    /// [`Area::of`] a [`Box4`], the same arithmetic.
+    fn of4(self, b: &Box4) -> f32 {
+        if b.min.cmpgt(b.max).any() {
             return 0.0;
         }
         let d = b.max * self.0 - b.min * self.0;
@@ -471,7 +508,7 @@ struct Ctx<'a> {
 #[derive(Default)]
 struct Bins {
     bins: usize,
-    b: Vec<Aabb>,
+    b: Vec<Box4>,
     enter: Vec<u32>,
     exit: Vec<u32>,
     touched: Vec<u64>,
@@ -482,7 +519,7 @@ impl Bins {
         let n = 3 * bins;
         Bins {
             bins,
-            b: vec![Aabb::EMPTY; n],
+            b: vec![Box4::EMPTY; n],
             enter: vec![0; n],
             exit: vec![0; n],
             touched: vec![0; n.div_ceil(64)],
@@ -499,7 +536,7 @@ impl Bins {
             while m != 0 {
                 let k = w * 64 + m.trailing_zeros() as usize;
                 m &= m - 1;
-                self.b[k] = Aabb::EMPTY;
+                self.b[k] = Box4::EMPTY;
                 self.enter[k] = 0;
                 self.exit[k] = 0;
             }
@@ -509,7 +546,7 @@ impl Bins {
         self.touched[k / 64] |= 1 << (k % 64);
     }
     fn grow(&mut self, k: usize, b: Aabb) {
-        self.b[k] = self.b[k].union(b);
+        self.b[k] = self.b[k].union(b.into());
         self.touch(k);
     }
     fn merge(mut self, o: Bins) -> Bins {
@@ -576,7 +613,7 @@ struct Scratch {
     object: Bins,
     spatial: Bins,
     touched: Vec<usize>,
-    right: Vec<(usize, Aabb, u32)>,
+    right: Vec<(usize, Box4, u32)>,
 }
 
 thread_local! {
@@ -729,8 +766,8 @@ impl Ctx<'_> {
                                 plane: 0.0,
                                 bin: i as u32,
                                 cost,
-                                left,
-                                right,
+                                left: left.aabb(),
+                                right: right.aabb(),
                                 n_left: nl,
                                 n_right: nr,
                                 spatial: false,
@@ -808,8 +845,8 @@ impl Ctx<'_> {
                                 plane: p[i],
                                 bin: i as u32,
                                 cost,
-                                left,
-                                right,
+                                left: left.aabb(),
+                                right: right.aabb(),
                                 n_left: nl,
                                 n_right: nr,
                                 spatial: true,
@@ -957,24 +994,24 @@ fn halve(r: &[Ref], out: &mut [Ref]) -> Parts {
 /// equal planes is the one reported either way. A small task sweeps its
 /// few touched bins, not all of them.
 fn sweep(
-    bb: &[Aabb],
+    bb: &[Box4],
     enter: &[u32],
     exit: &[u32],
     touched: &[usize],
     area: Area,
-    right: &mut Vec<(usize, Aabb, u32)>,
-    mut f: impl FnMut(usize, Aabb, Aabb, u32, u32, f32),
+    right: &mut Vec<(usize, Box4, u32)>,
+    mut f: impl FnMut(usize, Box4, Box4, u32, u32, f32),
 ) {
     // Touched bins, last first, each with the union and exits of it and
     // every touched bin after it.
     right.clear();
-    let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
+    let (mut acc, mut cnt) = (Box4::EMPTY, 0u32);
     for &i in touched.iter().rev() {
         acc = acc.union(bb[i]);
         cnt += exit[i];
         right.push((i, acc, cnt));
     }
-    let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
+    let (mut acc, mut cnt) = (Box4::EMPTY, 0u32);
     for w in (1..right.len()).rev() {
         let i = right[w].0;
         acc = acc.union(bb[i]);
@@ -983,7 +1020,7 @@ fn sweep(
         if cnt == 0 || nr == 0 {
             continue;
         }
-        let cost = area.of(&acc) * cnt as f32 + area.of(&rb) * nr as f32;
+        let cost = area.of4(&acc) * cnt as f32 + area.of4(&rb) * nr as f32;
         f(i, acc, rb, cnt, nr, cost);
     }
 }
