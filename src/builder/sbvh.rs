@@ -933,29 +933,29 @@ struct Sink<'a> {
     out: &'a mut [Ref],
     start: usize,
     count: usize,
-    bounds: Aabb,
-    centroids: Aabb,
+    bounds: Box4,
+    centroids: Box4,
 }
 
 impl<'a> Sink<'a> {
     fn new(out: &'a mut [Ref], start: usize) -> Sink<'a> {
-        Sink { out, start, count: 0, bounds: Aabb::EMPTY, centroids: Aabb::EMPTY }
+        Sink { out, start, count: 0, bounds: Box4::EMPTY, centroids: Box4::EMPTY }
     }
     fn push(&mut self, r: Ref) {
-        self.out[self.count] = r;
-        self.count += 1;
-        self.bounds = self.bounds.union(r.b);
-        self.centroids = self.centroids.grow(r.b.centroid());
+        let b = Box4::from(r.b);
+        self.bounds = self.bounds.union(b);
+        self.push_centroid(r, (b.min + b.max) * 0.5);
     }
     /// [`push`](Self::push) for a ref whose side's bounds are known: only
     /// its centroid `c` is gathered.
-    fn push_centroid(&mut self, r: Ref, c: Vec3) {
+    fn push_centroid(&mut self, r: Ref, c: Vec3A) {
         self.out[self.count] = r;
         self.count += 1;
-        self.centroids = self.centroids.grow(c);
+        self.centroids = self.centroids.union(Box4 { min: c, max: c });
     }
     fn side(self) -> Side {
-        Side { start: self.start, count: self.count, bounds: self.bounds, centroids: self.centroids }
+        let (bounds, centroids) = (self.bounds.aabb(), self.centroids.aabb());
+        Side { start: self.start, count: self.count, bounds, centroids }
     }
 }
 
@@ -966,7 +966,9 @@ fn partition_object(r: &[Ref], s: &Split, out: &mut [Ref]) -> Parts {
     let (left, right) = out[..r.len()].split_at_mut(s.n_left as usize);
     let mut sides = [Sink::new(left, 0), Sink::new(right, s.n_left as usize)];
     for x in r {
-        let c = x.b.centroid();
+        // `Aabb::centroid` lane by lane.
+        let b = Box4::from(x.b);
+        let c = (b.min + b.max) * 0.5;
         let k = object_bin(c[s.axis], s.lo, s.scale, last);
         sides[(k > s.bin as usize) as usize].push_centroid(*x, c);
     }
@@ -1438,6 +1440,33 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `Box4` stands for `Aabb` in the CPU twin's bins only if glam's
+    /// `Vec3A` and `Vec3` agree bit for bit, ties of signed zeros and NaN
+    /// included; this pins that (a glam change would show here first).
+    /// Also centroids, as `Sink` computes them.
+    #[test]
+    fn box4_unions_and_areas_are_aabbs_bit_for_bit() {
+        let v = [0.0f32, -0.0, f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1.5, -2.25, f32::MAX, 1e-40];
+        let area = Area(0.5);
+        for &a in &v {
+            for &b in &v {
+                for &c in &v {
+                    let x = Aabb { min: Vec3::new(a, b, c), max: Vec3::new(c, a, b) };
+                    let y = Aabb { min: Vec3::new(b, c, a), max: Vec3::new(a, a, c) };
+                    let u = Box4::from(x).union(Box4::from(y)).aabb();
+                    assert_eq!(u.to_bits(), x.union(y).to_bits(), "{x:?} {y:?}");
+                    let b = Box4::from(x);
+                    let c = Vec3::from((b.min + b.max) * 0.5);
+                    assert_eq!(c.to_array().map(f32::to_bits), x.centroid().to_array().map(f32::to_bits));
+                    // A NaN area's sign may differ (SIMD makes the default
+                    // NaN negative); costs only compare, where NaN is NaN.
+                    let (p, q) = (area.of4(&Box4::from(x)), area.of(&x));
+                    assert!(p.to_bits() == q.to_bits() || (p.is_nan() && q.is_nan()), "{x:?}: {p} {q}");
+                }
+            }
+        }
+    }
 
     /// The WGSL constant `name` of the SBVH shader, a u32 literal.
     fn wgsl_u32(name: &str) -> u32 {
