@@ -413,6 +413,12 @@ impl AtomicFile {
         self.file.as_mut().ok_or_else(|| std::io::Error::other("file already committed"))
     }
 
+    /// Makes what is written so far durable (`fdatasync`), ahead of the
+    /// commit's own sync.
+    fn sync_data(&mut self) -> std::io::Result<()> {
+        self.file()?.sync_data()
+    }
+
     /// Fsyncs the temporary, gives it the target's permissions (the old
     /// file's, or a plain create's) and renames it over the target
     /// (checked again: still no folder, special file or link); then fsyncs
@@ -499,10 +505,17 @@ pub struct Writer {
     path: PathBuf,
     out: Option<BufWriter<AtomicFile>>,
     pos: u64,
+    /// Bytes made durable by [`SYNC_EVERY_BYTES`]' syncs.
+    synced: u64,
     blocks: Option<u32>,
     entries: Vec<BlockEntry>,
     references: u64,
 }
+
+/// A block write syncs the file when this much has been written since the
+/// last sync: a build's writer thread flushes as it goes, so the commit's
+/// final sync waits for the tail only, not the whole file.
+const SYNC_EVERY_BYTES: u64 = 64 << 20;
 
 /// Nodes of the top-level tree over `blocks` blocks.
 pub fn top_nodes(blocks: u32) -> u64 {
@@ -525,6 +538,7 @@ impl Writer {
             path,
             out: Some(BufWriter::with_capacity(4 << 20, file)),
             pos: 0,
+            synced: 0,
             blocks: None,
             entries: Vec::new(),
             references: 0,
@@ -583,6 +597,11 @@ impl Writer {
         let len = (nb.len() + tb.len()) as u64;
         let pad = offset + len.next_multiple_of(ALIGN) - self.pos;
         self.write(&vec![0u8; pad as usize])?;
+        if self.pos - self.synced >= SYNC_EVERY_BYTES {
+            let Some(out) = self.out.as_mut() else { return Err(self.misuse("written after finish")) };
+            out.flush().and_then(|()| out.get_mut().sync_data()).map_err(|e| Error::io(&self.path, e))?;
+            self.synced = self.pos;
+        }
         let mut ids: Vec<u32> = tris.iter().map(|t| t.id).collect();
         ids.sort_unstable();
         ids.dedup();
