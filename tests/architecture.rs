@@ -208,10 +208,10 @@ fn architecture_sah_against_obvhs_medium_and_hits_agree() {
     let scene = Architecture::new(1_000_000, 1);
     let reference = common::obvhs::Reference::medium_bvh2(&scene);
     let medium = common::obvhs::sah(&reference.bvh);
-    // (budget, bound on the SAH top level's ratio): measured 1.0113 and
-    // 0.9397 with the large triangles blocked apart (1.075 and 0.975
-    // without; README, "Top level").
-    for (budget, bound) in [(4u64 << 20, 1.02), (64 << 20, 0.95)] {
+    // (budget, bound on the SAH top level's ratio): measured 0.9403 and
+    // 0.9383 with SAH-cut blocks (builder::cut), 1.0113 and 0.9397 with
+    // Morton blocks, large triangles apart (README, "Top level").
+    for (budget, bound) in [(4u64 << 20, 0.95), (64 << 20, 0.95)] {
         let (sah, f) = build(&scene, budget, TopMethod::Sah);
         let (lbvh, _) = build(&scene, budget, TopMethod::Lbvh);
         assert_eq!(sah.blocks, lbvh.blocks);
@@ -224,15 +224,16 @@ fn architecture_sah_against_obvhs_medium_and_hits_agree() {
         );
         assert!(rs < bound, "SAH {rs} x obvhs medium, bound {bound}");
         assert!(sah.sah <= lbvh.sah, "the SAH top level is worse than the LBVH: {rs} vs {rl}");
-        // The plaza's and roof's fans, and only they, are large (key bit
-        // 63), in a block of their own.
-        let blocked =
-            mlbvh::builder::block_scene(&mlbvh::Device::cpu(budget), &scene, &Default::default()).unwrap();
+        // With Morton blocks, the plaza's and roof's fans, and only they,
+        // are large (key bit 63), in a block of their own.
+        let morton =
+            mlbvh::builder::BlockOptions { cut: mlbvh::builder::cut::Cut::Morton, ..Default::default() };
+        let blocked = mlbvh::builder::block_scene(&mlbvh::Device::cpu(budget), &scene, &morton).unwrap();
         let large = blocked.blocking.large;
         assert!((100..1000).contains(&large), "{large} large triangles");
         let last = blocked.blocks().last().unwrap();
         assert_eq!(last.start + last.len, 1_000_000);
-        assert!(last.len <= large && blocked.blocks().len() as u32 == sah.blocks);
+        assert!(last.len <= large);
         if budget == 4 << 20 {
             f.verify().unwrap();
             let (lo, hi) = (Vec3::from_array(f.header().scene_min), Vec3::from_array(f.header().scene_max));

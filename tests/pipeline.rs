@@ -37,7 +37,11 @@ fn check_blocks(r: &Blocked, source: &dyn TriangleSource, options: &BlockOptions
         })
         .unwrap();
     assert!(ids == want, "sorted ids are not a permutation of the scene's ids");
-    assert!(r.keys.windows(2).all(|w| w[0] <= w[1]), "keys not sorted");
+    // Morton blocks are ranges of the sorted keys; SAH-cut blocks reorder
+    // them (builder::cut).
+    if options.cut == mlbvh::builder::cut::Cut::Morton {
+        assert!(r.keys.windows(2).all(|w| w[0] <= w[1]), "keys not sorted");
+    }
 }
 
 fn compare(name: &str, source: &dyn TriangleSource, budget: u64) {

@@ -101,12 +101,20 @@ fn large_triangles_match_cpu() {
         let large = cpu.0.iter().filter(|&&k| k & morton::LARGE_BIT != 0).count();
         assert!(large > 10 && large < scene.len() as usize / 10, "{large} large of {}", scene.len());
         assert!(morton::gpu(ctx, scene, &q).unwrap() == cpu, "keys differ");
-        let options = mlbvh::builder::BlockOptions::default();
+        let options =
+            mlbvh::builder::BlockOptions { cut: mlbvh::builder::cut::Cut::Morton, ..Default::default() };
         let gpu = mlbvh::builder::block_scene(&device, scene, &options).unwrap();
         let cpu = mlbvh::builder::block_scene(&mlbvh::Device::cpu(4 << 20), scene, &options).unwrap();
         assert!(gpu.keys == cpu.keys && gpu.ids == cpu.ids);
         assert_eq!(gpu.blocking, cpu.blocking);
         assert_eq!(cpu.blocking.large, large as u64);
+        // SAH-cut blocks are the same on both backends too.
+        let sah = mlbvh::builder::BlockOptions::default();
+        let (g, c) = (
+            mlbvh::builder::block_scene(&device, scene, &sah).unwrap(),
+            mlbvh::builder::block_scene(&mlbvh::Device::cpu(4 << 20), scene, &sah).unwrap(),
+        );
+        assert!(g.ids == c.ids && g.blocking == c.blocking, "SAH-cut blocks differ between backends");
         // The large triangles are the last blocks, and only theirs.
         let first_large = cpu.ids.len() - large;
         assert!(

@@ -154,7 +154,11 @@ fn subnormal_and_huge_directions_trace_alike_on_both_backends() {
 #[test]
 fn batches_are_cut_where_their_records_pass_the_ram_budget() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
-    let f = build(&scene, "records");
+    // Morton blocks: rays enter more of them than of SAH-cut ones, enough
+    // records for several batches.
+    let mut options = mlbvh::builder::file::BuildOptions::default();
+    options.blocks.cut = mlbvh::builder::cut::Cut::Morton;
+    let f = common::build_temp_with(&scene, "records", 4 << 20, &options);
     let (lo, hi) = scene_box(&f);
     let rays = random_rays(1_000_000, lo, hi, 43);
     let largest = f.blocks().iter().map(|b| b.length).max().unwrap();

@@ -1,6 +1,8 @@
 //! The build stages of the paper, one file each, in the order the data
-//! flows: [`bounds`] → [`morton`] → [`sort`] → [`blocks`] → [`distribute`]
-//! → [`sbvh`] → [`top`], and [`mod@file`], the whole build into a `.mlbvh`.
+//! flows: [`bounds`] → [`morton`] → [`sort`] → [`blocks`] → [`cut`] →
+//! [`distribute`] → [`sbvh`] → [`top`], and [`mod@file`], the whole build
+//! into a `.mlbvh`. ([`cut`], by default, recuts the Morton blocks by the
+//! SAH on the host; `Cut::Morton` keeps the paper's.)
 //! Each stage's file holds its GPU host code, its CPU twin and its
 //! parameters; this module sequences the first four, and on the GPU plans
 //! how they share the budget ([`GpuPlan`]: the pieces bounds and Morton
@@ -16,6 +18,7 @@
 
 pub mod blocks;
 pub mod bounds;
+pub mod cut;
 pub mod distribute;
 pub mod file;
 pub mod morton;
@@ -40,6 +43,8 @@ use std::time::Instant;
 pub struct BlockOptions {
     /// Estimate of a block's build working set.
     pub working_set: WorkingSet,
+    /// How blocks are cut: by the SAH (the default) or at Morton cells.
+    pub cut: cut::Cut,
 }
 
 /// Seconds per stage.
@@ -57,10 +62,12 @@ pub struct StageSeconds {
 pub struct Blocked {
     /// Centroid bounds.
     pub bounds: Aabb,
-    /// Sort keys in sorted order: Morton codes, with
-    /// [`morton::LARGE_BIT`] on the large triangles (sorted last).
+    /// Sort keys beside `ids`: Morton codes, with [`morton::LARGE_BIT`] on
+    /// the large triangles (sorted last). Sorted for [`cut::Cut::Morton`];
+    /// in block order after [`cut::Cut::Sah`] reorders the ids.
     pub keys: Vec<u64>,
-    /// Triangle ids in sorted order; block `b` is `ids[b.start..][..b.len]`.
+    /// Triangle ids in block order (Morton order, or the SAH cut's); block
+    /// `b` is `ids[b.start..][..b.len]`.
     pub ids: Vec<u32>,
     pub blocking: Blocking,
     /// Sort segments used (1 on the CPU, or when everything fit at once).
@@ -134,10 +141,22 @@ pub fn block_scene_with(
     // is checked here, by the same rule.
     check_limit(device.budget())?;
     let cap = options.working_set.capacity(device.budget());
-    match device {
-        Device::Cpu { .. } => block_cpu(source, cap, progress),
-        Device::Gpu(ctx) => block_gpu(ctx, source, cap, progress),
+    let mut blocked = match device {
+        Device::Cpu { .. } => block_cpu(source, cap, progress)?,
+        Device::Gpu(ctx) => block_gpu(ctx, source, cap, progress)?,
+    };
+    if options.cut == cut::Cut::Sah && !blocked.ids.is_empty() {
+        // A host stage on either backend (see `cut`), after the Morton
+        // blocking, whose level and counts stay in `blocking` as found.
+        let t = Instant::now();
+        let n = source.len();
+        progress.update(blocks::STAGE, 0, n);
+        blocked.blocking.blocks = cut::sah(source, &mut blocked.ids, &mut blocked.keys, cap)?;
+        blocked.blocking.large = 0;
+        progress.update(blocks::STAGE, n, n);
+        blocked.seconds.blocking += t.elapsed().as_secs_f64();
     }
+    Ok(blocked)
 }
 
 fn block_cpu(source: &dyn TriangleSource, cap: u64, progress: &dyn Progress) -> Result<Blocked> {

@@ -76,9 +76,24 @@ pub fn same_hits(a: &[mlbvh::trace::Hit], b: &[mlbvh::trace::Hit]) -> f64 {
 /// Builds `scene` on the CPU into a temporary `.mlbvh` with blocks for a
 /// `gpu_budget` GPU, and opens it.
 pub fn build_temp(scene: &mlbvh::Scene, name: &str, gpu_budget: u64) -> mlbvh::format::MlbvhFile {
-    use mlbvh::builder::file::{BuildOptions, build_file};
+    build_temp_with(scene, name, gpu_budget, &mlbvh::builder::file::BuildOptions::default())
+}
+
+/// [`build_temp`] with `options`.
+pub fn build_temp_with(
+    scene: &mlbvh::Scene,
+    name: &str,
+    gpu_budget: u64,
+    options: &mlbvh::builder::file::BuildOptions,
+) -> mlbvh::format::MlbvhFile {
     let out = std::env::temp_dir().join(format!("mlbvh-test-{}-{name}.mlbvh", std::process::id()));
-    build_file(&mlbvh::Device::cpu(gpu_budget), scene, &BuildOptions::default(), &out, &mlbvh::NoProgress)
-        .unwrap();
+    mlbvh::builder::file::build_file(
+        &mlbvh::Device::cpu(gpu_budget),
+        scene,
+        options,
+        &out,
+        &mlbvh::NoProgress,
+    )
+    .unwrap();
     mlbvh::format::MlbvhFile::open(&out).unwrap()
 }

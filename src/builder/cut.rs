@@ -1,0 +1,299 @@
+//! Block boundaries by the SAH ([`Cut::Sah`], the default): a host stage
+//! after the sort, for both backends, that replaces the Morton-prefix
+//! blocks by the subtrees of a top-down binned SAH split of the whole
+//! scene, cut as soon as a subtree fits the budget's triangle capacity.
+//!
+//! Why: Morton blocks act as spatial-median splits for the top levels of
+//! the MLBVH (every block boundary is a cell boundary), and their boxes
+//! overlap wherever long triangles or interpenetrating objects reach out
+//! of their cells. Measured with the whole build (CPU backend, SAH against
+//! obvhs `medium_build()`, `cargo bench --bench build` scenes):
+//!
+//! | scene | budget | Morton blocks | SAH blocks |
+//! |---|---|---|---|
+//! | 5 dragons, 1.0M | 64 MiB | 0.882× (13) | 0.875× (13) |
+//! | 35 dragons, 7.1M | 64 MiB | 0.951× (87) | 0.894× (86) |
+//! | architecture, 1M | 64 MiB | 0.939× (13) | 0.937× (17) |
+//! | architecture, 1M | 4 MiB | 1.012× (209) | 0.940× (187) |
+//!
+//! The split is object binning over triangle centroids (32 bins an axis,
+//! the usual SAH cost of box half areas times counts; a range of more
+//! than 2^17 triangles is binned on an evenly strided sample of about
+//! 2^17, then partitioned whole); a range whose
+//! centroids all coincide is halved by count. Every block holds at most
+//! the capacity, so the budget guarantees of [`super::blocks`] hold. It is
+//! deterministic (exact min/max merges, a stable partition), so both
+//! backends, which reach it with the same sorted ids, give the same
+//! blocks. It reads each triangle's box once more from the source and
+//! holds 28 bytes a triangle while it runs.
+
+use super::blocks::Block;
+use crate::bvh::Aabb;
+use crate::error::Result;
+use crate::scene::TriangleSource;
+use glam::Vec3;
+use rayon::prelude::*;
+
+/// How the sorted triangles are cut into blocks.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Cut {
+    /// Subtrees of a top-down SAH split that fit the budget.
+    #[default]
+    Sah,
+    /// The paper's cells of a Morton-prefix level, small ones merged
+    /// ([`super::blocks`]).
+    Morton,
+}
+
+/// Object bins an axis.
+const BINS: usize = 32;
+/// Ranges of at least this many triangles are binned in parallel chunks.
+const PAR_CHUNK: usize = 1 << 15;
+/// Triangles binned at most for one split (a bigger range is sampled).
+const SAMPLE: usize = 1 << 17;
+
+/// Bins of the three axes: bounds and counts.
+#[derive(Clone)]
+struct Bins {
+    b: [[Aabb; BINS]; 3],
+    n: [[u32; BINS]; 3],
+}
+
+impl Bins {
+    fn new() -> Bins {
+        Bins { b: [[Aabb::EMPTY; BINS]; 3], n: [[0; BINS]; 3] }
+    }
+    fn merge(mut self, o: Bins) -> Bins {
+        for a in 0..3 {
+            for k in 0..BINS {
+                self.b[a][k] = self.b[a][k].union(o.b[a][k]);
+                self.n[a][k] += o.n[a][k];
+            }
+        }
+        self
+    }
+}
+
+/// The bin of centroid coordinate `c` on an axis from `lo` with `scale`.
+fn bin_of(c: f32, lo: f32, scale: f32) -> usize {
+    (((c - lo) * scale) as usize).min(BINS - 1)
+}
+
+/// Cuts `ids` (and `keys`, kept beside them) into blocks of at most `cap`
+/// triangles by the SAH, reading the triangles' boxes from `source`;
+/// reorders both so that each block is a range, and returns the blocks in
+/// order.
+pub fn sah(source: &dyn TriangleSource, ids: &mut [u32], keys: &mut [u64], cap: u64) -> Result<Vec<Block>> {
+    let n = ids.len();
+    let cap = cap.max(1) as usize;
+    if n <= cap {
+        return Ok(vec![Block { start: 0, len: n as u64 }]);
+    }
+    // Boxes by id, then by position.
+    let max_id = ids.iter().copied().max().unwrap_or(0) as usize;
+    let mut by_id = vec![Aabb::EMPTY; max_id + 1];
+    source.for_each_chunk(&mut |c| {
+        let b: Vec<Aabb> = c
+            .triangles
+            .par_iter()
+            .map(|t| Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)]))
+            .collect();
+        for (b, &id) in b.into_iter().zip(c.ids) {
+            if let Some(slot) = by_id.get_mut(id as usize) {
+                *slot = b;
+            }
+        }
+        Ok(())
+    })?;
+    let boxes: Vec<Aabb> = ids.par_iter().map(|&id| by_id[id as usize]).collect();
+    drop(by_id);
+    let cent: Vec<Vec3> = boxes.par_iter().map(|b| b.centroid()).collect();
+    let mut perm: Vec<u32> = (0..n as u32).collect();
+    let mut scratch = vec![0u32; n];
+    let mut blocks = Vec::with_capacity(n.div_ceil(cap) * 2);
+    let all = cent.par_iter().fold(|| Aabb::EMPTY, |a, &c| a.grow(c)).reduce(|| Aabb::EMPTY, Aabb::union);
+    // Depth first, left before right, so blocks come out in order.
+    let mut stack = vec![(0usize, n, all)];
+    while let Some((s, e, cb)) = stack.pop() {
+        if e - s <= cap {
+            blocks.push(Block { start: s as u64, len: (e - s) as u64 });
+            continue;
+        }
+        match split(&mut perm[s..e], cb, &cent, &boxes, &mut scratch[s..e]) {
+            Some((m, cl, cr)) => {
+                stack.push((s + m, e, cr));
+                stack.push((s, s + m, cl));
+            }
+            // Equal centroids: halved by count, in order.
+            None => {
+                let m = (s + e) / 2;
+                stack.push((m, e, cb));
+                stack.push((s, m, cb));
+            }
+        }
+    }
+    let old_ids = ids.to_vec();
+    let old_keys = keys.to_vec();
+    ids.par_iter_mut().zip(keys.par_iter_mut()).zip(&perm).for_each(|((id, key), &p)| {
+        *id = old_ids[p as usize];
+        *key = old_keys[p as usize];
+    });
+    Ok(blocks)
+}
+
+/// The best SAH split of the positions `p` (centroid bounds `cb`,
+/// centroids `cent`, boxes `boxes`): partitions `p` stably in place
+/// (through `scratch`) and returns the left side's length and both sides'
+/// centroid bounds; `None` (and `p` untouched) when every centroid
+/// coincides.
+fn split(
+    p: &mut [u32],
+    cb: Aabb,
+    cent: &[Vec3],
+    boxes: &[Aabb],
+    scratch: &mut [u32],
+) -> Option<(usize, Aabb, Aabb)> {
+    let ext = cb.max - cb.min;
+    let live: [bool; 3] = std::array::from_fn(|a| ext[a] > 0.0);
+    if !live.iter().any(|&l| l) {
+        return None;
+    }
+    let scale: [f32; 3] = std::array::from_fn(|a| if live[a] { BINS as f32 / ext[a] } else { 0.0 });
+    let fill = |c: &[u32]| {
+        let mut b = Bins::new();
+        for &i in c {
+            let (x, bx) = (cent[i as usize], boxes[i as usize]);
+            for a in 0..3 {
+                if live[a] {
+                    let k = bin_of(x[a], cb.min[a], scale[a]);
+                    b.b[a][k] = b.b[a][k].union(bx);
+                    b.n[a][k] += 1;
+                }
+            }
+        }
+        b
+    };
+    // A big range is binned on every `stride`-th triangle: the top cuts
+    // of millions of triangles need the bins' shape, not every count, and
+    // a fixed stride keeps it deterministic.
+    let stride = (p.len() / SAMPLE).max(1);
+    let bins = if stride > 1 {
+        let sample: Vec<u32> = p.iter().step_by(stride).copied().collect();
+        sample.par_chunks(PAR_CHUNK).map(fill).reduce(Bins::new, Bins::merge)
+    } else if p.len() >= 2 * PAR_CHUNK {
+        p.par_chunks(PAR_CHUNK).map(fill).reduce(Bins::new, Bins::merge)
+    } else {
+        fill(p)
+    };
+    let mut best: Option<(f32, usize, usize)> = None;
+    for a in (0..3).filter(|&a| live[a]) {
+        let mut right = [(Aabb::EMPTY, 0u32); BINS];
+        let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
+        for k in (0..BINS).rev() {
+            acc = acc.union(bins.b[a][k]);
+            cnt += bins.n[a][k];
+            right[k] = (acc, cnt);
+        }
+        let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
+        for k in 0..BINS - 1 {
+            acc = acc.union(bins.b[a][k]);
+            cnt += bins.n[a][k];
+            let (rb, rn) = right[k + 1];
+            if cnt == 0 || rn == 0 {
+                continue;
+            }
+            let cost = acc.half_area() * cnt as f32 + rb.half_area() * rn as f32;
+            if best.is_none_or(|b| cost < b.0) {
+                best = Some((cost, a, k));
+            }
+        }
+    }
+    let (_, a, k) = best?;
+    let left = |i: u32| bin_of(cent[i as usize][a], cb.min[a], scale[a]) <= k;
+    // Stable partition in chunks: each chunk's left and right runs go to
+    // its own slices of the left and right regions of `scratch`, in chunk
+    // order, gathering each side's centroid bounds on the way.
+    let chunks: Vec<&[u32]> = p.chunks(PAR_CHUNK).collect();
+    let lefts: Vec<usize> = chunks.par_iter().map(|c| c.iter().filter(|&&i| left(i)).count()).collect();
+    let l_total: usize = lefts.iter().sum();
+    let (mut lrest, mut rrest) = scratch.split_at_mut(l_total);
+    let mut outs = Vec::with_capacity(chunks.len());
+    for (c, &lc) in chunks.iter().zip(&lefts) {
+        let (lo, lt) = std::mem::take(&mut lrest).split_at_mut(lc);
+        let (ro, rt) = std::mem::take(&mut rrest).split_at_mut(c.len() - lc);
+        (lrest, rrest) = (lt, rt);
+        outs.push((*c, lo, ro));
+    }
+    let (cl, cr) = outs
+        .into_par_iter()
+        .map(|(c, lo, ro)| {
+            let (mut li, mut ri) = (0, 0);
+            let (mut bl, mut br) = (Aabb::EMPTY, Aabb::EMPTY);
+            for &i in c {
+                if left(i) {
+                    lo[li] = i;
+                    li += 1;
+                    bl = bl.grow(cent[i as usize]);
+                } else {
+                    ro[ri] = i;
+                    ri += 1;
+                    br = br.grow(cent[i as usize]);
+                }
+            }
+            (bl, br)
+        })
+        .reduce(|| (Aabb::EMPTY, Aabb::EMPTY), |x, y| (x.0.union(y.0), x.1.union(y.1)));
+    p.copy_from_slice(scratch);
+    Some((l_total, cl, cr))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::{SceneBuilder, synthetic::Soup};
+
+    /// Blocks are consecutive, within the capacity, cover every triangle
+    /// once, and come out the same run to run.
+    #[test]
+    fn blocks_fit_cover_and_repeat() {
+        let soup = Soup::new(300_000, 5);
+        let ids0: Vec<u32> = (0..300_000).collect();
+        let keys0: Vec<u64> = (0..300_000).collect();
+        let run = || {
+            let (mut ids, mut keys) = (ids0.clone(), keys0.clone());
+            let blocks = sah(&soup, &mut ids, &mut keys, 40_000).unwrap();
+            (ids, keys, blocks)
+        };
+        let (ids, keys, blocks) = run();
+        let mut next = 0;
+        for b in &blocks {
+            assert_eq!(b.start, next);
+            assert!(b.len >= 1 && b.len <= 40_000, "{b:?}");
+            next += b.len;
+        }
+        assert_eq!(next, 300_000);
+        // Keys moved with their ids.
+        assert!(ids.iter().zip(&keys).all(|(&i, &k)| i as u64 == k));
+        let mut sorted = ids.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, ids0);
+        assert_eq!(run(), (ids, keys, blocks));
+    }
+
+    /// Triangles whose centroids all coincide are halved by count.
+    #[test]
+    fn equal_centroids_are_halved() {
+        let mut b = SceneBuilder::new();
+        for i in 0..1000 {
+            let s = 1.0 + i as f32;
+            b.push(Vec3::new(-s, 0.0, 0.0), Vec3::new(s, 0.0, 0.0), Vec3::new(0.0, 0.0, 1.0)).unwrap();
+        }
+        let scene = b.finish().unwrap();
+        let (mut ids, mut keys): (Vec<u32>, Vec<u64>) = ((0..1000).collect(), vec![0; 1000]);
+        // Centroids (0, 0, 0.5): one point.
+        let blocks = sah(&scene, &mut ids, &mut keys, 300).unwrap();
+        let lens: Vec<u64> = blocks.iter().map(|b| b.len).collect();
+        assert_eq!(lens, [250, 250, 250, 250]);
+        assert_eq!(ids, (0..1000).collect::<Vec<u32>>());
+    }
+}
