@@ -1506,3 +1506,34 @@ fn a_stopped_trace_or_render_leaves_no_temporary_file() {
     mlbvh::format::MlbvhFile::open(&built).unwrap().verify().unwrap();
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--cut` and `--top` choose the block boundaries and the top level:
+/// every choice builds a file that verifies, the SAH cut and SAH top beat
+/// the Morton cut and the LBVH on the building (SAH is deterministic),
+/// and a bad value is one usage line.
+#[test]
+fn cut_and_top_choose_and_are_checked() {
+    let dir = std::env::temp_dir().join(format!("mlbvh-cli-cut-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let build = |extra: &[&str]| {
+        let out = dir.join(format!("b{}.mlbvh", extra.join("-")));
+        let mut args =
+            vec!["build", "architecture:60000", "-o", out.to_str().unwrap(), "--gpu-budget", "4MiB"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--backend", "cpu", "--json"]);
+        let o = cli().args(&args).output().unwrap();
+        assert!(o.status.success(), "{extra:?}: {}", String::from_utf8_lossy(&o.stderr));
+        let v = cli().args(["verify", out.to_str().unwrap()]).output().unwrap();
+        assert!(v.status.success(), "{extra:?}: {}", String::from_utf8_lossy(&v.stderr));
+        json_of(&o)["sah"].as_f64().unwrap()
+    };
+    let sah = build(&[]);
+    assert_eq!(sah, build(&["--cut", "sah", "--top", "sah"]));
+    assert!(sah < build(&["--cut", "morton"]), "SAH cut not better than Morton cells");
+    assert!(sah <= build(&["--top", "lbvh"]), "SAH top level worse than the LBVH");
+    let bad = cli().args(["build", "architecture:10", "-o", "x.mlbvh", "--cut", "median"]).output().unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.lines().count() == 1 && err.contains("sah or morton"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}

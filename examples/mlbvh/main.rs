@@ -74,6 +74,10 @@ struct BlocksArgs {
     /// Where the stages run.
     #[arg(long, default_value = "auto")]
     backend: Backend,
+    /// How blocks are cut: sah (subtrees of an SAH split of the scene
+    /// that fit the budget) or morton (the paper's Morton cells).
+    #[arg(long, default_value = "sah", value_parser = parse_cut)]
+    cut: mlbvh::builder::cut::Cut,
     /// Most input triangles the scene may have (default: what physical
     /// memory holds through a build, at 128 bytes a triangle).
     #[arg(long, value_parser = parse_max_triangles)]
@@ -101,6 +105,14 @@ struct BuildArgs {
     /// Where the stages run.
     #[arg(long, default_value = "auto")]
     backend: Backend,
+    /// How blocks are cut: sah (subtrees of an SAH split of the scene
+    /// that fit the budget) or morton (the paper's Morton cells).
+    #[arg(long, default_value = "sah", value_parser = parse_cut)]
+    cut: mlbvh::builder::cut::Cut,
+    /// The tree over the blocks: sah (built on the host) or lbvh (the
+    /// paper's Morton LBVH, on the device).
+    #[arg(long, default_value = "sah", value_parser = parse_top)]
+    top: mlbvh::builder::top::TopMethod,
     /// Most input triangles the scene may have (default: what physical
     /// memory holds through a build, at 128 bytes a triangle).
     #[arg(long, value_parser = parse_max_triangles)]
@@ -271,7 +283,7 @@ fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
     let Loaded { input, load, device } =
         load_and_open(&a.scene, Cap::new(a.max_triangles), &[], a.backend, a.gpu_budget, true)?;
     let (src, dropped) = (input.source(), input.dropped());
-    let options = BlockOptions::default();
+    let options = BlockOptions { cut: a.cut, ..Default::default() };
     let bar = Bar::new();
     let r = mlbvh::builder::block_scene_with(&device, src, &options, &bar)?;
     bar.clear();
@@ -313,7 +325,8 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
     let dropped = input.dropped();
     let options = mlbvh::builder::file::BuildOptions {
         sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: a.leaf_size, ..Default::default() },
-        ..Default::default()
+        blocks: BlockOptions { cut: a.cut, ..Default::default() },
+        top: a.top,
     };
     let bar = Bar::new();
     let r = build_into(&device, &input, &options, &a.output, &bar)?;
@@ -553,5 +566,25 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
         Err(_) => ExitCode::from(101),
+    }
+}
+
+/// A `--cut` value.
+fn parse_cut(s: &str) -> Result<mlbvh::builder::cut::Cut, String> {
+    use mlbvh::builder::cut::Cut;
+    match s {
+        "sah" => Ok(Cut::Sah),
+        "morton" => Ok(Cut::Morton),
+        _ => Err(format!("{s:?} is not sah or morton")),
+    }
+}
+
+/// A `--top` value.
+fn parse_top(s: &str) -> Result<mlbvh::builder::top::TopMethod, String> {
+    use mlbvh::builder::top::TopMethod;
+    match s {
+        "sah" => Ok(TopMethod::Sah),
+        "lbvh" => Ok(TopMethod::Lbvh),
+        _ => Err(format!("{s:?} is not sah or lbvh")),
     }
 }
