@@ -74,9 +74,10 @@ impl Bins {
     }
 }
 
-/// The bin of centroid coordinate `c` on an axis from `lo` with `scale`.
+/// The bin of centroid coordinate `c` on an axis from `lo` with `scale`:
+/// the SBVH's object binning.
 fn bin_of(c: f32, lo: f32, scale: f32) -> usize {
-    (((c - lo) * scale) as usize).min(BINS - 1)
+    super::sbvh::object_bin(c, lo, scale, BINS - 1)
 }
 
 /// Cuts `ids` (and `keys`, kept beside them) into blocks of at most `cap`

@@ -631,29 +631,39 @@ fn with_scratch<R>(f: impl FnOnce(&mut Scratch) -> R) -> R {
 
 /// Where object binning puts a centroid coordinate: the bin of
 /// `(c - lo) * scale`, truncated (negative and NaN to 0), at most `last`.
-fn object_bin(c: f32, lo: f32, scale: f32, last: usize) -> usize {
+pub(super) fn object_bin(c: f32, lo: f32, scale: f32, last: usize) -> usize {
     (((c - lo) * scale) as usize).min(last)
 }
 
 /// The planes of spatial bins on one axis: `lo + ext * (k / bins)` for
 /// k in 1..bins, with a multiplier that guesses a coordinate's bin.
 struct Planes {
-    p: Vec<f32>,
+    /// The first `len` are the planes; no allocation a task.
+    all: [f32; 255],
+    len: usize,
     lo: f32,
     inv: f32,
 }
 
 impl Planes {
+    /// No planes: an axis that is not binned.
+    const NONE: Planes = Planes { all: [0.0; 255], len: 0, lo: 0.0, inv: 0.0 };
     fn new(b: Aabb, axis: usize, bins: usize) -> Planes {
         let (lo, ext) = (b.min[axis], b.max[axis] - b.min[axis]);
-        let p = (1..bins).map(|k| lo + ext * (k as f32 / bins as f32)).collect();
-        Planes { p, lo, inv: bins as f32 / ext }
+        let mut all = [0.0; 255];
+        for k in 1..bins {
+            all[k - 1] = lo + ext * (k as f32 / bins as f32);
+        }
+        Planes { all, len: bins - 1, lo, inv: bins as f32 / ext }
+    }
+    fn p(&self) -> &[f32] {
+        &self.all[..self.len]
     }
     /// Planes at or below `x` (`le`) or below it: a guess from the bin
     /// width, corrected against the planes themselves, so the count is the
     /// binary search's exactly (the planes are non-decreasing).
     fn count(&self, x: f32, le: bool) -> usize {
-        let p = &self.p;
+        let p = self.p();
         let below = |q: f32| if le { q <= x } else { q < x };
         let mut k = (((x - self.lo) * self.inv) as usize).min(p.len());
         while k > 0 && !below(p[k - 1]) {
@@ -798,7 +808,8 @@ impl Ctx<'_> {
         if !live.iter().any(|&l| l) {
             return None;
         }
-        let planes: [Planes; 3] = std::array::from_fn(|a| Planes::new(nb, a, bins));
+        let planes: [Planes; 3] =
+            std::array::from_fn(|a| if live[a] { Planes::new(nb, a, bins) } else { Planes::NONE });
         let fill = |chunk: &[Ref], out: &mut Bins| {
             for x in chunk {
                 let v = &self.verts[x.tri as usize];
@@ -812,7 +823,7 @@ impl Ctx<'_> {
                     // inside one bin is one bin update.
                     let mut rest = x.b;
                     for k in first..last {
-                        let (l, rr) = split_box(v, rest, axis, p.p[k]);
+                        let (l, rr) = split_box(v, rest, axis, p.p()[k]);
                         out.grow(base + k, l);
                         rest = rr;
                     }
@@ -826,7 +837,7 @@ impl Ctx<'_> {
             let mut best: Option<Split> = None;
             for axis in (0..3).filter(|&a| live[a]) {
                 let s = axis * bins..(axis + 1) * bins;
-                let p = &planes[axis].p;
+                let p = planes[axis].p();
                 let right = &mut sc.right;
                 sb.touched_of(axis, &mut sc.touched);
                 let t = &sc.touched;

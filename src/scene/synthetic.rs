@@ -233,25 +233,15 @@ impl TriangleSource for Copies {
     }
     fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()> {
         let total = self.input_triangles();
-        let mut tris = Vec::with_capacity(CHUNK_TRIANGLES.min(total as usize));
-        let mut ids = Vec::with_capacity(tris.capacity());
+        let mut batch = Batch::new(total);
         let mut skip = self.defective.iter().peekable();
         for id in 0..total {
             if skip.next_if_eq(&&id).is_some() {
                 continue;
             }
-            tris.push(self.triangle(id));
-            ids.push(id as u32);
-            if tris.len() == CHUNK_TRIANGLES {
-                f(Chunk { triangles: &tris, ids: &ids })?;
-                tris.clear();
-                ids.clear();
-            }
+            batch.push(self.triangle(id), id as u32, f)?;
         }
-        if !tris.is_empty() {
-            f(Chunk { triangles: &tris, ids: &ids })?;
-        }
-        Ok(())
+        batch.finish(f)
     }
 }
 
@@ -621,9 +611,7 @@ impl TriangleSource for Architecture {
         self.starts.last().copied().unwrap_or(0)
     }
     fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()> {
-        let len = self.len();
-        let mut tris = Vec::with_capacity(CHUNK_TRIANGLES.min(len as usize));
-        let mut ids = Vec::with_capacity(tris.capacity());
+        let mut batch = Batch::new(self.len());
         let mut part = Vec::new();
         for p in 0..self.starts.len() - 1 {
             let (s, e) = (self.starts[p], self.starts[p + 1]);
@@ -634,18 +622,39 @@ impl TriangleSource for Architecture {
             self.part(p, &mut Emit { out: &mut part, limit: (e - s) as usize }, true);
             debug_assert_eq!(part.len() as u64, e - s);
             for (k, t) in part.iter().enumerate() {
-                tris.push(*t);
-                ids.push((s + k as u64) as u32);
-                if tris.len() == CHUNK_TRIANGLES {
-                    f(Chunk { triangles: &tris, ids: &ids })?;
-                    tris.clear();
-                    ids.clear();
-                }
+                batch.push(*t, (s + k as u64) as u32, f)?;
             }
         }
-        if !tris.is_empty() {
-            f(Chunk { triangles: &tris, ids: &ids })?;
+        batch.finish(f)
+    }
+}
+
+/// Triangles and ids gathered into chunks of [`CHUNK_TRIANGLES`] for a
+/// generated scene's `for_each_chunk`.
+struct Batch {
+    tris: Vec<Triangle>,
+    ids: Vec<u32>,
+}
+
+impl Batch {
+    /// Room for one chunk of a scene of `len` triangles.
+    fn new(len: u64) -> Batch {
+        let cap = CHUNK_TRIANGLES.min(len as usize);
+        Batch { tris: Vec::with_capacity(cap), ids: Vec::with_capacity(cap) }
+    }
+    /// Adds a triangle, handing `f` the chunk once it is full.
+    fn push(&mut self, t: Triangle, id: u32, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()> {
+        self.tris.push(t);
+        self.ids.push(id);
+        if self.tris.len() == CHUNK_TRIANGLES {
+            f(Chunk { triangles: &self.tris, ids: &self.ids })?;
+            self.tris.clear();
+            self.ids.clear();
         }
         Ok(())
+    }
+    /// Hands `f` the last, partial chunk.
+    fn finish(self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()> {
+        if self.tris.is_empty() { Ok(()) } else { f(Chunk { triangles: &self.tris, ids: &self.ids }) }
     }
 }
