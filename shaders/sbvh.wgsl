@@ -21,6 +21,12 @@
 //   emit      per task, after a scan of the task counts: the node, its
 //             children's tasks, and the level's totals.
 //   scatter   per ref: to its leaf's slot, or to its child's range.
+//   advance   one invocation, after scatter: the next level's parameters
+//             from this level's totals, into the control buffer, and the
+//             next level's workgroup counts (see `arm`). The host copies
+//             the parameters into `params` at each level's start and
+//             dispatches every pass indirectly, so levels run one after
+//             another with no read-back between them.
 #include "common.wgsl"
 #include "layout.wgsl"
 
@@ -110,6 +116,26 @@ fn totals_at() -> u32 {
 }
 @group(0) @binding(7) var<storage, read_write> leaf_out: array<Ref>;
 @group(0) @binding(8) var<storage, read_write> nodes: array<Node>;
+
+// builder::sbvh::GpuCtrl: the level loop's state on the GPU. `params` is
+// the next level's Params word by word (the host copies it into the
+// uniform); `args` the workgroup counts (x, y, z, pad) of the indirect
+// dispatches, by ARG_*; `scans` per scan (SCAN_*) and level of its
+// recursion, gpu::scan's Params (n, add_offsets, offset, pad) and the
+// level's workgroup counts; `scan_depth` each scan's levels, as the host
+// recorded them for the buffers' capacity. `failed`: the level whose
+// references passed the budget (`over` of them), 0 if none.
+struct Ctrl {
+    params: array<u32, 16>,
+    max_wg: u32,
+    level: u32,
+    failed: u32,
+    over: u32,
+    scan_depth: vec4<u32>,
+    args: array<u32, 24>,
+    scans: array<u32, 128>,
+}
+@group(0) @binding(9) var<storage, read_write> ctrl: Ctrl;
 
 const MAXB: u32 = 32u;
 const EMPTY_MIN: u32 = 0xffffffffu;
@@ -1400,4 +1426,128 @@ fn scatter(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: 
         let rank = flags[n1 + i] - flags[n1 + task.start];
         refs[params.ref_out + o.out + d.nl + rank] = Ref(lbox[2], r.tri, lbox[3], left_task + 1u);
     }
+}
+
+// The indirect dispatches' slots in Ctrl.args (builder::sbvh::ARG_*).
+const ARG_PER_TASK: u32 = 0u;
+const ARG_SMALL: u32 = 1u;
+const ARG_WIDE: u32 = 2u;
+const ARG_NARROW: u32 = 3u;
+const ARG_BIG: u32 = 4u;
+const ARG_PER_REF: u32 = 5u;
+// The scans' slots in Ctrl.scans (builder::sbvh::SCAN_*): plan's flags,
+// the duplicates, mark's flags, the task counts (sections 1 to 3).
+const SCAN_PLAN: u32 = 0u;
+const SCAN_DUPS: u32 = 1u;
+const SCAN_MARK: u32 = 2u;
+const SCAN_COUNTS: u32 = 3u;
+// gpu::scan::{BLOCK, MAX_LEVELS}.
+const SCAN_BLOCK: u32 = 1024u;
+const SCAN_LEVELS: u32 = 4u;
+
+fn div_up(a: u32, b: u32) -> u32 {
+    return a / b + select(0u, 1u, a % b != 0u);
+}
+
+// `g` workgroups as GpuContext::dispatch lays them out: 2-D past max_wg.
+fn set_groups(word: u32, g: u32, which: u32) {
+    let x = min(g, ctrl.max_wg);
+    var y = 0u;
+    if x > 0u {
+        y = div_up(g, x);
+    }
+    if which == 0u {
+        ctrl.args[word] = x;
+        ctrl.args[word + 1u] = y;
+        ctrl.args[word + 2u] = 1u;
+    } else {
+        ctrl.scans[word] = x;
+        ctrl.scans[word + 1u] = y;
+        ctrl.scans[word + 2u] = 1u;
+    }
+}
+
+// Scan `s` over `n` words from `offset`, as gpu::scan::record_at recurses:
+// each level scans the block sums of the one before.
+fn set_scan(s: u32, n: u32, offset: u32) {
+    var m = n;
+    for (var l = 0u; l < SCAN_LEVELS; l = l + 1u) {
+        let w = 8u * (s * SCAN_LEVELS + l);
+        let deeper = l + 1u < ctrl.scan_depth[s];
+        ctrl.scans[w] = m;
+        ctrl.scans[w + 1u] = select(0u, 1u, deeper);
+        ctrl.scans[w + 2u] = select(0u, offset, l == 0u);
+        let g = div_up(m, SCAN_BLOCK);
+        set_groups(w + 4u, g, 1u);
+        m = g;
+    }
+}
+
+// The workgroup counts of level `p`'s passes, as the host dispatched them
+// when it read each level's totals back; none once no task is left.
+fn arm_level(p: Params) {
+    let t = p.n_tasks;
+    let r = p.n_refs;
+    let medium = min(t, r / (SMALL + 1u));
+    // `decide` one subgroup wide for levels of small tasks (under 256
+    // references on average: r < 256 t).
+    let narrow = r / 256u < t;
+    set_groups(4u * ARG_PER_TASK, div_up(t, 256u), 0u);
+    set_groups(4u * ARG_SMALL, div_up(t, 64u), 0u);
+    set_groups(4u * ARG_WIDE, select(medium, 0u, narrow), 0u);
+    set_groups(4u * ARG_NARROW, select(0u, medium, narrow), 0u);
+    set_groups(4u * ARG_BIG, select(0u, div_up(2u * r, CHUNK), r > CHUNK), 0u);
+    set_groups(4u * ARG_PER_REF, div_up(r, 256u), 0u);
+    let live = t > 0u;
+    set_scan(SCAN_PLAN, select(0u, 2u * (t + 1u), live), 0u);
+    set_scan(SCAN_DUPS, select(0u, t + 1u, live), 0u);
+    set_scan(SCAN_MARK, select(0u, 2u * (r + 1u), live), 0u);
+    set_scan(SCAN_COUNTS, select(0u, 3u * (t + 1u), live), t + 1u);
+}
+
+// Level 0's counts, from the parameters the host wrote.
+@compute @workgroup_size(1)
+fn arm() {
+    arm_level(params);
+}
+
+@compute @workgroup_size(1)
+fn advance() {
+    if params.n_tasks == 0u {
+        return;
+    }
+    let base = totals_at();
+    let out = tcount[base];
+    let leaves = tcount[base + 1u];
+    let splits = tcount[base + 2u];
+    var q = params;
+    let level = ctrl.level + 1u;
+    q.n_tasks = 2u * splits;
+    q.n_refs = out;
+    q.ref_in = params.ref_out;
+    q.ref_out = params.ref_in;
+    q.task_in = params.task_out;
+    q.task_out = params.task_in;
+    q.leaf_base = params.leaf_base + leaves;
+    q.node_base = params.node_base + 2u * splits;
+    q.total_refs = q.leaf_base + out;
+    q.spatial_allowed = select(0u, 1u, q.total_refs < params.max_refs && level < 64u);
+    if q.total_refs > params.max_refs || q.node_base > 2u * params.max_refs {
+        ctrl.failed = level;
+        ctrl.over = q.total_refs;
+        q.n_tasks = 0u;
+        q.n_refs = 0u;
+    }
+    ctrl.level = level;
+    ctrl.params[0] = q.n_tasks;
+    ctrl.params[1] = q.n_refs;
+    ctrl.params[2] = q.ref_in;
+    ctrl.params[3] = q.ref_out;
+    ctrl.params[4] = q.task_in;
+    ctrl.params[5] = q.task_out;
+    ctrl.params[6] = q.leaf_base;
+    ctrl.params[7] = q.node_base;
+    ctrl.params[8] = q.total_refs;
+    ctrl.params[14] = q.spatial_allowed;
+    arm_level(q);
 }

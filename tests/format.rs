@@ -193,6 +193,37 @@ fn gpu_build_writes_the_cpu_file_within_budget() {
     }
 }
 
+/// Where the GPU budget holds two blocks' working sets, two blocks build
+/// at once (one's upload and read-back beside the other's passes), and
+/// the trees are those of one block at a time.
+#[test]
+fn gpu_builds_two_blocks_at_once_where_the_budget_holds_two() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
+    let mut options = BuildOptions::default();
+    // Blocks of at most 30,000 triangles: 17.7 MB each at a 32 MiB budget
+    // (one at a time), 18.3 MB at 64 MiB (two); the same blocks at both.
+    options.blocks.working_set.max_triangles = 30_000;
+    let mut files = Vec::new();
+    for (budget, workers) in [(32u64 << 20, 1), (64 << 20, 2)] {
+        let Some(ctx) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: budget, ..Default::default() })
+        else {
+            return;
+        };
+        let out = tmp(&format!("two-workers-{budget}.mlbvh"));
+        let r = build_file(&Device::Gpu(Box::new(ctx)), &scene, &options, &out, &NoProgress).unwrap();
+        assert_eq!(r.workers, workers, "at {budget}");
+        assert!(r.peak_gpu_bytes <= budget, "peak {} over budget {budget}", r.peak_gpu_bytes);
+        let f = MlbvhFile::open(&out).unwrap();
+        f.verify().unwrap();
+        files.push(f);
+        std::fs::remove_file(out).ok();
+    }
+    let (one, two) = (&files[0], &files[1]);
+    assert!(one.blocks().len() > 4, "{} blocks", one.blocks().len());
+    assert_eq!(one.blocks(), two.blocks(), "block tables (offsets, checksums) differ");
+    assert_eq!(one.top(), two.top());
+}
+
 #[path = "common/parts.rs"]
 mod parts;
 use mlbvh::bvh::{BlockTriangle, Node};

@@ -177,9 +177,18 @@ fn gpu_sbvh_equals_cpu_twin_on_a_large_block() {
     ids.truncate(50_000);
     let opt = SbvhOptions::default();
     let cpu = build_cpu(&tris, &ids, &opt);
+    let before = ctx.readbacks();
     let gpu = mlbvh::builder::sbvh::build_gpu(&ctx, &tris, &ids, &opt).unwrap();
+    let readbacks = ctx.readbacks() - before;
     bvh::validate(&gpu.nodes, &gpu.tris, Some(&ids)).unwrap();
     assert!(gpu == cpu, "GPU tree differs from the CPU twin");
+    // Levels run back to back on the GPU (indirect dispatches): the loop's
+    // state comes back once a submission of 16 levels, then of 8, and the
+    // tree once at the end, not a level's totals every level.
+    let levels = bvh::depth(&gpu.nodes) as u64 + 1;
+    assert!(levels > 16, "{levels} levels: the test needs more than one submission");
+    let submissions = 1 + (levels - 16).div_ceil(8);
+    assert!(readbacks <= submissions + 2, "{readbacks} read-backs for {levels} levels");
 }
 
 /// A block too large for the adapter's bindings is a typed error, not a

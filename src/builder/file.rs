@@ -36,6 +36,9 @@ pub struct BuildReport {
     pub sah: f64,
     pub file_bytes: u64,
     pub peak_gpu_bytes: u64,
+    /// Blocks built at once: a worker per core on the CPU backend; on the
+    /// GPU two when the budget holds two blocks' working sets, else one.
+    pub workers: u32,
     pub seconds: BuildSeconds,
 }
 
@@ -108,12 +111,16 @@ pub fn build_file(
     s.distribute = t.elapsed().as_secs_f64();
 
     // Blocks build on `workers` threads (the CPU backend: one per core,
-    // each block's levels also on rayon's pool; the GPU: one, in order),
-    // and a writer thread writes them in block order as they finish.
+    // each block's levels also on rayon's pool; the GPU: see
+    // `gpu_workers`), and a writer thread writes them in block order as
+    // they finish.
     let t = Instant::now();
     let workers = match device {
         Device::Cpu { .. } => std::thread::available_parallelism().map_or(1, |n| n.get()).min(nblocks),
-        Device::Gpu(_) => 1,
+        Device::Gpu(g) => {
+            let largest = tris.iter().map(|t| t.len() as u64).max().unwrap_or(0);
+            gpu_workers(&options.blocks.working_set, largest, g.budget().limit()).min(nblocks)
+        }
     };
     let slots: Vec<std::sync::Mutex<(Vec<crate::scene::Triangle>, Vec<u32>)>> =
         tris.drain(..).zip(ids).map(std::sync::Mutex::new).collect();
@@ -227,8 +234,19 @@ pub fn build_file(
         sah,
         file_bytes,
         peak_gpu_bytes: device.gpu().map_or(0, |g| g.budget().peak()),
+        workers: workers as u32,
         seconds: s,
     })
+}
+
+/// GPU build workers: two when the budget holds the working sets of two of
+/// the largest block at once, else one. With two, one block's upload, its
+/// host-side preparation and its read-back overlap the other's passes
+/// (the paper's pipelining: block k+1 is uploaded while block k builds);
+/// the GPU runs their submissions in turn. Each block's tree is the same
+/// either way.
+fn gpu_workers(ws: &super::blocks::WorkingSet, largest: u64, budget: u64) -> usize {
+    if ws.bytes(largest, budget).saturating_mul(2) <= budget { 2 } else { 1 }
 }
 
 /// Hands out block indices in order to the build workers, at most

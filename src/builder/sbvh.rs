@@ -19,6 +19,7 @@ use crate::error::{Error, Result};
 use crate::gpu::shaders::{self, sbvh};
 use crate::gpu::{GpuContext, bytes_of, scan};
 use crate::scene::Triangle;
+use bytemuck::Zeroable;
 use glam::{Vec3, Vec3A};
 use rayon::prelude::*;
 
@@ -1104,12 +1105,16 @@ const SCAN_BYTES_PER_TRIANGLE: u64 = 4;
 /// stay under `4 (n_refs + 1) ≤ 4 (r + 1)`.
 ///
 /// It also bounds the loop iterations of one invocation, which lavapipe
-/// caps (see `sbvh.wgsl`).
+/// caps (see `sbvh.wgsl`). The shader's constant, which `advance` uses
+/// (pinned by a test here).
+#[cfg_attr(not(test), allow(dead_code))]
 const BIG_TASK_REFS: u64 = 1024;
 
 /// Tasks of at most this many references are decided one invocation each
 /// (`decide_small`, `SMALL` in `sbvh.wgsl`), bigger ones up to
-/// [`BIG_TASK_REFS`] a workgroup each (`decide`).
+/// [`BIG_TASK_REFS`] a workgroup each (`decide`). The shader's constant
+/// (pinned by a test here).
+#[cfg_attr(not(test), allow(dead_code))]
 const SMALL_TASK_REFS: u64 = 256;
 
 /// Sections of the counts buffer (`tcount` in `sbvh.wgsl`) before the
@@ -1312,9 +1317,58 @@ pub(crate) struct LevelTotals {
 }
 const _: () = assert!(std::mem::size_of::<LevelTotals>() == 12);
 
-/// Builds the SBVH of one block with the `sbvh.wgsl` passes: one round of
-/// passes per tree level, the host only sizing and dispatching them.
-/// Same algorithm as [`build_cpu`]; deterministic run to run.
+/// The SBVH level loop's state on the GPU (`Ctrl` in `sbvh.wgsl`): the
+/// next level's [`GpuParams`] word by word, the level, a failure, each
+/// scan's recursion depth, and the workgroup counts of the next level's
+/// indirect dispatches ([`ARG_PER_TASK`]...) and scans ([`SCAN_PLAN`]...).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub(crate) struct GpuCtrl {
+    pub(crate) params: [u32; 16],
+    pub(crate) max_wg: u32,
+    pub(crate) level: u32,
+    /// The level whose references passed the budget, 0 if none.
+    pub(crate) failed: u32,
+    /// Its references.
+    pub(crate) over: u32,
+    pub(crate) scan_depth: [u32; 4],
+    pub(crate) args: [u32; 4 * ARGS],
+    pub(crate) scans: [u32; 4 * scan::MAX_LEVELS * scan::SLOT_WORDS as usize],
+}
+const _: () = assert!(std::mem::size_of::<GpuCtrl>() == 704);
+const _: () = assert!(std::mem::size_of::<GpuParams>() == 16 * 4);
+
+/// Slots of [`GpuCtrl::args`], as `ARG_*` in `sbvh.wgsl`: per task (plan,
+/// choose, finalize, emit), `decide_small`, `decide` wide and one subgroup
+/// wide, the big tasks' five passes, per reference (mark, scatter).
+const ARG_PER_TASK: u64 = 0;
+const ARG_SMALL: u64 = 1;
+const ARG_WIDE: u64 = 2;
+const ARG_NARROW: u64 = 3;
+const ARG_BIG: u64 = 4;
+const ARG_PER_REF: u64 = 5;
+const ARGS: usize = 6;
+/// Scans of a level, as `SCAN_*` in `sbvh.wgsl`: plan's flags, the
+/// duplicates, mark's flags, the task counts.
+const SCAN_PLAN: usize = 0;
+const SCAN_DUPS: usize = 1;
+const SCAN_MARK: usize = 2;
+const SCAN_COUNTS: usize = 3;
+
+/// Levels recorded into the first submission of a block: about its depth
+/// without spatial splits (log2 of the triangles), so that most blocks
+/// finish in one or two; later submissions record [`LEVELS_MORE`].
+fn first_levels(n: u64) -> u32 {
+    (64 - n.max(1).leading_zeros()).max(4)
+}
+const LEVELS_MORE: u32 = 8;
+
+/// Builds the SBVH of one block with the `sbvh.wgsl` passes, one round of
+/// passes per tree level. Every pass is an indirect dispatch whose counts
+/// the previous level's `advance` wrote, so the host records many levels
+/// per submission and reads back only the loop's state between them
+/// (about `depth / 8 + 1` read-backs a block), not a level's totals each
+/// level. Same algorithm as [`build_cpu`]; deterministic run to run.
 pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOptions) -> Result<BlockTree> {
     let n = tris.len();
     if n == 0 {
@@ -1353,97 +1407,121 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
     let nodes = ctx.buffer(stage, size.nodes)?;
     let k = ctx.kernel(shaders::SBVH)?;
     let area = Area::of_block(&root_bounds);
-    let min_overlap = opt.alpha * area.of(&root_bounds);
+    let first = GpuParams {
+        n_tasks: 1,
+        n_refs: n as u32,
+        ref_in: 0,
+        ref_out: r as u32,
+        task_in: 0,
+        task_out: r as u32,
+        leaf_base: 0,
+        node_base: 1,
+        total_refs: n as u32,
+        max_refs: r as u32,
+        max_leaf: opt.max_leaf,
+        bins: opt.bins,
+        sbins: opt.spatial_bins,
+        min_overlap: opt.alpha * area.of(&root_bounds),
+        spatial_allowed: ((n as u64) < r) as u32,
+        area_scale: area.0,
+    };
+    // Each scan over its section's largest length (see `set_scan` in
+    // sbvh.wgsl): plan's 2 (t + 1) and mark's 2 (refs + 1) flags, the
+    // duplicates' t + 1 and the task counts' 3 (t + 1) words, t ≤ r.
+    let scans = [
+        scan::IndirectScan::new(ctx, &flags, 2 * (r + 1))?,
+        scan::IndirectScan::new(ctx, &tcount, r + 1)?,
+        scan::IndirectScan::new(ctx, &flags, 2 * (r + 1))?,
+        scan::IndirectScan::new(ctx, &tcount, count_section(COUNT_SECTIONS, r) - count_section(1, r))?,
+    ];
+    let mut c0 = GpuCtrl::zeroed();
+    c0.params = bytemuck::cast(first);
+    c0.max_wg = ctx.max_workgroups();
+    for (d, s) in c0.scan_depth.iter_mut().zip(&scans) {
+        *d = s.depth();
+    }
+    let ctrl = ctx.control_buffer(stage, bytemuck::bytes_of(&c0))?;
+    // The counts the dispatches read: a copy of `ctrl` taken after each
+    // `advance` (a pass cannot bind a buffer its own dispatch reads counts from).
+    let counts = ctx.control_buffer(stage, bytemuck::bytes_of(&c0))?;
+    let ctrl_bytes = size_of::<GpuCtrl>() as u64;
+    let params = ctx.uniform(stage, &first)?;
+    let bind = ctx.bind(
+        &k,
+        &[&params, &tri_buf, &refs, &tasks, &decisions, &flags, &tcount, &leaf_out, &nodes, &ctrl],
+    )?;
     let narrow = if ctx.subgroup_size().unwrap_or(32) <= 8 { sbvh::DECIDE_8 } else { sbvh::DECIDE_32 };
-    let (mut n_tasks, mut n_refs) = (1u64, n as u64);
-    let (mut leaf_total, mut node_total) = (0u64, 1u64);
-    let mut level = 0u32;
-    let mut flip = false;
-    while n_tasks > 0 {
-        let (rin, rout) = if flip { (r, 0) } else { (0, r) };
-        let total_refs = leaf_total + n_refs;
-        let params = ctx.uniform(
-            stage,
-            &GpuParams {
-                n_tasks: n_tasks as u32,
-                n_refs: n_refs as u32,
-                ref_in: rin as u32,
-                ref_out: rout as u32,
-                task_in: rin as u32,
-                task_out: rout as u32,
-                leaf_base: leaf_total as u32,
-                node_base: node_total as u32,
-                total_refs: total_refs as u32,
-                max_refs: r as u32,
-                max_leaf: opt.max_leaf,
-                bins: opt.bins,
-                sbins: opt.spatial_bins,
-                min_overlap,
-                spatial_allowed: (total_refs < r && level < 64) as u32,
-                area_scale: area.0,
-            },
-        )?;
-        let b = [&params, &tri_buf, &refs, &tasks, &decisions, &flags, &tcount, &leaf_out, &nodes];
-        let mut keep = Vec::new();
-        let mut enc = ctx.encoder();
-        if level == 0 {
-            ctx.dispatch(&mut enc, &k, sbvh::INIT_REFS, &b, GpuContext::groups(n as u64, 256))?;
-        }
-        let per_task = GpuContext::groups(n_tasks, 256);
-        let per_ref = GpuContext::groups(n_refs, 256);
-        // Levels of small tasks (under 256 references on average) use
-        // workgroups one subgroup wide; the result is the same.
-        let decide = if n_refs < 256 * n_tasks { narrow } else { sbvh::DECIDE };
-        ctx.dispatch(&mut enc, &k, sbvh::PLAN, &b, per_task)?;
+    let arg = |slot: u64| bytes_of::<[u32; 4]>(slot);
+    let scan_at = |s: usize| {
+        std::mem::offset_of!(GpuCtrl, scans) as u64
+            + bytes_of::<u32>(s as u64 * scan::MAX_LEVELS as u64 * scan::SLOT_WORDS)
+    };
+    let params_bytes = size_of::<GpuParams>() as u64;
+    let args_at = std::mem::offset_of!(GpuCtrl, args) as u64;
+    let level = |enc: &mut wgpu::CommandEncoder| -> Result<()> {
+        let ind = |enc: &mut wgpu::CommandEncoder, entry, slot| {
+            ctx.dispatch_indirect(enc, &k, entry, &bind, &counts, args_at + arg(slot))
+        };
+        ctx.copy(enc, &ctrl, 0, &params, 0, params_bytes);
+        ind(enc, sbvh::PLAN, ARG_PER_TASK)?;
         // Both of plan's sections: big tasks' chunks, medium tasks' ranks.
-        scan::record_at(ctx, &mut enc, &flags, 0, 2 * (n_tasks + 1), &mut keep)?;
-        ctx.dispatch(&mut enc, &k, sbvh::DECIDE_SMALL, &b, GpuContext::groups(n_tasks, 64))?;
-        // A workgroup per medium task, of more than SMALL_TASK_REFS
-        // references each: no more of them than this.
-        let medium = n_tasks.min(n_refs / (SMALL_TASK_REFS + 1));
-        ctx.dispatch(&mut enc, &k, decide, &b, medium as u32)?;
-        if n_refs > BIG_TASK_REFS {
-            // Big tasks' chunks: fewer than 2 × their references / CHUNK.
-            let chunks = GpuContext::groups(2 * n_refs, BIG_TASK_REFS);
-            for pass in [
-                sbvh::BIG_BOUNDS,
-                sbvh::BIG_OBJECT_BINS,
-                sbvh::BIG_OBJECT_SPLIT,
-                sbvh::BIG_SPATIAL_BINS,
-                sbvh::BIG_SPATIAL_SPLIT,
-            ] {
-                ctx.dispatch(&mut enc, &k, pass, &b, chunks)?;
-            }
+        scans[SCAN_PLAN].record(ctx, enc, &counts, scan_at(SCAN_PLAN))?;
+        ind(enc, sbvh::DECIDE_SMALL, ARG_SMALL)?;
+        // A workgroup per medium task (over SMALL_TASK_REFS references);
+        // levels of small tasks take workgroups one subgroup wide, with
+        // the same result.
+        ind(enc, sbvh::DECIDE, ARG_WIDE)?;
+        ind(enc, narrow, ARG_NARROW)?;
+        // Big tasks' chunks: fewer than 2 × their references / CHUNK.
+        for pass in [
+            sbvh::BIG_BOUNDS,
+            sbvh::BIG_OBJECT_BINS,
+            sbvh::BIG_OBJECT_SPLIT,
+            sbvh::BIG_SPATIAL_BINS,
+            sbvh::BIG_SPATIAL_SPLIT,
+        ] {
+            ind(enc, pass, ARG_BIG)?;
         }
-        scan::record_at(ctx, &mut enc, &tcount, count_section(0, n_tasks), n_tasks + 1, &mut keep)?;
-        ctx.dispatch(&mut enc, &k, sbvh::CHOOSE, &b, per_task)?;
-        ctx.dispatch(&mut enc, &k, sbvh::MARK, &b, per_ref)?;
-        scan::record_at(ctx, &mut enc, &flags, 0, 2 * (n_refs + 1), &mut keep)?;
-        ctx.dispatch(&mut enc, &k, sbvh::FINALIZE, &b, per_task)?;
+        scans[SCAN_DUPS].record(ctx, enc, &counts, scan_at(SCAN_DUPS))?;
+        ind(enc, sbvh::CHOOSE, ARG_PER_TASK)?;
+        ind(enc, sbvh::MARK, ARG_PER_REF)?;
+        scans[SCAN_MARK].record(ctx, enc, &counts, scan_at(SCAN_MARK))?;
+        ind(enc, sbvh::FINALIZE, ARG_PER_TASK)?;
         // Sections 1 to 3 (references out, leaf references, splits) in one
         // scan; `offsets` in sbvh.wgsl subtracts each section's first sum.
-        let (first, end) = (count_section(1, n_tasks), count_section(COUNT_SECTIONS, n_tasks));
-        scan::record_at(ctx, &mut enc, &tcount, first, end - first, &mut keep)?;
-        ctx.dispatch(&mut enc, &k, sbvh::EMIT, &b, per_task)?;
-        ctx.dispatch(&mut enc, &k, sbvh::SCATTER, &b, per_ref)?;
+        scans[SCAN_COUNTS].record(ctx, enc, &counts, scan_at(SCAN_COUNTS))?;
+        ind(enc, sbvh::EMIT, ARG_PER_TASK)?;
+        ind(enc, sbvh::SCATTER, ARG_PER_REF)?;
+        ctx.dispatch_bound(enc, &k, sbvh::ADVANCE, &bind, 1)?;
+        ctx.copy(enc, &ctrl, 0, &counts, 0, ctrl_bytes);
+        Ok(())
+    };
+    let mut enc = ctx.encoder();
+    ctx.dispatch_bound(&mut enc, &k, sbvh::INIT_REFS, &bind, GpuContext::groups(n as u64, 256))?;
+    ctx.dispatch_bound(&mut enc, &k, sbvh::ARM, &bind, 1)?;
+    ctx.copy(&mut enc, &ctrl, 0, &counts, 0, ctrl_bytes);
+    let mut batch = first_levels(n as u64);
+    let state = loop {
+        for _ in 0..batch {
+            level(&mut enc)?;
+        }
         ctx.run(stage, enc)?;
-        let totals: LevelTotals = ctx.read_value(stage, &tcount, totals_offset(n_tasks))?;
-        let (out, leaves, splits) = (totals.out as u64, totals.leaf as u64, totals.split as u64);
-        leaf_total += leaves;
-        node_total += 2 * splits;
-        n_refs = out;
-        n_tasks = 2 * splits;
-        flip = !flip;
-        level += 1;
-        if leaf_total + n_refs > r || node_total > 2 * r {
+        let c: GpuCtrl = ctx.read_value(stage, &ctrl, 0)?;
+        if c.failed != 0 {
             return Err(Error::Internal {
                 stage,
-                what: format!("level {level}: {} references over the budget of {r}", leaf_total + n_refs),
+                what: format!("level {}: {} references over the budget of {r}", c.failed, c.over),
             });
         }
-    }
-    let node_vec: Vec<Node> = ctx.read_pod(stage, &nodes, node_total as usize)?;
-    let leaf_refs: Vec<GpuRef> = ctx.read_pod(stage, &leaf_out, leaf_total as usize)?;
+        let p: GpuParams = bytemuck::cast(c.params);
+        if p.n_tasks == 0 {
+            break p;
+        }
+        batch = LEVELS_MORE;
+        enc = ctx.encoder();
+    };
+    let node_vec: Vec<Node> = ctx.read_pod(stage, &nodes, state.node_base as usize)?;
+    let leaf_refs: Vec<GpuRef> = ctx.read_pod(stage, &leaf_out, state.leaf_base as usize)?;
     let tris_out = leaf_refs.iter().map(|x| rows[x.tri as usize]).collect();
     Ok(BlockTree { nodes: node_vec, tris: tris_out })
 }

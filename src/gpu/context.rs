@@ -54,6 +54,7 @@ pub struct GpuContext {
     subgroup_size: Option<u32>,
     kernels: Mutex<HashMap<&'static str, Arc<Kernel>>>,
     errors: Arc<Mutex<Vec<String>>>,
+    readbacks: std::sync::atomic::AtomicU64,
 }
 
 impl std::fmt::Debug for GpuContext {
@@ -147,6 +148,7 @@ impl GpuContext {
             subgroup_size,
             kernels: Mutex::default(),
             errors,
+            readbacks: Default::default(),
         })
     }
 
@@ -260,6 +262,21 @@ impl GpuContext {
         Ok(GpuBuffer::new(buffer, charge))
     }
 
+    /// A storage buffer of `size` bytes that the GPU fills with the counts
+    /// of indirect dispatches ([`Self::dispatch_indirect`]) and with
+    /// parameters copied into uniforms ([`Self::copy`]), holding `data`
+    /// at its start; charged to the budget.
+    pub(crate) fn control_buffer(&self, stage: &'static str, data: &[u8]) -> Result<GpuBuffer> {
+        self.upload_with(
+            stage,
+            data,
+            wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::INDIRECT
+                | wgpu::BufferUsages::COPY_SRC
+                | wgpu::BufferUsages::COPY_DST,
+        )
+    }
+
     /// A storage buffer holding `data`, charged to the budget.
     pub(crate) fn upload(&self, stage: &'static str, data: &[u8]) -> Result<GpuBuffer> {
         self.upload_with(
@@ -271,7 +288,13 @@ impl GpuContext {
 
     /// A uniform buffer holding `params`.
     pub(crate) fn uniform<T: bytemuck::Pod>(&self, stage: &'static str, params: &T) -> Result<GpuBuffer> {
-        self.upload_with(stage, bytemuck::bytes_of(params), wgpu::BufferUsages::UNIFORM)
+        // COPY_DST: a pass's parameters may be copied in from a buffer the
+        // GPU wrote (`control_buffer`).
+        self.upload_with(
+            stage,
+            bytemuck::bytes_of(params),
+            wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+        )
     }
 
     fn upload_with(&self, stage: &'static str, data: &[u8], usage: wgpu::BufferUsages) -> Result<GpuBuffer> {
@@ -312,23 +335,45 @@ impl GpuContext {
         buffers: &[&GpuBuffer],
         groups: u32,
     ) -> Result<()> {
-        let pipeline = kernel.pipeline(entry)?;
-        debug_assert_eq!(buffers.len(), kernel.shader.bindings.len(), "{entry}");
+        kernel.pipeline(entry)?;
         if groups == 0 {
             return Ok(());
         }
+        let bg = self.bind(kernel, buffers)?;
+        self.dispatch_bound(encoder, kernel, entry, &bg, groups)
+    }
+
+    /// A bind group of `buffers` (in slot order) for `kernel`'s entries, for
+    /// many dispatches over the same buffers.
+    pub(crate) fn bind(&self, kernel: &Kernel, buffers: &[&GpuBuffer]) -> Result<wgpu::BindGroup> {
+        debug_assert_eq!(buffers.len(), kernel.shader.bindings.len(), "{}", kernel.shader.name);
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
             .enumerate()
             .map(|(i, b)| wgpu::BindGroupEntry { binding: i as u32, resource: b.binding() })
             .collect();
-        let bg = self.scoped(kernel.shader.name, || {
+        self.scoped(kernel.shader.name, || {
             self.device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some(entry.name),
+                label: Some(kernel.shader.name),
                 layout: &kernel.layout,
                 entries: &entries,
             })
-        })?;
+        })
+    }
+
+    /// [`Self::dispatch`] with a bind group from [`Self::bind`].
+    pub(crate) fn dispatch_bound(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        kernel: &Kernel,
+        entry: Entry,
+        bind: &wgpu::BindGroup,
+        groups: u32,
+    ) -> Result<()> {
+        let pipeline = kernel.pipeline(entry)?;
+        if groups == 0 {
+            return Ok(());
+        }
         let x = groups.min(self.max_workgroups);
         let y = groups.div_ceil(x);
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
@@ -336,9 +381,65 @@ impl GpuContext {
             timestamp_writes: None,
         });
         pass.set_pipeline(pipeline);
-        pass.set_bind_group(0, &bg, &[]);
+        pass.set_bind_group(0, bind, &[]);
         pass.dispatch_workgroups(x, y, 1);
         Ok(())
+    }
+
+    /// Records a dispatch of `entry` whose workgroup counts the GPU wrote:
+    /// three u32 (x, y, z) at byte `offset` of `args` (a
+    /// [`Self::control_buffer`]), laid out as [`Self::dispatch`] lays out
+    /// a count (see [`Self::max_workgroups`]); zero counts run nothing.
+    pub(crate) fn dispatch_indirect(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        kernel: &Kernel,
+        entry: Entry,
+        bind: &wgpu::BindGroup,
+        args: &GpuBuffer,
+        offset: u64,
+    ) -> Result<()> {
+        let pipeline = kernel.pipeline(entry)?;
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some(entry.name),
+            timestamp_writes: None,
+        });
+        pass.set_pipeline(pipeline);
+        pass.set_bind_group(0, bind, &[]);
+        pass.dispatch_workgroups_indirect(&args.buffer, args.offset() + offset);
+        Ok(())
+    }
+
+    /// Records a copy of `size` bytes (a multiple of 4) from `src` at
+    /// `src_offset` to `dst` at `dst_offset`.
+    pub(crate) fn copy(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        src: &GpuBuffer,
+        src_offset: u64,
+        dst: &GpuBuffer,
+        dst_offset: u64,
+        size: u64,
+    ) {
+        encoder.copy_buffer_to_buffer(
+            &src.buffer,
+            src.offset() + src_offset,
+            &dst.buffer,
+            dst.offset() + dst_offset,
+            size,
+        );
+    }
+
+    /// Most workgroups a dispatch has in one dimension: a count above it is
+    /// laid out 2-D, `x` this many (see [`Self::dispatch`]).
+    pub(crate) fn max_workgroups(&self) -> u32 {
+        self.max_workgroups
+    }
+
+    /// Host read-backs so far ([`Self::read`] calls), for tests that count
+    /// a pass's round trips.
+    pub fn readbacks(&self) -> u64 {
+        self.readbacks.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     pub(crate) fn encoder(&self) -> wgpu::CommandEncoder {
@@ -395,6 +496,7 @@ impl GpuContext {
         if len == 0 {
             return Ok(out);
         }
+        self.readbacks.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let piece = self.staging_bytes().min(len.next_multiple_of(4));
         let charge = self.budget.charge(stage, piece)?;
         let staging = self.scoped(stage, || {
