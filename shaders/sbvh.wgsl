@@ -698,7 +698,8 @@ fn spatial_decision(d: ptr<function, Decision>, sext: vec3<f32>) -> u32 {
     let nl = p_n[l];
     let nr = q_n[l + 1u];
     let cost = cand_cost(axis, i);
-    if !(cost < (*d).o_cost && nl < count && nr < count) {
+    // A side may hold every reference (builder::sbvh: a fan's apex side).
+    if !(cost < (*d).o_cost) {
         return 0u;
     }
     (*d).s_valid = 1u;
@@ -1010,7 +1011,7 @@ fn small_spatial(d: ptr<function, Decision>, first: u32, end: u32) -> u32 {
         }
     }
     let count = (*d).count;
-    if !sb.found || !(sb.cost < (*d).o_cost && sb.n < count && sb.rn < count) {
+    if !sb.found || !(sb.cost < (*d).o_cost) {
         return 0u;
     }
     (*d).s_valid = 1u;

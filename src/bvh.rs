@@ -124,9 +124,27 @@ pub(crate) fn is_sound_box(min: &[f32; 3], max: &[f32; 3]) -> bool {
 
 /// Most references a block's SBVH of `triangles` triangles holds under a
 /// split budget of `split_budget` (below 1 counts as 1; never fewer than
-/// the triangles). The bound `builder::sbvh` builds within on both
-/// backends, and the one `format`'s verify checks every block against.
+/// the triangles): the budget's multiple, or with any budget above 1 at
+/// least [`MIN_SPLIT_REFS`] more than the triangles. The bound
+/// `builder::sbvh` builds within on both backends, and the one `format`'s
+/// verify checks every block of a version 2 file against.
+///
+/// The floor is for small blocks of large triangles: a block of 46 plaza
+/// triangles fanned from one vertex (`synthetic::Architecture` at 4 MiB)
+/// had room for 13 duplicates, and its SBVH cost 12.1 of the scene's SAH
+/// of 61.9; with 256 it costs 7.4 (the scene 57.1).
 pub(crate) fn max_refs(triangles: usize, split_budget: f32) -> usize {
+    let by_budget = max_refs_v1(triangles, split_budget);
+    if split_budget > 1.0 { by_budget.max(triangles.saturating_add(MIN_SPLIT_REFS)) } else { by_budget }
+}
+
+/// Duplicates a block may always hold when its split budget is above 1
+/// ([`max_refs`]).
+pub(crate) const MIN_SPLIT_REFS: usize = 256;
+
+/// [`max_refs`] of format version 1, without the floor: the bound a
+/// version 1 file's blocks are verified against.
+pub(crate) fn max_refs_v1(triangles: usize, split_budget: f32) -> usize {
     ((triangles as f64 * split_budget.max(1.0) as f64) as usize).max(triangles)
 }
 

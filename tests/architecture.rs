@@ -208,10 +208,11 @@ fn architecture_sah_against_obvhs_medium_and_hits_agree() {
     let scene = Architecture::new(1_000_000, 1);
     let reference = common::obvhs::Reference::medium_bvh2(&scene);
     let medium = common::obvhs::sah(&reference.bvh);
-    // (budget, bound on the SAH top level's ratio): measured 0.9403 and
-    // 0.9383 with SAH-cut blocks (builder::cut), 1.0113 and 0.9397 with
-    // Morton blocks, large triangles apart (README, "Top level").
-    for (budget, bound) in [(4u64 << 20, 0.95), (64 << 20, 0.95)] {
+    // (budget, bound on the SAH top level's ratio): the goal, 0.9; measured
+    // 0.8612 and 0.8676 since spatial splits may keep every reference on
+    // one side and a small block may hold 256 duplicates (builder::sbvh,
+    // bvh::max_refs), 0.9403 and 0.9383 before (README, "Top level").
+    for (budget, bound) in [(4u64 << 20, 0.9), (64 << 20, 0.9)] {
         let (sah, f) = build(&scene, budget, TopMethod::Sah);
         let (lbvh, _) = build(&scene, budget, TopMethod::Lbvh);
         assert_eq!(sah.blocks, lbvh.blocks);

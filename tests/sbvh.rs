@@ -107,6 +107,36 @@ fn validate_finds_broken_trees() {
     assert!(bvh::validate(&t.nodes, &t.tris, Some(&more)).is_err());
 }
 
+/// A flat convex 48-gon (a plaza) triangulated as a fan from one rim
+/// vertex: `n` long thin triangles that all share that vertex, so every
+/// plane across them leaves the apex side with every triangle.
+fn fan(n: usize) -> Vec<Triangle> {
+    let rim = |k: usize| {
+        let a = k as f32 / n as f32 * std::f32::consts::TAU;
+        Vec3::new(50.0 * a.cos(), -0.3, 50.0 * a.sin())
+    };
+    (1..n - 1).map(|k| Triangle::new(rim(0), rim(k), rim(k + 1))).collect()
+}
+
+/// Spatial splits reach a fan: a side may keep every reference (its box
+/// still ends at the plane), and a block this small still has room for
+/// duplicates (`max_refs`' floor of 256 past the triangles). Before both,
+/// no split was ever taken there and the tree's SAH was the object-split
+/// one.
+#[test]
+fn a_fan_from_one_vertex_is_split_spatially() {
+    let tris = fan(48);
+    let ids: Vec<u32> = (0..tris.len() as u32).collect();
+    let with = build_cpu(&tris, &ids, &SbvhOptions::default());
+    let without = build_cpu(&tris, &ids, &SbvhOptions { split_budget: 1.0, ..Default::default() });
+    bvh::validate(&with.nodes, &with.tris, Some(&ids)).unwrap();
+    let (a, b) = (bvh::sah(&with.nodes), bvh::sah(&without.nodes));
+    assert_eq!(without.tris.len(), tris.len());
+    assert!(with.tris.len() > tris.len() + 20, "{} references", with.tris.len());
+    assert!(with.tris.len() <= tris.len() + 256);
+    assert!(a < 0.8 * b, "SAH {a} with spatial splits, {b} without");
+}
+
 /// The WGSL SBVH against its CPU twin: valid, the same tree bit for bit
 /// (so SAH equal, well inside 1%), and byte-identical run to run.
 #[test]
@@ -139,6 +169,7 @@ fn gpu_sbvh_equals_cpu_twin() {
             })
             .collect(),
         (0..3000).map(|i| tri(Vec3::new((i % 3) as f32 * 3e37, 1e-30 * i as f32, -2e38), 1e36)).collect(),
+        fan(48),
     ];
     for (k, t) in synthetic.into_iter().enumerate() {
         let ids = (0..t.len() as u32).collect();

@@ -45,7 +45,8 @@
 //!
 //! that is 48 + 1.3 × 360 = 516 B a triangle (520 here, for scan scratch),
 //! plus the readback staging buffer (1/16 of the budget, 64 KiB to 4 MiB)
-//! and 64 KiB of parameters. A 16 MiB budget holds blocks of up to 30,121
+//! and 128 KiB of parameters and of the 256 duplicates any block may hold
+//! (`bvh::max_refs`). A 16 MiB budget holds blocks of up to 29,995
 //! triangles. Whatever the budget, a block holds at most 716,975 triangles,
 //! so that the SBVH's largest buffer fits one 128 MiB binding. The estimate
 //! is an upper bound: the build charges what it really allocates to the
@@ -58,8 +59,10 @@ use crate::gpu::shaders::{self, blocks};
 use crate::gpu::{GpuBuffer, GpuContext, scan};
 
 /// Bytes of a block's working set that do not grow with it (the SBVH's
-/// parameters and counters), beside the readback staging buffer.
-const FIXED_BYTES: u64 = 64 << 10;
+/// parameters and counters, and room for the duplicates a small block may
+/// hold past its split budget's multiple), beside the readback staging
+/// buffer.
+const FIXED_BYTES: u64 = 128 << 10;
 const _: () = assert!(sbvh::GPU_FIXED_BYTES <= FIXED_BYTES);
 
 /// The storage binding every block's SBVH must fit, whatever the adapter.
@@ -540,13 +543,13 @@ mod tests {
     #[test]
     fn working_set_capacity() {
         let w = WorkingSet::default();
-        assert_eq!(w.capacity(16 << 20), 30_121);
-        assert!(w.bytes(30_121, 16 << 20) <= 16 << 20);
-        assert!(w.bytes(30_122, 16 << 20) > 16 << 20);
-        assert_eq!((w.fixed_bytes, w.bytes_per_triangle), (64 << 10, 520));
+        assert_eq!(w.capacity(16 << 20), 29_995);
+        assert!(w.bytes(29_995, 16 << 20) <= 16 << 20);
+        assert!(w.bytes(29_996, 16 << 20) > 16 << 20);
+        assert_eq!((w.fixed_bytes, w.bytes_per_triangle), (128 << 10, 520));
         // The estimate covers what the SBVH really allocates, at any size.
         let o = SbvhOptions::default();
-        for n in (0..=w.max_triangles).step_by(997).chain([30_121, w.max_triangles]) {
+        for n in (0..=w.max_triangles).step_by(997).chain([29_995, w.max_triangles]) {
             assert!(
                 sbvh::gpu_bytes(n, &o) + crate::gpu::staging_bytes_for(16 << 20) <= w.bytes(n, 16 << 20),
                 "n = {n}"

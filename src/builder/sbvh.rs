@@ -43,7 +43,9 @@ pub struct SbvhOptions {
     pub spatial_bins: u32,
     /// Overlap threshold α, as a fraction of the root's half area.
     pub alpha: f32,
-    /// References may reach this multiple of the triangle count (≥ 1).
+    /// References may reach this multiple of the triangle count (≥ 1), or
+    /// with a budget above 1 the triangles plus 256 when that is more (a
+    /// small block of large triangles needs room to split them).
     pub split_budget: f32,
 }
 
@@ -290,11 +292,13 @@ fn build_cpu_in(ws: &mut Workspace, tris: &[Triangle], ids: &[u32], opt: &SbvhOp
                 let o = if t.count > 1 { ctx.object_split(r, &t.centroids) } else { None };
                 let s = match o {
                     Some(o) if spatial_allowed && area.of(&o.left.intersection(o.right)) > min_overlap => {
-                        // A side holding every ref would not make progress;
-                        // the binned counts bound the partition's sides.
-                        ctx.spatial_split(r, t.bounds).filter(|s| {
-                            s.cost < o.cost && (s.n_left as usize) < t.count && (s.n_right as usize) < t.count
-                        })
+                        // A side may hold every ref (the apex side of a fan
+                        // of triangles sharing a vertex, whose every plane
+                        // crosses them all): its box still ends at the
+                        // plane, and the split's duplicates (at least one,
+                        // as the other side is not empty) draw on the
+                        // budget, so such splits end.
+                        ctx.spatial_split(r, t.bounds).filter(|s| s.cost < o.cost)
                     }
                     _ => None,
                 };
@@ -880,8 +884,9 @@ impl Ctx<'_> {
             Some(s) if s.spatial => {
                 let p = self.partition_spatial(r, &s, out);
                 let [l, rr] = p.sides;
-                // A side as big as the node would not make progress.
-                if l.count == 0 || rr.count == 0 || l.count == t.count || rr.count == t.count {
+                // An empty side would not make progress (a side of
+                // every ref does, see the spatial candidates above).
+                if l.count == 0 || rr.count == 0 {
                     match self.object_split(r, &t.centroids) {
                         Some(o) => partition_object(r, &o, out),
                         None => halve(r, out),
@@ -1201,8 +1206,12 @@ pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
         .saturating_add(SCRATCH_BYTES)
 }
 
-/// The part of [`gpu_bytes`] that does not grow with the block.
-pub(crate) const GPU_FIXED_BYTES: u64 = GpuBuffers::new(0, 0).total() + SCRATCH_BYTES;
+/// The part of [`gpu_bytes`] that does not grow with the block: with the
+/// scratch, room for the [`bvh::MIN_SPLIT_REFS`] duplicates any block may
+/// hold (a small block holds more references than its split budget's
+/// multiple, never more than that many more).
+pub(crate) const GPU_FIXED_BYTES: u64 =
+    GpuBuffers::new(0, bvh::MIN_SPLIT_REFS as u64).total() + SCRATCH_BYTES;
 
 /// GPU bytes a triangle costs [`build_gpu`] at `opt`'s split budget, for
 /// the blocking's linear working set: its leaf row, `split_budget`

@@ -1,4 +1,4 @@
-//! The `.mlbvh` file, version 1 (specified in `docs/FORMAT.md`): a header,
+//! The `.mlbvh` file, version 2 (specified in `docs/FORMAT.md`): a header,
 //! the top-level tree, the block table, then each block's tree as one
 //! 4 KiB-aligned self-contained section, all checksummed (XXH3-64).
 //!
@@ -20,7 +20,12 @@ pub use writer::{
 use crate::bvh::{Node, SahSums};
 
 pub const MAGIC: [u8; 8] = *b"MLBVH\0\r\n";
-pub const VERSION: u32 = 1;
+/// The version this crate writes. Version 2 lets a block of a split
+/// budget above 1 hold at least 256 duplicates however small it is (see
+/// `docs/FORMAT.md`); the layout is version 1's.
+pub const VERSION: u32 = 2;
+/// The oldest version this crate reads (and verifies by its own rules).
+pub const MIN_VERSION: u32 = 1;
 /// Block sections start on this boundary.
 pub const ALIGN: u64 = 4096;
 /// Header flag: references were duplicated by spatial splits.

@@ -1,6 +1,6 @@
 //! Opening and validating `.mlbvh` files; blocks load on demand.
 
-use super::{ALIGN, BlockEntry, Header, MAGIC, VERSION, checksum};
+use super::{ALIGN, BlockEntry, Header, MAGIC, MIN_VERSION, VERSION, checksum};
 use crate::bvh::{BlockTriangle, Node};
 use crate::error::{Error, Result};
 use std::fs::File;
@@ -103,9 +103,9 @@ impl MlbvhFile {
         if header.magic != MAGIC {
             return Err(bad("not an .mlbvh file (bad magic)".into()));
         }
-        if header.version != VERSION {
+        if !(MIN_VERSION..=VERSION).contains(&header.version) {
             return Err(bad(format!(
-                "format version {} is not supported (this reader knows {VERSION})",
+                "format version {} is not supported (this reader knows {MIN_VERSION} to {VERSION})",
                 header.version
             )));
         }

@@ -114,7 +114,11 @@ fn check_table(h: &Header, table: &[BlockEntry]) -> std::result::Result<(), Stri
                 e.triangles, e.references
             )));
         }
-        let most = bvh::max_refs(e.triangles as usize, h.split_budget) as u64;
+        let most = if h.version == 1 {
+            bvh::max_refs_v1(e.triangles as usize, h.split_budget)
+        } else {
+            bvh::max_refs(e.triangles as usize, h.split_budget)
+        } as u64;
         if e.references as u64 > most {
             return Err(bad(format!(
                 "references {} for {} triangles, more than split_budget {} allows ({most})",
