@@ -742,3 +742,52 @@ fn outputs_keep_the_old_files_permissions() {
     assert_eq!(mode(&fresh), mode(&plain));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `bytes` with its header's version set to `version` and the header
+/// checksum redone.
+fn with_version(bytes: &[u8], version: u32) -> Vec<u8> {
+    let mut h: mlbvh::format::Header = bytemuck::pod_read_unaligned(&bytes[..256]);
+    h.version = version;
+    h.checksum = h.compute_checksum();
+    let mut out = bytes.to_vec();
+    out[..256].copy_from_slice(bytemuck::bytes_of(&h));
+    out
+}
+
+/// Version 1 files still open and verify, each by its own references
+/// bound: a block of a fan (46 triangles sharing a vertex, split into
+/// more than 1.3 × 46 references under version 2's floor of 256
+/// duplicates) verifies as version 2 and fails as version 1; the same
+/// scene's tree without spatial splits verifies as either.
+#[test]
+fn version_1_files_read_and_verify_by_their_own_bound() {
+    let mut b = mlbvh::SceneBuilder::new();
+    let rim = |k: usize| {
+        let a = k as f32 / 48.0 * std::f32::consts::TAU;
+        glam::Vec3::new(50.0 * a.cos(), -0.3, 50.0 * a.sin())
+    };
+    for k in 1..47 {
+        b.push(rim(0), rim(k), rim(k + 1)).unwrap();
+    }
+    let scene = b.finish().unwrap();
+    let out = tmp("fan-v2.mlbvh");
+    let r = build_file(&Device::cpu(4 << 20), &scene, &BuildOptions::default(), &out, &NoProgress).unwrap();
+    assert!(r.references as f64 > 1.3 * 46.0, "{} references", r.references);
+    let v2 = std::fs::read(&out).unwrap();
+    let f = open_bytes("fan-as-v2.mlbvh", &v2).unwrap();
+    assert_eq!(f.header().version, mlbvh::format::VERSION);
+    f.verify().unwrap();
+    let v1 = open_bytes("fan-as-v1.mlbvh", &with_version(&v2, 1)).unwrap();
+    let e = v1.verify().unwrap_err().to_string();
+    assert!(e.contains("more than split_budget"), "{e}");
+    let mut options = BuildOptions::default();
+    options.sbvh.split_budget = 1.0;
+    build_file(&Device::cpu(4 << 20), &scene, &options, &out, &NoProgress).unwrap();
+    let plain = std::fs::read(&out).unwrap();
+    open_bytes("plain-as-v1.mlbvh", &with_version(&plain, 1)).unwrap().verify().unwrap();
+    for bad in [0, 3] {
+        let e = open_bytes("bad-version.mlbvh", &with_version(&plain, bad)).unwrap_err().to_string();
+        assert!(e.contains("not supported"), "{e}");
+    }
+    std::fs::remove_file(out).ok();
+}
