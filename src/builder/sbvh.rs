@@ -551,7 +551,10 @@ impl Bins {
         self.touched[k / 64] |= 1 << (k % 64);
     }
     fn grow(&mut self, k: usize, b: Aabb) {
-        self.b[k] = self.b[k].union(b.into());
+        self.grow4(k, b.into());
+    }
+    fn grow4(&mut self, k: usize, b: Box4) {
+        self.b[k] = self.b[k].union(b);
         self.touch(k);
     }
     fn merge(mut self, o: Bins) -> Bins {
@@ -748,12 +751,16 @@ impl Ctx<'_> {
             return None;
         }
         let scale: [f32; 3] = std::array::from_fn(|a| if live[a] { bins as f32 / ext[a] } else { 0.0 });
+        let (lo4, scale4) = (Vec3A::from(cb.min), Vec3A::from_array(scale));
         let fill = |chunk: &[Ref], out: &mut Bins| {
             for x in chunk {
-                let c = x.b.centroid();
+                let b = Box4::from(x.b);
+                // `Aabb::centroid` and `object_bin`'s product, lane by lane
+                // (the same IEEE operations, so the same bits).
+                let f = ((b.min + b.max) * 0.5 - lo4) * scale4;
                 for axis in (0..3).filter(|&a| live[a]) {
-                    let k = axis * bins + object_bin(c[axis], cb.min[axis], scale[axis], bins - 1);
-                    out.grow(k, x.b);
+                    let k = axis * bins + (f[axis] as usize).min(bins - 1);
+                    out.grow4(k, b);
                     out.enter[k] += 1;
                 }
             }

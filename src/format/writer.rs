@@ -602,14 +602,11 @@ impl Writer {
             out.flush().and_then(|()| out.get_mut().sync_data()).map_err(|e| Error::io(&self.path, e))?;
             self.synced = self.pos;
         }
-        let mut ids: Vec<u32> = tris.iter().map(|t| t.id).collect();
-        ids.sort_unstable();
-        ids.dedup();
         let root = nodes.first().map_or(Aabb::EMPTY, |n| n.aabb());
         self.entries.push(BlockEntry {
             offset,
             length: len,
-            triangles: ids.len() as u32,
+            triangles: distinct_ids(tris),
             references: tris.len() as u32,
             nodes: nodes.len() as u32,
             depth: crate::bvh::depth(nodes) as u32,
@@ -672,5 +669,47 @@ impl Drop for Writer {
         if let Some(out) = self.out.take() {
             drop(out.into_parts());
         }
+    }
+}
+
+/// Distinct triangle ids among `tris` (a block's triangles: its
+/// references, spatial splits repeating some): by a bitmap over the ids'
+/// range when that is not much larger than the block, else by sorting.
+fn distinct_ids(tris: &[BlockTriangle]) -> u32 {
+    let (lo, hi) = tris.iter().fold((u32::MAX, 0), |(lo, hi), t| (lo.min(t.id), hi.max(t.id)));
+    if tris.is_empty() {
+        return 0;
+    }
+    let range = (hi - lo) as usize + 1;
+    if range <= 64 * tris.len() {
+        let mut seen = vec![0u64; range.div_ceil(64)];
+        for t in tris {
+            let i = (t.id - lo) as usize;
+            seen[i / 64] |= 1 << (i % 64);
+        }
+        return seen.iter().map(|w| w.count_ones()).sum();
+    }
+    let mut ids: Vec<u32> = tris.iter().map(|t| t.id).collect();
+    ids.sort_unstable();
+    ids.dedup();
+    ids.len() as u32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Both ways of counting (a bitmap over a narrow id range, a sort over
+    /// a wide one) count each id once.
+    #[test]
+    fn distinct_ids_by_bitmap_and_by_sort() {
+        let tri = |id: u32| BlockTriangle { id, ..bytemuck::Zeroable::zeroed() };
+        assert_eq!(distinct_ids(&[]), 0);
+        let narrow: Vec<BlockTriangle> = [5, 9, 5, 6, 9, 1000].map(tri).to_vec();
+        assert_eq!(distinct_ids(&narrow), 4);
+        let wide: Vec<BlockTriangle> = [0, u32::MAX, 7, 0, u32::MAX].map(tri).to_vec();
+        assert_eq!(distinct_ids(&wide), 3);
+        let many: Vec<BlockTriangle> = (0..10_000u32).map(|i| tri(i % 3000 + 100_000)).collect();
+        assert_eq!(distinct_ids(&many), 3000);
     }
 }
