@@ -637,6 +637,28 @@ fn with_scratch<R>(f: impl FnOnce(&mut Scratch) -> R) -> R {
     r
 }
 
+/// [`object_bin`] of three products `(c - lo) * scale` at once, each at
+/// most `last` (`bins - 1` in every lane): clamped to `0..=last` first (a
+/// negative or NaN product to 0, as the cast does), then truncated, which
+/// is the cast's result clamped, bit for bit; one SIMD conversion instead
+/// of three saturating casts.
+fn object_bins3(f: Vec3A, last: Vec3A) -> [u32; 3] {
+    // `max` with NaN in the first operand yields the second (0).
+    let c = f.max(Vec3A::ZERO).min(last);
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{__m128, __m128i, _mm_cvttps_epi32};
+        // SAFETY: SSE2 is part of every x86_64 target's baseline.
+        let i: __m128i = unsafe { _mm_cvttps_epi32(__m128::from(c)) };
+        let a: [i32; 4] = bytemuck::cast(i);
+        [a[0] as u32, a[1] as u32, a[2] as u32]
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        [c.x as u32, c.y as u32, c.z as u32]
+    }
+}
+
 /// Where object binning puts a centroid coordinate: the bin of
 /// `(c - lo) * scale`, truncated (negative and NaN to 0), at most `last`.
 pub(super) fn object_bin(c: f32, lo: f32, scale: f32, last: usize) -> usize {
@@ -752,14 +774,15 @@ impl Ctx<'_> {
         }
         let scale: [f32; 3] = std::array::from_fn(|a| if live[a] { bins as f32 / ext[a] } else { 0.0 });
         let (lo4, scale4) = (Vec3A::from(cb.min), Vec3A::from_array(scale));
+        let last = Vec3A::splat((bins - 1) as f32);
         let fill = |chunk: &[Ref], out: &mut Bins| {
             for x in chunk {
                 let b = Box4::from(x.b);
                 // `Aabb::centroid` and `object_bin`'s product, lane by lane
                 // (the same IEEE operations, so the same bits).
-                let f = ((b.min + b.max) * 0.5 - lo4) * scale4;
+                let k3 = object_bins3(((b.min + b.max) * 0.5 - lo4) * scale4, last);
                 for axis in (0..3).filter(|&a| live[a]) {
-                    let k = axis * bins + (f[axis] as usize).min(bins - 1);
+                    let k = axis * bins + k3[axis] as usize;
                     out.grow4(k, b);
                     out.enter[k] += 1;
                 }
@@ -986,15 +1009,17 @@ impl<'a> Sink<'a> {
 /// Object partition by `s`'s bins (the same bins as `object_split`,
 /// recomputed exactly): left refs first, then right ones.
 fn partition_object(r: &[Ref], s: &Split, out: &mut [Ref]) -> Parts {
-    let last = s.bins as usize - 1;
+    let last = Vec3A::splat((s.bins - 1) as f32);
+    let (lo, scale) = (Vec3A::splat(s.lo), Vec3A::splat(s.scale));
     let (left, right) = out[..r.len()].split_at_mut(s.n_left as usize);
     let mut sides = [Sink::new(left, 0), Sink::new(right, s.n_left as usize)];
     for x in r {
-        // `Aabb::centroid` lane by lane.
+        // `Aabb::centroid` lane by lane, and `object_bin` of the split
+        // axis's lane.
         let b = Box4::from(x.b);
         let c = (b.min + b.max) * 0.5;
-        let k = object_bin(c[s.axis], s.lo, s.scale, last);
-        sides[(k > s.bin as usize) as usize].push_centroid(*x, c);
+        let k = object_bins3((c - lo) * scale, last)[s.axis];
+        sides[(k > s.bin) as usize].push_centroid(*x, c);
     }
     // The split's side boxes are the unions of these refs' boxes (the same
     // bins, merged exactly).
