@@ -11,7 +11,8 @@
 //! Each at a 64 MiB GPU budget, the building also at 4 MiB. An mlbvh build
 //! is the whole process, `build_file` from the scene in memory to the
 //! committed file; its phases (`BuildReport::seconds`) are printed under
-//! it. The table comes from one timed run of each builder, with the SAH of
+//! it. The table comes from the faster of two timed runs of each builder
+//! (one run where the first takes 5 s or more), with the SAH of
 //! docs/FORMAT.md and ratios against obvhs medium (throughput: above 1 is
 //! faster; SAH: below 1 is better). Then criterion rows (Melem/s = Mtris/s)
 //! for the CPU backend and obvhs medium on `dragon-x5` only, as the table
@@ -78,10 +79,23 @@ fn build(c: &mut Criterion) {
     for (name, scene, budgets) in &scenes {
         let n = scene.len_kept();
         let (tris, _) = common::obvhs::triangles(scene);
+        // The faster of two runs when the first takes under 5 s: a first run
+        // pays for the process's fresh pages (obvhs runs first and lost up
+        // to 0.3 s of 0.85 s to them, which flattered mlbvh); slower rows
+        // (the GPU's on lavapipe) run once.
         let timed = |label: String, f: &mut dyn FnMut() -> (f64, Option<BuildReport>)| {
             let t = Instant::now();
             let (sah, report) = f();
-            Row { label, secs: t.elapsed().as_secs_f64(), sah, report }
+            let mut row = Row { label, secs: t.elapsed().as_secs_f64(), sah, report };
+            if row.secs < 5.0 {
+                let t = Instant::now();
+                let (sah, report) = f();
+                let secs = t.elapsed().as_secs_f64();
+                if secs < row.secs {
+                    row = Row { secs, sah, report, ..row };
+                }
+            }
+            row
         };
         // obvhs does not depend on the budget: once a scene.
         let medium = timed("obvhs medium".into(), &mut || {
