@@ -104,11 +104,12 @@ struct Decision {
 @group(0) @binding(6) var<storage, read_write> tcount: array<u32>;
 
 // The counts' layout, as builder::sbvh::{count_section, totals_offset}:
-// section k (0 duplicates, 1 references out, 2 leaf references, 3 splits)
-// holds n_tasks + 1 words, a task's count and then the scanned total; the
-// level's totals (Offsets) follow the four sections.
+// after the loop's state (Ctrl), section k (0 duplicates, 1 references
+// out, 2 leaf references, 3 splits) holds n_tasks + 1 words, a task's
+// count and then the scanned total; the level's totals (Offsets) follow
+// the four sections.
 fn count_at(k: u32, t: u32) -> u32 {
-    return k * (params.n_tasks + 1u) + t;
+    return CTRL_WORDS + k * (params.n_tasks + 1u) + t;
 }
 
 fn totals_at() -> u32 {
@@ -117,14 +118,17 @@ fn totals_at() -> u32 {
 @group(0) @binding(7) var<storage, read_write> leaf_out: array<Ref>;
 @group(0) @binding(8) var<storage, read_write> nodes: array<Node>;
 
-// builder::sbvh::GpuCtrl: the level loop's state on the GPU. `params` is
-// the next level's Params word by word (the host copies it into the
-// uniform); `args` the workgroup counts (x, y, z, pad) of the indirect
-// dispatches, by ARG_*; `scans` per scan (SCAN_*) and level of its
-// recursion, gpu::scan's Params (n, add_offsets, offset, pad) and the
-// level's workgroup counts; `scan_depth` each scan's levels, as the host
-// recorded them for the buffers' capacity. `failed`: the level whose
-// references passed the budget (`over` of them), 0 if none.
+// builder::sbvh::GpuCtrl: the level loop's state on the GPU, the first
+// CTRL_WORDS words of `tcount` (not a binding of its own: the passes bind
+// eight storage buffers, WebGPU's default limit), read and written at the
+// CTRL_* word offsets. `params` is the next level's Params word by word
+// (the host copies it into the uniform); `args` the workgroup counts
+// (x, y, z, pad) of the indirect dispatches, by ARG_*; `scans` per scan
+// (SCAN_*) and level of its recursion, gpu::scan's Params (n,
+// add_offsets, offset, pad) and the level's workgroup counts;
+// `scan_depth` each scan's levels, as the host recorded them for the
+// buffers' capacity. `failed`: the level whose references passed the
+// budget (`over` of them), 0 if none.
 struct Ctrl {
     params: array<u32, 16>,
     max_wg: u32,
@@ -135,7 +139,14 @@ struct Ctrl {
     args: array<u32, 24>,
     scans: array<u32, 128>,
 }
-@group(0) @binding(9) var<storage, read_write> ctrl: Ctrl;
+const CTRL_MAX_WG: u32 = 16u;
+const CTRL_LEVEL: u32 = 17u;
+const CTRL_FAILED: u32 = 18u;
+const CTRL_OVER: u32 = 19u;
+const CTRL_SCAN_DEPTH: u32 = 20u;
+const CTRL_ARGS: u32 = 24u;
+const CTRL_SCANS: u32 = 48u;
+const CTRL_WORDS: u32 = 176u;
 
 const MAXB: u32 = 32u;
 const EMPTY_MIN: u32 = 0xffffffffu;
@@ -1452,20 +1463,15 @@ fn div_up(a: u32, b: u32) -> u32 {
 
 // `g` workgroups as GpuContext::dispatch lays them out: 2-D past max_wg.
 fn set_groups(word: u32, g: u32, which: u32) {
-    let x = min(g, ctrl.max_wg);
+    let x = min(g, tcount[CTRL_MAX_WG]);
     var y = 0u;
     if x > 0u {
         y = div_up(g, x);
     }
-    if which == 0u {
-        ctrl.args[word] = x;
-        ctrl.args[word + 1u] = y;
-        ctrl.args[word + 2u] = 1u;
-    } else {
-        ctrl.scans[word] = x;
-        ctrl.scans[word + 1u] = y;
-        ctrl.scans[word + 2u] = 1u;
-    }
+    let at = select(CTRL_SCANS, CTRL_ARGS, which == 0u) + word;
+    tcount[at] = x;
+    tcount[at + 1u] = y;
+    tcount[at + 2u] = 1u;
 }
 
 // Scan `s` over `n` words from `offset`, as gpu::scan::record_at recurses:
@@ -1474,10 +1480,10 @@ fn set_scan(s: u32, n: u32, offset: u32) {
     var m = n;
     for (var l = 0u; l < SCAN_LEVELS; l = l + 1u) {
         let w = 8u * (s * SCAN_LEVELS + l);
-        let deeper = l + 1u < ctrl.scan_depth[s];
-        ctrl.scans[w] = m;
-        ctrl.scans[w + 1u] = select(0u, 1u, deeper);
-        ctrl.scans[w + 2u] = select(0u, offset, l == 0u);
+        let deeper = l + 1u < tcount[CTRL_SCAN_DEPTH + s];
+        tcount[CTRL_SCANS + w] = m;
+        tcount[CTRL_SCANS + w + 1u] = select(0u, 1u, deeper);
+        tcount[CTRL_SCANS + w + 2u] = select(0u, offset, l == 0u);
         let g = div_up(m, SCAN_BLOCK);
         set_groups(w + 4u, g, 1u);
         m = g;
@@ -1501,9 +1507,9 @@ fn arm_level(p: Params) {
     set_groups(4u * ARG_PER_REF, div_up(r, 256u), 0u);
     let live = t > 0u;
     set_scan(SCAN_PLAN, select(0u, 2u * (t + 1u), live), 0u);
-    set_scan(SCAN_DUPS, select(0u, t + 1u, live), 0u);
+    set_scan(SCAN_DUPS, select(0u, t + 1u, live), CTRL_WORDS);
     set_scan(SCAN_MARK, select(0u, 2u * (r + 1u), live), 0u);
-    set_scan(SCAN_COUNTS, select(0u, 3u * (t + 1u), live), t + 1u);
+    set_scan(SCAN_COUNTS, select(0u, 3u * (t + 1u), live), CTRL_WORDS + t + 1u);
 }
 
 // Level 0's counts, from the parameters the host wrote.
@@ -1522,7 +1528,7 @@ fn advance() {
     let leaves = tcount[base + 1u];
     let splits = tcount[base + 2u];
     var q = params;
-    let level = ctrl.level + 1u;
+    let level = tcount[CTRL_LEVEL] + 1u;
     q.n_tasks = 2u * splits;
     q.n_refs = out;
     q.ref_in = params.ref_out;
@@ -1534,21 +1540,21 @@ fn advance() {
     q.total_refs = q.leaf_base + out;
     q.spatial_allowed = select(0u, 1u, q.total_refs < params.max_refs && level < 64u);
     if q.total_refs > params.max_refs || q.node_base > 2u * params.max_refs {
-        ctrl.failed = level;
-        ctrl.over = q.total_refs;
+        tcount[CTRL_FAILED] = level;
+        tcount[CTRL_OVER] = q.total_refs;
         q.n_tasks = 0u;
         q.n_refs = 0u;
     }
-    ctrl.level = level;
-    ctrl.params[0] = q.n_tasks;
-    ctrl.params[1] = q.n_refs;
-    ctrl.params[2] = q.ref_in;
-    ctrl.params[3] = q.ref_out;
-    ctrl.params[4] = q.task_in;
-    ctrl.params[5] = q.task_out;
-    ctrl.params[6] = q.leaf_base;
-    ctrl.params[7] = q.node_base;
-    ctrl.params[8] = q.total_refs;
-    ctrl.params[14] = q.spatial_allowed;
+    tcount[CTRL_LEVEL] = level;
+    tcount[0u] = q.n_tasks;
+    tcount[1u] = q.n_refs;
+    tcount[2u] = q.ref_in;
+    tcount[3u] = q.ref_out;
+    tcount[4u] = q.task_in;
+    tcount[5u] = q.task_out;
+    tcount[6u] = q.leaf_base;
+    tcount[7u] = q.node_base;
+    tcount[8u] = q.total_refs;
+    tcount[14u] = q.spatial_allowed;
     arm_level(q);
 }

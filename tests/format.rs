@@ -200,8 +200,9 @@ fn gpu_build_writes_the_cpu_file_within_budget() {
 fn gpu_builds_two_blocks_at_once_where_the_budget_holds_two() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
     let mut options = BuildOptions::default();
-    // Blocks of at most 30,000 triangles: 17.7 MB each at a 32 MiB budget
-    // (one at a time), 18.3 MB at 64 MiB (two); the same blocks at both.
+    // Blocks of at most 30,000 triangles: working sets of 17.8 MB at a
+    // 32 MiB budget (one at a time), 19.9 MB at 64 MiB (two); the same
+    // blocks at both.
     options.blocks.working_set.max_triangles = 30_000;
     let mut files = Vec::new();
     for (budget, workers) in [(32u64 << 20, 1), (64 << 20, 2)] {

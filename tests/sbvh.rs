@@ -209,12 +209,16 @@ fn gpu_sbvh_equals_cpu_twin_on_a_large_block() {
     let opt = SbvhOptions::default();
     let cpu = build_cpu(&tris, &ids, &opt);
     let before = ctx.readbacks();
+    ctx.budget().reset_peak();
     let gpu = mlbvh::builder::sbvh::build_gpu(&ctx, &tris, &ids, &opt).unwrap();
     let readbacks = ctx.readbacks() - before;
+    // What the build charged is what the blocking plans for.
+    let planned = mlbvh::builder::sbvh::gpu_bytes(50_000, &opt) + mlbvh::gpu::staging_bytes_for(256 << 20);
+    assert!(ctx.budget().peak() <= planned, "peak {} over the planned {planned}", ctx.budget().peak());
     bvh::validate(&gpu.nodes, &gpu.tris, Some(&ids)).unwrap();
     assert!(gpu == cpu, "GPU tree differs from the CPU twin");
     // Levels run back to back on the GPU (indirect dispatches): the loop's
-    // state comes back once a submission of 16 levels, then of 8, and the
+    // state comes back once a submission of 16 levels (the bits of 50,000), then of 8, and the
     // tree once at the end, not a level's totals every level.
     let levels = bvh::depth(&gpu.nodes) as u64 + 1;
     assert!(levels > 16, "{levels} levels: the test needs more than one submission");

@@ -243,9 +243,20 @@ fn runs_on_a_callers_device() {
     .unwrap();
     let soup = Soup::new(50_000, 8);
     let options = mlbvh::builder::BlockOptions::default();
-    let gpu = mlbvh::builder::block_scene(&mlbvh::Device::Gpu(Box::new(ctx)), &soup, &options).unwrap();
+    let device = mlbvh::Device::Gpu(Box::new(ctx));
+    let gpu = mlbvh::builder::block_scene(&device, &soup, &options).unwrap();
     let cpu = mlbvh::builder::block_scene(&mlbvh::Device::cpu(16 << 20), &soup, &options).unwrap();
     assert_eq!(gpu.digest(), cpu.digest());
+    // The whole build too: a device of default limits (eight storage
+    // buffers a stage, as WebGPU's) runs every pass.
+    let out = std::env::temp_dir().join(format!("mlbvh-callers-device-{}.mlbvh", std::process::id()));
+    let b = mlbvh::builder::file::BuildOptions::default();
+    let r = mlbvh::builder::file::build_file(&device, &soup, &b, &out, &mlbvh::NoProgress).unwrap();
+    let c =
+        mlbvh::builder::file::build_file(&mlbvh::Device::cpu(16 << 20), &soup, &b, &out, &mlbvh::NoProgress)
+            .unwrap();
+    assert_eq!((r.blocks, r.references), (c.blocks, c.references));
+    std::fs::remove_file(out).ok();
 }
 
 #[test]

@@ -349,7 +349,7 @@ fn build_cpu_in(ws: &mut Workspace, tris: &[Triangle], ids: &[u32], opt: &SbvhOp
                 if out.is_empty() {
                     return None;
                 }
-                Some(ctx.partition(&refs[t.start..t.start + t.count], t, best, out))
+                Some(ctx.partition(&refs[t.start..t.start + t.count], best, out))
             })
             .collect();
         // 4. Shape nodes and the next level's tasks in task order.
@@ -647,9 +647,10 @@ fn object_bins3(f: Vec3A, last: Vec3A) -> [u32; 3] {
     let c = f.max(Vec3A::ZERO).min(last);
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::x86_64::{__m128, __m128i, _mm_cvttps_epi32};
-        // SAFETY: SSE2 is part of every x86_64 target's baseline.
-        let i: __m128i = unsafe { _mm_cvttps_epi32(__m128::from(c)) };
+        use std::arch::x86_64::{__m128i, _mm_cvttps_epi32, _mm_set_ps};
+        // SAFETY: SSE2 is part of every x86_64 target's baseline. The
+        // vector is built by value, whatever backend glam was built with.
+        let i: __m128i = unsafe { _mm_cvttps_epi32(_mm_set_ps(0.0, c.z, c.y, c.x)) };
         let a: [i32; 4] = bytemuck::cast(i);
         [a[0] as u32, a[1] as u32, a[2] as u32]
     }
@@ -742,7 +743,7 @@ impl Ctx<'_> {
                 nodes[t.node as usize].shape = Shape::leaf(&mut leaves, r);
                 continue;
             }
-            let p = self.partition(r, &t, best, &mut dst[t.start..t.start + t.count]);
+            let p = self.partition(r, best, &mut dst[t.start..t.start + t.count]);
             let c = nodes.len() as u32;
             nodes[t.node as usize].shape = Shape::Inner { left: c };
             for (k, side) in p.sides.iter().enumerate() {
@@ -907,23 +908,18 @@ impl Ctx<'_> {
         })
     }
 
-    /// Partitions task `t`'s refs `r` by `best` into `out`, its region of
+    /// Partitions a task's refs `r` by `best` into `out`, its region of
     /// the next level: stable, left then right.
-    fn partition(&self, r: &[Ref], t: &Task, best: Option<Split>, out: &mut [Ref]) -> Parts {
+    fn partition(&self, r: &[Ref], best: Option<Split>, out: &mut [Ref]) -> Parts {
         let parts = match best {
             Some(s) if s.spatial => {
                 let p = self.partition_spatial(r, &s, out);
                 let [l, rr] = p.sides;
-                // An empty side would not make progress (a side of
-                // every ref does, see the spatial candidates above).
-                if l.count == 0 || rr.count == 0 {
-                    match self.object_split(r, &t.centroids) {
-                        Some(o) => partition_object(r, &o, out),
-                        None => halve(r, out),
-                    }
-                } else {
-                    p
-                }
+                // An empty side (every straddler of a side kept whole on
+                // the other, or clipped away) would not make progress:
+                // halved in order, as the GPU's `finalize` does. A side of
+                // every ref does make progress (see the candidates above).
+                if l.count == 0 || rr.count == 0 { halve(r, out) } else { p }
             }
             Some(s) => partition_object(r, &s, out),
             // No usable split (identical centroids, over the leaf size):
@@ -1121,8 +1117,10 @@ fn split_box(v: &[Vec3; 3], b: Aabb, axis: usize, p: f32) -> (Aabb, Aabb) {
     (l, r)
 }
 
-/// Bytes beside the buffers of [`GpuBuffers`]: the scans' scratch and the
-/// level's parameters.
+/// Bytes of the level loop's allocations ([`loop_bytes`]) that do not grow
+/// with the block: the loop's state, the parameters and each scan level's
+/// parameters and rounding, under 2 KiB; the scans' block sums grow with
+/// it and are charged [`SCAN_BYTES_PER_TRIANGLE`] a triangle.
 const SCRATCH_BYTES: u64 = 4096;
 /// Bytes a triangle is charged for the scans' scratch in the blocking's
 /// linear working set ([`gpu_bytes_per_triangle`]); the scratch is about
@@ -1160,11 +1158,16 @@ const SMALL_TASK_REFS: u64 = 256;
 const COUNT_SECTIONS: u64 = 4;
 
 /// Word offset of counts section `k` (0 duplicates, 1 references out,
-/// 2 leaf references, 3 splits) at a level of `n_tasks` tasks. The same
-/// layout as `count_at` in `sbvh.wgsl`, which writes and reads it.
+/// 2 leaf references, 3 splits) at a level of `n_tasks` tasks, after the
+/// loop's state ([`GpuCtrl`], [`CTRL_WORDS`]). The same layout as
+/// `count_at` in `sbvh.wgsl`, which writes and reads it.
 const fn count_section(k: u64, n_tasks: u64) -> u64 {
-    k.saturating_mul(n_tasks.saturating_add(1))
+    CTRL_WORDS.saturating_add(k.saturating_mul(n_tasks.saturating_add(1)))
 }
+
+/// Words of the loop's state at the start of the counts buffer
+/// (`CTRL_WORDS` in `sbvh.wgsl`).
+const CTRL_WORDS: u64 = (size_of::<GpuCtrl>() / 4) as u64;
 
 /// Byte offset of the level's [`LevelTotals`] in the counts buffer, after
 /// its [`COUNT_SECTIONS`] sections: `totals_at` in `sbvh.wgsl`.
@@ -1193,8 +1196,9 @@ struct GpuBuffers {
     /// Two side flags per reference and a total, for the partition's scan;
     /// before it, `plan`'s two sections of a word per task and a total.
     flags: u64,
-    /// Four counts per task and a total each, for the per-task scans, and
-    /// the level's [`LevelTotals`].
+    /// The level loop's state ([`GpuCtrl`]), then four counts per task and
+    /// a total each, for the per-task scans, and the level's
+    /// [`LevelTotals`].
     counts: u64,
     /// The references of finished leaves.
     leaf_refs: u64,
@@ -1229,13 +1233,26 @@ impl GpuBuffers {
     }
 }
 
-/// GPU bytes [`build_gpu`] allocates for a block of `n` triangles: its
-/// buffers and the scans' scratch. At most 4,136 bytes plus
+/// GPU bytes [`build_gpu`] allocates for a block of `n` triangles, beside
+/// the read-back staging buffer: its buffers and the level loop's (the
+/// scans' scratch, the copy of the loop's state the dispatches read their
+/// counts from, the parameters). At most [`GPU_FIXED_BYTES`] plus
 /// [`gpu_bytes_per_triangle`] a triangle.
 pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
-    GpuBuffers::new(n, bvh::max_refs(n as usize, opt.split_budget) as u64)
-        .total()
-        .saturating_add(SCRATCH_BYTES)
+    let r = bvh::max_refs(n as usize, opt.split_budget) as u64;
+    GpuBuffers::new(n, r).total().saturating_add(loop_bytes(r))
+}
+
+/// Bytes of the level loop's own allocations for `r` references: the four
+/// scans' scratch ([`scan::IndirectScan`] over their sections' largest
+/// lengths), the counts' copy of [`GpuCtrl`] and the [`GpuParams`]
+/// uniform (16-byte rounded, as uniforms and control buffers are).
+fn loop_bytes(r: u64) -> u64 {
+    let sections = count_section(COUNT_SECTIONS, r) - count_section(1, r);
+    let scans = [2 * (r + 1), r + 1, 2 * (r + 1), sections].map(scan::scratch_bytes).iter().sum::<u64>();
+    scans
+        + (size_of::<GpuCtrl>() as u64).next_multiple_of(16)
+        + (size_of::<GpuParams>() as u64).next_multiple_of(16)
 }
 
 /// The part of [`gpu_bytes`] that does not grow with the block: with the
@@ -1258,11 +1275,14 @@ pub fn gpu_bytes_per_triangle(opt: &SbvhOptions) -> u64 {
 }
 
 /// Most triangles a block may have for [`build_gpu`]'s largest buffer (the
-/// decisions, one per possible task) to fit a `binding`-byte binding.
+/// decisions, one per possible task) to fit a `binding`-byte binding; 0
+/// when not even one does.
 pub fn max_block_triangles(binding: u64, opt: &SbvhOptions) -> u64 {
     let decision = size_of::<GpuDecision>() as f64;
     let mut n = (binding as f64 / (decision * opt.split_budget.max(1.0) as f64)) as u64;
-    while n > 1 && GpuBuffers::new(0, bvh::max_refs(n as usize, opt.split_budget) as u64).decisions > binding
+    // 0 when not even one triangle fits (a block of one holds 256
+    // duplicates' decisions under a split budget above 1).
+    while n > 0 && GpuBuffers::new(0, bvh::max_refs(n as usize, opt.split_budget) as u64).decisions > binding
     {
         n -= 1;
     }
@@ -1358,10 +1378,11 @@ pub(crate) struct LevelTotals {
 }
 const _: () = assert!(std::mem::size_of::<LevelTotals>() == 12);
 
-/// The SBVH level loop's state on the GPU (`Ctrl` in `sbvh.wgsl`): the
-/// next level's [`GpuParams`] word by word, the level, a failure, each
-/// scan's recursion depth, and the workgroup counts of the next level's
-/// indirect dispatches ([`ARG_PER_TASK`]...) and scans ([`SCAN_PLAN`]...).
+/// The SBVH level loop's state on the GPU (`Ctrl` in `sbvh.wgsl`, the
+/// first [`CTRL_WORDS`] words of the counts buffer): the next level's
+/// [`GpuParams`] word by word, the level, a failure, each scan's recursion
+/// depth, and the workgroup counts of the next level's indirect dispatches
+/// ([`ARG_PER_TASK`]...) and scans ([`SCAN_PLAN`]...).
 #[repr(C)]
 #[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
 pub(crate) struct GpuCtrl {
@@ -1481,16 +1502,17 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
     for (d, s) in c0.scan_depth.iter_mut().zip(&scans) {
         *d = s.depth();
     }
-    let ctrl = ctx.control_buffer(stage, bytemuck::bytes_of(&c0))?;
-    // The counts the dispatches read: a copy of `ctrl` taken after each
-    // `advance` (a pass cannot bind a buffer its own dispatch reads counts from).
+    // The loop's state lives at the start of `tcount`, which every pass
+    // binds; `counts`, the workgroup counts the dispatches read, is a copy
+    // of it taken after each `advance` (a dispatch cannot read its counts
+    // from a buffer it binds for writing).
+    ctx.write(stage, &tcount, 0, bytemuck::bytes_of(&c0))?;
+    let ctrl = &tcount;
     let counts = ctx.control_buffer(stage, bytemuck::bytes_of(&c0))?;
     let ctrl_bytes = size_of::<GpuCtrl>() as u64;
     let params = ctx.uniform(stage, &first)?;
-    let bind = ctx.bind(
-        &k,
-        &[&params, &tri_buf, &refs, &tasks, &decisions, &flags, &tcount, &leaf_out, &nodes, &ctrl],
-    )?;
+    let bind =
+        ctx.bind(&k, &[&params, &tri_buf, &refs, &tasks, &decisions, &flags, &tcount, &leaf_out, &nodes])?;
     let narrow = if ctx.subgroup_size().unwrap_or(32) <= 8 { sbvh::DECIDE_8 } else { sbvh::DECIDE_32 };
     let arg = |slot: u64| bytes_of::<[u32; 4]>(slot);
     let scan_at = |s: usize| {
@@ -1503,7 +1525,7 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         let ind = |enc: &mut wgpu::CommandEncoder, entry, slot| {
             ctx.dispatch_indirect(enc, &k, entry, &bind, &counts, args_at + arg(slot))
         };
-        ctx.copy(enc, &ctrl, 0, &params, 0, params_bytes);
+        ctx.copy(enc, ctrl, 0, &params, 0, params_bytes);
         ind(enc, sbvh::PLAN, ARG_PER_TASK)?;
         // Both of plan's sections: big tasks' chunks, medium tasks' ranks.
         scans[SCAN_PLAN].record(ctx, enc, &counts, scan_at(SCAN_PLAN))?;
@@ -1534,20 +1556,20 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         ind(enc, sbvh::EMIT, ARG_PER_TASK)?;
         ind(enc, sbvh::SCATTER, ARG_PER_REF)?;
         ctx.dispatch_bound(enc, &k, sbvh::ADVANCE, &bind, 1)?;
-        ctx.copy(enc, &ctrl, 0, &counts, 0, ctrl_bytes);
+        ctx.copy(enc, ctrl, 0, &counts, 0, ctrl_bytes);
         Ok(())
     };
     let mut enc = ctx.encoder();
     ctx.dispatch_bound(&mut enc, &k, sbvh::INIT_REFS, &bind, GpuContext::groups(n as u64, 256))?;
     ctx.dispatch_bound(&mut enc, &k, sbvh::ARM, &bind, 1)?;
-    ctx.copy(&mut enc, &ctrl, 0, &counts, 0, ctrl_bytes);
+    ctx.copy(&mut enc, ctrl, 0, &counts, 0, ctrl_bytes);
     let mut batch = first_levels(n as u64);
     let state = loop {
         for _ in 0..batch {
             level(&mut enc)?;
         }
         ctx.run(stage, enc)?;
-        let c: GpuCtrl = ctx.read_value(stage, &ctrl, 0)?;
+        let c: GpuCtrl = ctx.read_value(stage, ctrl, 0)?;
         if c.failed != 0 {
             return Err(Error::Internal {
                 stage,
@@ -1615,6 +1637,42 @@ mod tests {
         // 12 box words and the larger (spatial) bins: 3 × 32 enter, exit
         // and 6 box words a bin.
         assert_eq!(wgsl_u32("PART_WORDS"), 12 + 3 * 32 * (2 + 6));
+    }
+
+    /// The shader reads and writes the loop's state (`GpuCtrl`) at word
+    /// offsets of its own: they are the Rust layout's, and its slots the
+    /// host's.
+    #[test]
+    fn the_shader_keeps_the_loop_state_where_the_host_reads_it() {
+        let word = |bytes: usize| (bytes / 4) as u32;
+        assert_eq!(wgsl_u32("CTRL_MAX_WG"), word(std::mem::offset_of!(GpuCtrl, max_wg)));
+        assert_eq!(wgsl_u32("CTRL_LEVEL"), word(std::mem::offset_of!(GpuCtrl, level)));
+        assert_eq!(wgsl_u32("CTRL_FAILED"), word(std::mem::offset_of!(GpuCtrl, failed)));
+        assert_eq!(wgsl_u32("CTRL_OVER"), word(std::mem::offset_of!(GpuCtrl, over)));
+        assert_eq!(wgsl_u32("CTRL_SCAN_DEPTH"), word(std::mem::offset_of!(GpuCtrl, scan_depth)));
+        assert_eq!(wgsl_u32("CTRL_ARGS"), word(std::mem::offset_of!(GpuCtrl, args)));
+        assert_eq!(wgsl_u32("CTRL_SCANS"), word(std::mem::offset_of!(GpuCtrl, scans)));
+        assert_eq!(wgsl_u32("CTRL_WORDS") as u64, CTRL_WORDS);
+        for (name, slot) in [
+            ("ARG_PER_TASK", ARG_PER_TASK),
+            ("ARG_SMALL", ARG_SMALL),
+            ("ARG_WIDE", ARG_WIDE),
+            ("ARG_NARROW", ARG_NARROW),
+            ("ARG_BIG", ARG_BIG),
+            ("ARG_PER_REF", ARG_PER_REF),
+        ] {
+            assert_eq!(wgsl_u32(name) as u64, slot, "{name}");
+        }
+        for (name, slot) in [
+            ("SCAN_PLAN", SCAN_PLAN),
+            ("SCAN_DUPS", SCAN_DUPS),
+            ("SCAN_MARK", SCAN_MARK),
+            ("SCAN_COUNTS", SCAN_COUNTS),
+        ] {
+            assert_eq!(wgsl_u32(name) as usize, slot, "{name}");
+        }
+        assert_eq!(wgsl_u32("SCAN_BLOCK") as u64, scan::BLOCK);
+        assert_eq!(wgsl_u32("SCAN_LEVELS") as usize, scan::MAX_LEVELS);
     }
 
     #[test]

@@ -446,10 +446,12 @@ impl GpuContext {
         self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None })
     }
 
-    /// Submits `encoder` and waits for the GPU to finish it.
+    /// Submits `encoder` and waits for the GPU to finish it (not for work
+    /// other threads submitted after it: two blocks building at once each
+    /// wait for their own).
     pub(crate) fn run(&self, stage: &'static str, encoder: wgpu::CommandEncoder) -> Result<()> {
-        self.scoped(stage, || self.queue.submit([encoder.finish()]))?;
-        self.wait(stage)
+        let index = self.scoped(stage, || self.queue.submit([encoder.finish()]))?;
+        self.wait_for(stage, Some(index))
     }
 
     /// Submits `encoder` without waiting; [`Self::wait`] waits for it.
@@ -460,8 +462,14 @@ impl GpuContext {
 
     /// Waits until the GPU has finished everything submitted.
     pub(crate) fn wait(&self, stage: &'static str) -> Result<()> {
+        self.wait_for(stage, None)
+    }
+
+    /// Waits until the GPU has finished submission `index` (everything
+    /// submitted, for `None`), running the callbacks of what finished.
+    fn wait_for(&self, stage: &'static str, index: Option<wgpu::SubmissionIndex>) -> Result<()> {
         self.device
-            .poll(wgpu::PollType::Wait { submission_index: None, timeout: None })
+            .poll(wgpu::PollType::Wait { submission_index: index, timeout: None })
             .map_err(|e| Error::Gpu { stage, what: e.to_string() })?;
         self.check(stage)
     }
@@ -514,7 +522,8 @@ impl GpuContext {
             let n4 = n.next_multiple_of(4);
             let mut enc = self.encoder();
             enc.copy_buffer_to_buffer(&src.buffer, src.offset() + offset + done, &staging.buffer, 0, n4);
-            self.run(stage, enc)?;
+            let index = self.scoped(stage, || self.queue.submit([enc.finish()]))?;
+            self.wait_for(stage, Some(index.clone()))?;
             let slice = staging.buffer.slice(..n4);
             let status: Arc<Mutex<Option<std::result::Result<(), wgpu::BufferAsyncError>>>> = Arc::default();
             let s2 = status.clone();
@@ -523,7 +532,8 @@ impl GpuContext {
                     *s2.lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
                 })
             })?;
-            self.wait(stage)?;
+            // The copy is done: this poll only delivers the mapping.
+            self.wait_for(stage, Some(index))?;
             match status.lock().unwrap_or_else(|p| p.into_inner()).take() {
                 Some(Ok(())) => {}
                 other => {

@@ -171,7 +171,7 @@ layouts! {
         bmin, mode, bmax, count, cmin, o_axis, o_scale, o_bin, o_cost, o_valid,
         s_lmin, s_axis, s_lmax, s_valid, s_rmin, s_nl, s_rmax, s_nr, s_plane, s_cost, nl, nr,
     }
-    "Ctrl" in [SBVH] => crate::builder::sbvh::GpuCtrl {
+    "Ctrl" in [SBVH] unbound => crate::builder::sbvh::GpuCtrl {
         params, max_wg, level, failed, over, scan_depth, args, scans,
     }
     "Offsets" in [SBVH] unbound => crate::builder::sbvh::LevelTotals { out, leaf, split }

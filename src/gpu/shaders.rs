@@ -99,7 +99,7 @@ shaders! {
         INTERSECT = "intersect",
     }
     /// Stage 5: one block's SBVH, a tree level per round of passes.
-    sbvh: SBVH [U, R, W, W, W, W, W, W, W, W] {
+    sbvh: SBVH [U, R, W, W, W, W, W, W, W] {
         INIT_REFS = "init_refs",
         PLAN = "plan",
         DECIDE_SMALL = "decide_small",
