@@ -37,7 +37,10 @@ pub mod gltf;
 pub mod obj;
 pub mod ply;
 mod reader;
+mod stream;
 pub mod synthetic;
+
+pub use stream::StreamedScene;
 
 use crate::error::{Error, Result};
 use glam::Vec3;
@@ -242,6 +245,12 @@ impl Scene {
     /// [`MAX_TRIANGLE_IDS`] is an error.
     pub fn load_with(path: impl AsRef<Path>, options: &LoadOptions) -> Result<Scene> {
         let path = path.as_ref();
+        Self::check_options(options)?;
+        Self::read(path, options, Sink::Keep)
+    }
+
+    /// The checks [`Scene::load_with`] makes of `options`.
+    fn check_options(options: &LoadOptions) -> Result<()> {
         if options.max_triangles > MAX_TRIANGLE_IDS {
             return Err(Error::InvalidOption {
                 name: "max_triangles",
@@ -254,11 +263,17 @@ impl Scene {
         if options.max_gzip_ratio == 0 {
             return Err(Error::InvalidOption { name: "max_gzip_ratio", what: "must be at least 1".into() });
         }
+        Ok(())
+    }
+
+    /// Runs the loader of `path`'s format into a builder with `sink`.
+    fn read(path: &Path, options: &LoadOptions, sink: Sink) -> Result<Scene> {
         let name = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
         let base = name.strip_suffix(".gz").unwrap_or(&name);
         let ext = base.rsplit_once('.').map(|(_, e)| e).unwrap_or("");
         let mut builder = SceneBuilder::named(path.display().to_string());
         builder.max_triangles = options.max_triangles;
+        builder.sink = sink;
         builder.read_file(path);
         match ext {
             "obj" => obj::load(path, options, &mut builder)?,
@@ -332,11 +347,27 @@ pub struct SceneBuilder {
     name: Option<String>,
     /// Input triangles allowed ([`LoadOptions::max_triangles`]).
     max_triangles: u64,
+    /// Where full chunks go: kept in `scene`, or (a [`StreamedScene`]'s
+    /// passes) dropped after counting or sent to the pass's reader.
+    sink: Sink,
+}
+
+/// What a [`SceneBuilder`] does with a full chunk.
+#[derive(Debug)]
+enum Sink {
+    Keep,
+    Count,
+    Send(std::sync::mpsc::SyncSender<(Vec<Triangle>, Vec<u32>)>),
 }
 
 impl Default for SceneBuilder {
     fn default() -> Self {
-        SceneBuilder { scene: Scene::default(), name: None, max_triangles: MAX_TRIANGLE_IDS }
+        SceneBuilder {
+            scene: Scene::default(),
+            name: None,
+            max_triangles: MAX_TRIANGLE_IDS,
+            sink: Sink::Keep,
+        }
     }
 }
 
@@ -394,16 +425,40 @@ impl SceneBuilder {
                 c.0.push(t);
                 c.1.push(id);
                 s.len += 1;
+                if c.0.len() == CHUNK_TRIANGLES {
+                    self.pass_on()?;
+                }
             }
         }
         Ok(id)
+    }
+    /// Hands the last chunk to the sink, unless it keeps chunks.
+    fn pass_on(&mut self) -> Result<()> {
+        match &self.sink {
+            Sink::Keep => Ok(()),
+            Sink::Count => {
+                self.scene.chunks.clear();
+                Ok(())
+            }
+            Sink::Send(tx) => match self.scene.chunks.pop() {
+                // The reader has stopped (its own error is the pass's).
+                Some(c) => tx.send(c).map_err(|_| Error::Internal {
+                    stage: "load",
+                    what: "the streamed pass's reader stopped".into(),
+                }),
+                None => Ok(()),
+            },
+        }
     }
     /// Number of input triangles pushed so far.
     pub fn input_triangles(&self) -> u64 {
         self.scene.input_triangles
     }
     /// Finishes the scene. An empty scene (no kept triangle) is an error.
-    pub fn finish(self) -> Result<Scene> {
+    pub fn finish(mut self) -> Result<Scene> {
+        if !self.scene.chunks.is_empty() {
+            self.pass_on()?;
+        }
         if self.scene.len == 0 {
             return Err(Error::EmptyScene {
                 name: self.name.unwrap_or_else(|| "scene".into()),
