@@ -117,6 +117,12 @@ struct BuildArgs {
     /// memory holds through a build, at 128 bytes a triangle).
     #[arg(long, value_parser = parse_max_triangles)]
     max_triangles: Option<u64>,
+    /// Host memory for the blocks' triangles between the blocking and
+    /// their trees, e.g. 4GiB: past half of it they are spilled to a
+    /// scratch file beside the output, removed when the build ends
+    /// (default: no bound, in memory).
+    #[arg(long, value_parser = parse_size)]
+    ram_budget: Option<u64>,
     #[arg(long)]
     json: bool,
 }
@@ -327,6 +333,7 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
         sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: a.leaf_size, ..Default::default() },
         blocks: BlockOptions { cut: a.cut, ..Default::default() },
         top: a.top,
+        ram_budget: a.ram_budget,
     };
     let bar = Bar::new();
     let r = build_into(&device, &input, &options, &a.output, &bar)?;
@@ -344,6 +351,7 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
         file_bytes: r.file_bytes,
         peak_gpu_bytes: r.peak_gpu_bytes,
         budget_bytes: device.budget(),
+        spilled_bytes: r.spilled_bytes,
         backend: device.name(),
         adapter: device.adapter(),
         seconds: report::BuildSeconds {

@@ -119,6 +119,8 @@ pub struct Build {
     pub file_bytes: u64,
     pub peak_gpu_bytes: u64,
     pub budget_bytes: u64,
+    /// The blocks' triangles spilled to scratch (`--ram-budget`), 0 if none.
+    pub spilled_bytes: u64,
     pub backend: &'static str,
     pub adapter: String,
     pub seconds: BuildSeconds,
@@ -171,7 +173,11 @@ impl Report for Build {
             s.top,
             // The build's own time, as the line always said it.
             s.total - s.load
-        )
+        ) + &if self.spilled_bytes > 0 {
+            format!("\n{} of triangles spilled to scratch and read back", mib(self.spilled_bytes))
+        } else {
+            String::new()
+        }
     }
 }
 

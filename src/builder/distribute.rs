@@ -1,10 +1,18 @@
 //! Between blocking and the per-block trees (paper Algorithm 2): each
 //! block's triangles, gathered from one pass over the source. Host work on
 //! either backend: the source streams from host memory or disk.
+//!
+//! In memory ([`run`]), or, where a RAM budget cannot hold them, spilled
+//! to a scratch file beside the output ([`spill`]): each block a range of
+//! the file, written through a small buffer a block as the pass meets its
+//! triangles, and read back whole when its SBVH builds.
 
 use super::Blocked;
-use crate::error::Result;
+use crate::error::{Error, Result};
+use crate::format::AtomicFile;
 use crate::scene::{Triangle, TriangleSource};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::sync::Mutex;
 
 /// Each block's triangles and their ids, in id order.
 #[derive(Clone, Debug, Default)]
@@ -16,8 +24,8 @@ pub struct Distributed {
     pub max_id: u32,
 }
 
-/// Gathers every block's triangles of `blocked` from one pass over `source`.
-pub fn run(blocked: &Blocked, source: &dyn TriangleSource) -> Result<Distributed> {
+/// Each block's block index by triangle id, and the largest id.
+fn block_of(blocked: &Blocked) -> (Vec<u32>, u32) {
     let max_id = blocked.ids.iter().copied().max().unwrap_or(0);
     let mut block_of = vec![u32::MAX; max_id as usize + 1];
     for b in 0..blocked.blocks().len() {
@@ -25,6 +33,12 @@ pub fn run(blocked: &Blocked, source: &dyn TriangleSource) -> Result<Distributed
             block_of[id as usize] = b as u32;
         }
     }
+    (block_of, max_id)
+}
+
+/// Gathers every block's triangles of `blocked` from one pass over `source`.
+pub fn run(blocked: &Blocked, source: &dyn TriangleSource) -> Result<Distributed> {
+    let (block_of, max_id) = block_of(blocked);
     let mut tris: Vec<Vec<Triangle>> =
         blocked.blocks().iter().map(|b| Vec::with_capacity(b.len as usize)).collect();
     let mut ids: Vec<Vec<u32>> =
@@ -38,4 +52,105 @@ pub fn run(blocked: &Blocked, source: &dyn TriangleSource) -> Result<Distributed
         Ok(())
     })?;
     Ok(Distributed { tris, ids, max_id })
+}
+
+/// A triangle and its id as a scratch file holds them.
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Record {
+    v: [[f32; 3]; 3],
+    id: u32,
+}
+/// Bytes a triangle takes between blocking and its SBVH, in memory (a
+/// triangle and an id) or spilled.
+pub const RECORD_BYTES: u64 = size_of::<Record>() as u64;
+const _: () = assert!(RECORD_BYTES == 40);
+
+/// Bytes of write buffers the spilling pass holds for all blocks together
+/// (each block at least [`MIN_BUFFER_RECORDS`] records).
+pub const SPILL_BUFFER_BYTES: u64 = 16 << 20;
+const MIN_BUFFER_RECORDS: usize = 64;
+
+/// Every block's triangles in a scratch file ([`spill`]), read back a
+/// block at a time. The file is removed when this is dropped.
+pub struct Spilled {
+    file: Mutex<AtomicFile>,
+    /// Each block's first record.
+    starts: Vec<u64>,
+    lens: Vec<u64>,
+    /// The largest triangle id in any block.
+    pub max_id: u32,
+}
+
+impl Spilled {
+    /// Bytes of the scratch file.
+    pub fn bytes(&self) -> u64 {
+        self.lens.iter().sum::<u64>() * RECORD_BYTES
+    }
+    /// Block `b`'s triangles and ids, in id order.
+    pub fn read(&self, b: usize) -> Result<(Vec<Triangle>, Vec<u32>)> {
+        let (start, len) = (self.starts[b], self.lens[b] as usize);
+        let mut records = vec![Record { v: [[0.0; 3]; 3], id: 0 }; len];
+        let mut f = self.file.lock().unwrap_or_else(|e| e.into_inner());
+        let path = f.temp_path().to_path_buf();
+        f.seek(SeekFrom::Start(start * RECORD_BYTES))
+            .and_then(|_| f.read_exact(bytemuck::cast_slice_mut(&mut records)))
+            .map_err(|e| Error::io(&path, e))?;
+        Ok(records.iter().map(|r| (Triangle { v: r.v }, r.id)).unzip())
+    }
+}
+
+/// [`run`] into `scratch` (a temporary beside the output, never
+/// committed): one pass over `source`, each block's records buffered and
+/// written to its range of the file. A full disk is the write's error,
+/// naming the file; the file goes when the result (or the error) drops.
+pub fn spill(blocked: &Blocked, source: &dyn TriangleSource, scratch: AtomicFile) -> Result<Spilled> {
+    let (block_of, max_id) = block_of(blocked);
+    let lens: Vec<u64> = blocked.blocks().iter().map(|b| b.len).collect();
+    let starts: Vec<u64> = lens
+        .iter()
+        .scan(0u64, |acc, &l| {
+            let s = *acc;
+            *acc += l;
+            Some(s)
+        })
+        .collect();
+    let per_block = (SPILL_BUFFER_BYTES / RECORD_BYTES / lens.len().max(1) as u64) as usize;
+    let cap = per_block.max(MIN_BUFFER_RECORDS);
+    let mut buffers: Vec<Vec<Record>> =
+        lens.iter().map(|&l| Vec::with_capacity(cap.min(l as usize))).collect();
+    let mut written = vec![0u64; lens.len()];
+    let mut file = scratch;
+    let path = file.temp_path().to_path_buf();
+    let mut flush = |file: &mut AtomicFile, b: usize, buf: &mut Vec<Record>| -> Result<()> {
+        file.seek(SeekFrom::Start((starts[b] + written[b]) * RECORD_BYTES))
+            .and_then(|_| file.write_all(bytemuck::cast_slice(buf)))
+            .map_err(|e| Error::io(&path, e))?;
+        written[b] += buf.len() as u64;
+        buf.clear();
+        Ok(())
+    };
+    source.for_each_chunk(&mut |c| {
+        for (t, &id) in c.triangles.iter().zip(c.ids) {
+            let b = block_of[id as usize] as usize;
+            buffers[b].push(Record { v: t.v, id });
+            if buffers[b].len() == buffers[b].capacity() {
+                flush(&mut file, b, &mut buffers[b])?;
+            }
+        }
+        Ok(())
+    })?;
+    for (b, buf) in buffers.iter_mut().enumerate() {
+        if !buf.is_empty() {
+            flush(&mut file, b, buf)?;
+        }
+    }
+    file.flush().map_err(|e| Error::io(&path, e))?;
+    if written != lens {
+        return Err(Error::Internal {
+            stage: "distribute",
+            what: "the source gave other triangles than it was blocked with".into(),
+        });
+    }
+    Ok(Spilled { file: Mutex::new(file), starts, lens, max_id })
 }

@@ -22,6 +22,15 @@ pub struct BuildOptions {
     pub sbvh: SbvhOptions,
     /// How the top level over the blocks is built.
     pub top: top::TopMethod,
+    /// Host memory for the blocks' triangles between the blocking and
+    /// their SBVHs: where they would take more than half of it (40 bytes
+    /// a triangle), they are spilled to a scratch file beside the output
+    /// (a hidden temporary of its name, removed when the build ends,
+    /// however it ends, and by the next build of the same output after a
+    /// crash) and read back a block at a time. `None`: no bound, in
+    /// memory. The blocking's own arrays (about 40 bytes a triangle while
+    /// it runs) are not bounded by it yet.
+    pub ram_budget: Option<u64>,
 }
 
 /// What a build did.
@@ -36,6 +45,9 @@ pub struct BuildReport {
     pub sah: f64,
     pub file_bytes: u64,
     pub peak_gpu_bytes: u64,
+    /// Bytes of the blocks' triangles spilled to scratch
+    /// ([`BuildOptions::ram_budget`]); 0 when they stayed in memory.
+    pub spilled_bytes: u64,
     /// Blocks built at once: a worker per core on the CPU backend; on the
     /// GPU two when the budget holds two blocks' working sets, else one.
     pub workers: u32,
@@ -107,7 +119,15 @@ pub fn build_file(
 
     let t = Instant::now();
     let nblocks = blocked.blocks().len();
-    let distribute::Distributed { mut tris, ids, max_id } = distribute::run(&blocked, source)?;
+    let in_memory = (blocked.ids.len() as u64).saturating_mul(distribute::RECORD_BYTES);
+    let input = if options.ram_budget.is_some_and(|b| in_memory > b / 2) {
+        let scratch = crate::format::AtomicFile::create(out)?;
+        Input::Spilled(distribute::spill(&blocked, source, scratch)?)
+    } else {
+        let d = distribute::run(&blocked, source)?;
+        Input::Memory(d.tris.into_iter().zip(d.ids).map(std::sync::Mutex::new).collect(), d.max_id)
+    };
+    let max_id = input.max_id();
     s.distribute = t.elapsed().as_secs_f64();
 
     // Blocks build on `workers` threads (the CPU backend: one per core,
@@ -118,12 +138,10 @@ pub fn build_file(
     let workers = match device {
         Device::Cpu { .. } => std::thread::available_parallelism().map_or(1, |n| n.get()).min(nblocks),
         Device::Gpu(g) => {
-            let largest = tris.iter().map(|t| t.len() as u64).max().unwrap_or(0);
+            let largest = blocked.blocks().iter().map(|b| b.len).max().unwrap_or(0);
             gpu_workers(&options.blocks.working_set, largest, g.budget().limit()).min(nblocks)
         }
     };
-    let slots: Vec<std::sync::Mutex<(Vec<crate::scene::Triangle>, Vec<u32>)>> =
-        tris.drain(..).zip(ids).map(std::sync::Mutex::new).collect();
     let queue = BlockQueue::new(nblocks, 2 * workers);
     let (done_tx, done_rx) = std::sync::mpsc::channel::<(usize, Result<sbvh::BlockTree>, f64)>();
     let (tx, rx) = std::sync::mpsc::sync_channel::<sbvh::BlockTree>(1);
@@ -143,15 +161,13 @@ pub fn build_file(
             Ok((writer, busy))
         });
         for _ in 0..workers {
-            let (queue, slots, done_tx) = (&queue, &slots, done_tx.clone());
+            let (queue, input, done_tx) = (&queue, &input, done_tx.clone());
             scope.spawn(move || {
                 let mut ws = sbvh::Workspace::default();
                 while let Some(b) = queue.claim() {
-                    let (tris, ids) =
-                        std::mem::take(&mut *slots[b].lock().unwrap_or_else(|e| e.into_inner()));
                     let tb = Instant::now();
-                    let tree = sbvh::build_in(&mut ws, device, &tris, &ids, o);
-                    drop((tris, ids));
+                    let tree =
+                        input.take(b).and_then(|(tris, ids)| sbvh::build_in(&mut ws, device, &tris, &ids, o));
                     if done_tx.send((b, tree, tb.elapsed().as_secs_f64())).is_err() {
                         break;
                     }
@@ -202,6 +218,9 @@ pub fn build_file(
             None => written,
         }
     });
+    // The scratch file (if any) goes now, whatever happened.
+    let spilled_bytes = input.spilled_bytes();
+    drop(input);
     let (writer, write_secs) = written?;
     s.sbvh = build_secs;
     s.write = write_secs;
@@ -235,8 +254,40 @@ pub fn build_file(
         file_bytes,
         peak_gpu_bytes: device.gpu().map_or(0, |g| g.budget().peak()),
         workers: workers as u32,
+        spilled_bytes,
         seconds: s,
     })
+}
+
+/// The blocks' triangles for the build workers: in memory, each block's
+/// taken once, or spilled, each block's read back once.
+enum Input {
+    Memory(Vec<std::sync::Mutex<(Vec<crate::scene::Triangle>, Vec<u32>)>>, u32),
+    Spilled(distribute::Spilled),
+}
+
+impl Input {
+    fn take(&self, b: usize) -> Result<(Vec<crate::scene::Triangle>, Vec<u32>)> {
+        match self {
+            Input::Memory(slots, _) => {
+                Ok(std::mem::take(&mut *slots[b].lock().unwrap_or_else(|e| e.into_inner())))
+            }
+            Input::Spilled(s) => s.read(b),
+        }
+    }
+    fn max_id(&self) -> u32 {
+        match self {
+            Input::Memory(_, m) => *m,
+            Input::Spilled(s) => s.max_id,
+        }
+    }
+    /// Bytes spilled to scratch.
+    fn spilled_bytes(&self) -> u64 {
+        match self {
+            Input::Memory(..) => 0,
+            Input::Spilled(s) => s.bytes(),
+        }
+    }
 }
 
 /// GPU build workers: two when the budget holds the working sets of two of

@@ -474,6 +474,12 @@ impl Write for AtomicFile {
     }
 }
 
+impl std::io::Read for AtomicFile {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        self.file()?.read(buf)
+    }
+}
+
 impl Seek for AtomicFile {
     fn seek(&mut self, pos: SeekFrom) -> std::io::Result<u64> {
         self.file()?.seek(pos)
