@@ -1537,3 +1537,42 @@ fn cut_and_top_choose_and_are_checked() {
     assert!(err.lines().count() == 1 && err.contains("sah or morton"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `build --ram-budget`: the scene file streamed and the blocks spilled
+/// past half the budget, the same file as a whole build, no scratch left;
+/// a bad size is one line.
+#[test]
+fn build_with_a_ram_budget_streams_spills_and_writes_the_same_file() {
+    let dir = scratch("ram-budget");
+    let (a, b) = (dir.join("whole.mlbvh"), dir.join("bounded.mlbvh"));
+    let scene = common::data("good/dragon_vrip_res2.ply.gz");
+    let scene = scene.to_str().unwrap();
+    let args = |out: &std::path::Path| {
+        vec![
+            "build",
+            scene,
+            "-o",
+            out.to_str().unwrap(),
+            "--gpu-budget",
+            "16MiB",
+            "--backend",
+            "cpu",
+            "--json",
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect::<Vec<_>>()
+    };
+    let whole = cli().args(args(&a)).output().unwrap();
+    assert!(whole.status.success(), "{}", String::from_utf8_lossy(&whole.stderr));
+    assert_eq!(json_of(&whole)["spilled_bytes"], 0);
+    let bounded = cli().args(args(&b)).args(["--ram-budget", "1MiB"]).output().unwrap();
+    assert!(bounded.status.success(), "{}", String::from_utf8_lossy(&bounded.stderr));
+    assert_eq!(json_of(&bounded)["spilled_bytes"], 40 * 202_520);
+    assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "files differ");
+    assert_eq!(temporaries(&dir), Vec::<String>::new());
+    let bad = cli().args(args(&b)).args(["--ram-budget", "lots"]).output().unwrap();
+    let e = String::from_utf8_lossy(&bad.stderr);
+    assert!(!bad.status.success() && e.lines().count() == 1 && e.contains("--ram-budget"), "{e}");
+    std::fs::remove_dir_all(&dir).ok();
+}

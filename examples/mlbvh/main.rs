@@ -119,8 +119,9 @@ struct BuildArgs {
     max_triangles: Option<u64>,
     /// Host memory for the blocks' triangles between the blocking and
     /// their trees, e.g. 4GiB: past half of it they are spilled to a
-    /// scratch file beside the output, removed when the build ends
-    /// (default: no bound, in memory).
+    /// scratch file beside the output, removed when the build ends; a
+    /// scene file is then streamed, parsed again on each of the build's
+    /// passes rather than held (default: no bound, loaded whole).
     #[arg(long, value_parser = parse_size)]
     ram_budget: Option<u64>,
     #[arg(long)]
@@ -222,9 +223,14 @@ fn open_device(backend: Backend, gpu_budget: u64) -> mlbvh::Result<Device> {
 /// The scene `scene` loaded within `cap`, refused where one of `outputs`
 /// (a path and the flag that named it) is a file the load read (nothing
 /// is written before the load), and the seconds it took.
-fn load_scene(scene: &Path, cap: Cap, outputs: &[(&Path, &str)]) -> mlbvh::Result<(Input, f64)> {
+fn load_scene(
+    scene: &Path,
+    cap: Cap,
+    outputs: &[(&Path, &str)],
+    stream: bool,
+) -> mlbvh::Result<(Input, f64)> {
     let t = Instant::now();
-    let input = Input::load(scene, cap)?;
+    let input = Input::load(scene, cap, stream)?;
     for (path, flag) in outputs {
         refuse_input(path, flag, input.files())?;
     }
@@ -249,8 +255,9 @@ fn load_and_open(
     backend: Backend,
     gpu_budget: u64,
     detail: bool,
+    stream: bool,
 ) -> mlbvh::Result<Loaded> {
-    let (input, load) = load_scene(Path::new(scene), cap, outputs)?;
+    let (input, load) = load_scene(Path::new(scene), cap, outputs, stream)?;
     let (n, dropped) = (input.source().len(), input.dropped());
     if detail {
         eprintln!(
@@ -287,7 +294,7 @@ fn min_max<T: Ord + Copy + Default>(v: impl Iterator<Item = T> + Clone) -> repor
 
 fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
     let Loaded { input, load, device } =
-        load_and_open(&a.scene, Cap::new(a.max_triangles), &[], a.backend, a.gpu_budget, true)?;
+        load_and_open(&a.scene, Cap::new(a.max_triangles), &[], a.backend, a.gpu_budget, true, false)?;
     let (src, dropped) = (input.source(), input.dropped());
     let options = BlockOptions { cut: a.cut, ..Default::default() };
     let bar = Bar::new();
@@ -327,7 +334,8 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
     }
     let outputs = [(a.output.as_path(), "-o")];
     let Loaded { input, load, device } =
-        load_and_open(&a.scene, Cap::new(a.max_triangles), &outputs, a.backend, a.gpu_budget, false)?;
+        // A RAM budget streams the scene file: parsed on every pass, not held.
+        load_and_open(&a.scene, Cap::new(a.max_triangles), &outputs, a.backend, a.gpu_budget, false, a.ram_budget.is_some())?;
     let dropped = input.dropped();
     let options = mlbvh::builder::file::BuildOptions {
         sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: a.leaf_size, ..Default::default() },

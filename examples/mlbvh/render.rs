@@ -213,8 +213,12 @@ fn build_target(a: &RenderArgs, is_mlbvh: bool, synthetic: bool) -> mlbvh::Resul
 /// Builds the scene input into `out` at the default build options.
 fn build_scene(a: &RenderArgs, device: &mlbvh::Device, out: &Path) -> mlbvh::Result<()> {
     // Neither output may be a file the load read.
-    let (scene, _) =
-        crate::load_scene(&a.input, Cap::new(a.max_triangles), &[(&a.output, "-o"), (out, "--mlbvh")])?;
+    let (scene, _) = crate::load_scene(
+        &a.input,
+        Cap::new(a.max_triangles),
+        &[(&a.output, "-o"), (out, "--mlbvh")],
+        false,
+    )?;
     // The blocks are sized for the device's budget (`--gpu-budget`).
     let options = mlbvh::builder::file::BuildOptions::default();
     let r = crate::build_into(device, &scene, &options, out, &Bar::new())?;

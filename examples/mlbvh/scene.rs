@@ -92,6 +92,8 @@ impl Cap {
 
 pub enum Input {
     File(Scene),
+    /// A scene file parsed again on every pass (`build --ram-budget`).
+    Streamed(mlbvh::scene::StreamedScene),
     Synthetic(Soup),
     Architecture(Architecture),
     /// Copies of a scene file, and that file's load.
@@ -126,8 +128,9 @@ fn is_seed(field: &str) -> bool {
 
 impl Input {
     /// A scene file, `synthetic:N[:SEED]`, `architecture:N[:SEED]` or
-    /// `copies:K[:SEED]:PATH`, within `cap` input triangles.
-    pub fn load(path: &Path, cap: Cap) -> mlbvh::Result<Input> {
+    /// `copies:K[:SEED]:PATH`, within `cap` input triangles; a file
+    /// `stream`ed (counted now, parsed on every pass) rather than loaded.
+    pub fn load(path: &Path, cap: Cap, stream: bool) -> mlbvh::Result<Input> {
         let max = mlbvh::scene::MAX_TRIANGLE_IDS;
         if let Some(spec) = path.to_str() {
             for (prefix, form) in
@@ -179,6 +182,10 @@ impl Input {
             }
         }
         let options = mlbvh::scene::LoadOptions { max_triangles: cap.max, ..Default::default() };
+        if stream {
+            let s = mlbvh::scene::StreamedScene::open(path, &options).map_err(|e| cap.explain(e))?;
+            return Ok(Input::Streamed(s));
+        }
         Ok(Input::File(Scene::load_with(path, &options).map_err(|e| cap.explain(e))?))
     }
 
@@ -224,6 +231,7 @@ impl Input {
     pub fn source(&self) -> &dyn TriangleSource {
         match self {
             Input::File(s) => s,
+            Input::Streamed(s) => s,
             Input::Synthetic(s) => s,
             Input::Architecture(s) => s,
             Input::Copies(s, _) => s,
@@ -232,6 +240,7 @@ impl Input {
     pub fn dropped(&self) -> mlbvh::DropStats {
         match self {
             Input::File(s) => s.dropped(),
+            Input::Streamed(s) => s.dropped(),
             Input::Synthetic(_) | Input::Architecture(_) => Default::default(),
             Input::Copies(c, _) => c.dropped(),
         }
@@ -241,6 +250,7 @@ impl Input {
     pub fn files(&self) -> &[PathBuf] {
         match self {
             Input::File(s) | Input::Copies(_, s) => s.files(),
+            Input::Streamed(s) => s.files(),
             Input::Synthetic(_) | Input::Architecture(_) => &[],
         }
     }
