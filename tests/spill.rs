@@ -136,3 +136,34 @@ fn no_scratch_is_left_whatever_pass_fails_and_a_crashed_ones_goes() {
     assert_eq!(others(&d, &["out.mlbvh"]), Vec::<String>::new());
     std::fs::remove_dir_all(d).ok();
 }
+
+/// The scratch file in a folder of its own (`BuildOptions::scratch`): the
+/// same file, nothing left in either folder, a crashed build's scratch
+/// there removed by the next build of the output; a folder that does not
+/// exist is an error naming it, and no output is made.
+#[test]
+fn the_scratch_goes_in_the_folder_given() {
+    let scene = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
+    let (d, s) = (dir("out"), dir("scratch"));
+    let (a, b) = (d.join("memory.mlbvh"), d.join("spilled.mlbvh"));
+    build(&Device::cpu(4 << 20), &scene, None, &a).unwrap();
+    let stale = s.join(".spilled.mlbvh.mlbvh-tmp-4242424-0");
+    std::fs::write(&stale, b"").unwrap();
+    let options = BuildOptions { ram_budget: Some(1 << 16), scratch: Some(s.clone()), ..Default::default() };
+    let r = build_file(&Device::cpu(4 << 20), &scene, &options, &b, &NoProgress).unwrap();
+    assert!(r.spilled_bytes > 0);
+    assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "files differ");
+    assert!(!stale.exists(), "the stale scratch stays");
+    assert_eq!(others(&s, &[]), Vec::<String>::new());
+    assert_eq!(others(&d, &["memory.mlbvh", "spilled.mlbvh"]), Vec::<String>::new());
+    let missing = s.join("not-there");
+    let c = d.join("c.mlbvh");
+    let options =
+        BuildOptions { ram_budget: Some(1 << 16), scratch: Some(missing.clone()), ..Default::default() };
+    let e = build_file(&Device::cpu(4 << 20), &scene, &options, &c, &NoProgress).unwrap_err().to_string();
+    assert!(e.contains("not-there"), "{e}");
+    assert!(!c.exists());
+    assert_eq!(others(&d, &["memory.mlbvh", "spilled.mlbvh"]), Vec::<String>::new());
+    std::fs::remove_dir_all(d).ok();
+    std::fs::remove_dir_all(s).ok();
+}

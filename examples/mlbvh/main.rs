@@ -124,6 +124,9 @@ struct BuildArgs {
     /// passes rather than held (default: no bound, loaded whole).
     #[arg(long, value_parser = parse_size)]
     ram_budget: Option<u64>,
+    /// Folder for the scratch file of --ram-budget (default: the output's).
+    #[arg(long)]
+    scratch: Option<PathBuf>,
     #[arg(long)]
     json: bool,
 }
@@ -342,6 +345,7 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
         blocks: BlockOptions { cut: a.cut, ..Default::default() },
         top: a.top,
         ram_budget: a.ram_budget,
+        scratch: a.scratch.clone(),
     };
     let bar = Bar::new();
     let r = build_into(&device, &input, &options, &a.output, &bar)?;

@@ -16,7 +16,7 @@ use std::path::Path;
 use std::time::Instant;
 
 /// Options of [`build_file`].
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct BuildOptions {
     pub blocks: BlockOptions,
     pub sbvh: SbvhOptions,
@@ -31,6 +31,11 @@ pub struct BuildOptions {
     /// memory. The blocking's own arrays (about 40 bytes a triangle while
     /// it runs) are not bounded by it yet.
     pub ram_budget: Option<u64>,
+    /// The folder of the scratch file ([`BuildOptions::ram_budget`]), which
+    /// must exist; `None`: the output's folder. The scratch is named as a
+    /// temporary of the output's name there, so the next build of that
+    /// output with the same folder removes one a crash left.
+    pub scratch: Option<std::path::PathBuf>,
 }
 
 /// What a build did.
@@ -121,7 +126,10 @@ pub fn build_file(
     let nblocks = blocked.blocks().len();
     let in_memory = (blocked.ids.len() as u64).saturating_mul(distribute::RECORD_BYTES);
     let input = if options.ram_budget.is_some_and(|b| in_memory > b / 2) {
-        let scratch = crate::format::AtomicFile::create(out)?;
+        let scratch = match (&options.scratch, out.file_name()) {
+            (Some(dir), Some(name)) => crate::format::AtomicFile::create(dir.join(name))?,
+            _ => crate::format::AtomicFile::create(out)?,
+        };
         Input::Spilled(distribute::spill(&blocked, source, scratch)?)
     } else {
         let d = distribute::run(&blocked, source)?;
