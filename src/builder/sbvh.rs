@@ -1248,11 +1248,18 @@ pub fn gpu_bytes(n: u64, opt: &SbvhOptions) -> u64 {
 /// lengths), the counts' copy of [`GpuCtrl`] and the [`GpuParams`]
 /// uniform (16-byte rounded, as uniforms and control buffers are).
 fn loop_bytes(r: u64) -> u64 {
-    let sections = count_section(COUNT_SECTIONS, r) - count_section(1, r);
-    let scans = [2 * (r + 1), r + 1, 2 * (r + 1), sections].map(scan::scratch_bytes).iter().sum::<u64>();
+    let scans = scan_capacities(r).map(scan::scratch_bytes).iter().sum::<u64>();
     scans
         + (size_of::<GpuCtrl>() as u64).next_multiple_of(16)
         + (size_of::<GpuParams>() as u64).next_multiple_of(16)
+}
+
+/// The largest length of each scan of a level for `r` references, by
+/// `SCAN_*` slot (see `set_scan` in sbvh.wgsl): plan's 2 (t + 1) and
+/// mark's 2 (refs + 1) flags, the duplicates' t + 1 and the task counts'
+/// 3 (t + 1) words, with t ≤ r tasks.
+fn scan_capacities(r: u64) -> [u64; 4] {
+    [2 * (r + 1), r + 1, 2 * (r + 1), count_section(COUNT_SECTIONS, r) - count_section(1, r)]
 }
 
 /// The part of [`gpu_bytes`] that does not grow with the block: with the
@@ -1487,14 +1494,13 @@ pub fn build_gpu(ctx: &GpuContext, tris: &[Triangle], ids: &[u32], opt: &SbvhOpt
         spatial_allowed: ((n as u64) < r) as u32,
         area_scale: area.0,
     };
-    // Each scan over its section's largest length (see `set_scan` in
-    // sbvh.wgsl): plan's 2 (t + 1) and mark's 2 (refs + 1) flags, the
-    // duplicates' t + 1 and the task counts' 3 (t + 1) words, t ≤ r.
+    // Each scan over its section's largest length.
+    let cap = scan_capacities(r);
     let scans = [
-        scan::IndirectScan::new(ctx, &flags, 2 * (r + 1))?,
-        scan::IndirectScan::new(ctx, &tcount, r + 1)?,
-        scan::IndirectScan::new(ctx, &flags, 2 * (r + 1))?,
-        scan::IndirectScan::new(ctx, &tcount, count_section(COUNT_SECTIONS, r) - count_section(1, r))?,
+        scan::IndirectScan::new(ctx, &flags, cap[SCAN_PLAN])?,
+        scan::IndirectScan::new(ctx, &tcount, cap[SCAN_DUPS])?,
+        scan::IndirectScan::new(ctx, &flags, cap[SCAN_MARK])?,
+        scan::IndirectScan::new(ctx, &tcount, cap[SCAN_COUNTS])?,
     ];
     let mut c0 = GpuCtrl::zeroed();
     c0.params = bytemuck::cast(first);

@@ -262,10 +262,10 @@ impl GpuContext {
         Ok(GpuBuffer::new(buffer, charge))
     }
 
-    /// A storage buffer of `size` bytes that the GPU fills with the counts
-    /// of indirect dispatches ([`Self::dispatch_indirect`]) and with
-    /// parameters copied into uniforms ([`Self::copy`]), holding `data`
-    /// at its start; charged to the budget.
+    /// A buffer holding `data` that the workgroup counts of indirect
+    /// dispatches ([`Self::dispatch_indirect`]) and parameters to copy into
+    /// uniforms ([`Self::copy`]) are read from; the GPU refills it by copy.
+    /// Charged to the budget.
     pub(crate) fn control_buffer(&self, stage: &'static str, data: &[u8]) -> Result<GpuBuffer> {
         self.upload_with(
             stage,
@@ -289,7 +289,7 @@ impl GpuContext {
     /// A uniform buffer holding `params`.
     pub(crate) fn uniform<T: bytemuck::Pod>(&self, stage: &'static str, params: &T) -> Result<GpuBuffer> {
         // COPY_DST: a pass's parameters may be copied in from a buffer the
-        // GPU wrote (`control_buffer`).
+        // GPU wrote ([`Self::copy`]).
         self.upload_with(
             stage,
             bytemuck::bytes_of(params),
@@ -376,14 +376,24 @@ impl GpuContext {
         }
         let x = groups.min(self.max_workgroups);
         let y = groups.div_ceil(x);
+        Self::pass(encoder, pipeline, entry, bind).dispatch_workgroups(x, y, 1);
+        Ok(())
+    }
+
+    /// A compute pass of `entry` with its pipeline and bind group set.
+    fn pass<'e>(
+        encoder: &'e mut wgpu::CommandEncoder,
+        pipeline: &wgpu::ComputePipeline,
+        entry: Entry,
+        bind: &wgpu::BindGroup,
+    ) -> wgpu::ComputePass<'e> {
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some(entry.name),
             timestamp_writes: None,
         });
         pass.set_pipeline(pipeline);
         pass.set_bind_group(0, bind, &[]);
-        pass.dispatch_workgroups(x, y, 1);
-        Ok(())
+        pass
     }
 
     /// Records a dispatch of `entry` whose workgroup counts the GPU wrote:
@@ -400,13 +410,8 @@ impl GpuContext {
         offset: u64,
     ) -> Result<()> {
         let pipeline = kernel.pipeline(entry)?;
-        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some(entry.name),
-            timestamp_writes: None,
-        });
-        pass.set_pipeline(pipeline);
-        pass.set_bind_group(0, bind, &[]);
-        pass.dispatch_workgroups_indirect(&args.buffer, args.offset() + offset);
+        Self::pass(encoder, pipeline, entry, bind)
+            .dispatch_workgroups_indirect(&args.buffer, args.offset() + offset);
         Ok(())
     }
 
@@ -450,14 +455,17 @@ impl GpuContext {
     /// other threads submitted after it: two blocks building at once each
     /// wait for their own).
     pub(crate) fn run(&self, stage: &'static str, encoder: wgpu::CommandEncoder) -> Result<()> {
-        let index = self.scoped(stage, || self.queue.submit([encoder.finish()]))?;
+        let index = self.submit(stage, encoder)?;
         self.wait_for(stage, Some(index))
     }
 
     /// Submits `encoder` without waiting; [`Self::wait`] waits for it.
-    pub(crate) fn submit(&self, stage: &'static str, encoder: wgpu::CommandEncoder) -> Result<()> {
-        self.scoped(stage, || self.queue.submit([encoder.finish()]))?;
-        Ok(())
+    pub(crate) fn submit(
+        &self,
+        stage: &'static str,
+        encoder: wgpu::CommandEncoder,
+    ) -> Result<wgpu::SubmissionIndex> {
+        self.scoped(stage, || self.queue.submit([encoder.finish()]))
     }
 
     /// Waits until the GPU has finished everything submitted.
@@ -522,7 +530,7 @@ impl GpuContext {
             let n4 = n.next_multiple_of(4);
             let mut enc = self.encoder();
             enc.copy_buffer_to_buffer(&src.buffer, src.offset() + offset + done, &staging.buffer, 0, n4);
-            let index = self.scoped(stage, || self.queue.submit([enc.finish()]))?;
+            let index = self.submit(stage, enc)?;
             self.wait_for(stage, Some(index.clone()))?;
             let slice = staging.buffer.slice(..n4);
             let status: Arc<Mutex<Option<std::result::Result<(), wgpu::BufferAsyncError>>>> = Arc::default();

@@ -158,15 +158,17 @@ impl IndirectScan {
     ) -> Result<()> {
         let k = ctx.kernel(shaders::SCAN)?;
         let slot = |l: usize| slots + bytes_of::<u32>(SLOT_WORDS * l as u64);
+        // A slot: the level's Params, then its workgroup counts.
+        let params = size_of::<Params>() as u64;
         for (l, level) in self.levels.iter().enumerate() {
-            ctx.copy(enc, ctrl, slot(l), &level.params, 0, size_of::<Params>() as u64);
+            ctx.copy(enc, ctrl, slot(l), &level.params, 0, params);
         }
         let last = self.levels.len() - 1;
         for (l, level) in self.levels[..last].iter().enumerate() {
-            ctx.dispatch_indirect(enc, &k, scan::REDUCE, &level.bind, ctrl, slot(l) + 16)?;
+            ctx.dispatch_indirect(enc, &k, scan::REDUCE, &level.bind, ctrl, slot(l) + params)?;
         }
         for (l, level) in self.levels.iter().enumerate().rev() {
-            ctx.dispatch_indirect(enc, &k, scan::SCAN_BLOCKS, &level.bind, ctrl, slot(l) + 16)?;
+            ctx.dispatch_indirect(enc, &k, scan::SCAN_BLOCKS, &level.bind, ctrl, slot(l) + params)?;
         }
         Ok(())
     }
