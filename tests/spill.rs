@@ -1,7 +1,9 @@
-//! A RAM budget for the build's blocks (`BuildOptions::ram_budget`): past
-//! half of it the blocks' triangles go to a scratch file beside the output
-//! and come back a block at a time. The file is the in-memory build's,
-//! byte for byte, on both backends; no scratch is left behind, whether the
+//! A RAM budget for the build (`BuildOptions::ram_budget`): past half of
+//! it the blocks' triangles go to a scratch file beside the output and
+//! come back a block at a time, and on the CPU the blocking itself streams
+//! through sorted runs on disk (`builder::external`). The file is the
+//! in-memory build's, byte for byte, on both backends and for a scene cut
+//! in units of several triangles; no scratch is left behind, whether the
 //! build succeeds or fails at any pass, and a crashed build's scratch is
 //! removed by the next build of the same output.
 
@@ -63,6 +65,51 @@ fn spilled_blocks_build_the_in_memory_file_on_both_backends() {
     std::fs::remove_dir_all(d).ok();
 }
 
+/// 100 copies of the small dragon side by side: 1.27M triangles, over
+/// one chunk and over [`mlbvh::builder::cut::MAX_UNITS`], so the cut
+/// works on units of two triangles.
+fn hundred_dragons() -> Scene {
+    let tris = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
+    let mut b = mlbvh::SceneBuilder::new();
+    for k in 0..100 {
+        tris.for_each_chunk(&mut |c| {
+            for t in c.triangles {
+                let o = glam::Vec3::new(k as f32 * 0.3, 0.0, 0.0);
+                b.push(t.vertex(0) + o, t.vertex(1) + o, t.vertex(2) + o)?;
+            }
+            Ok(())
+        })
+        .unwrap();
+    }
+    let scene = b.finish().unwrap();
+    assert!(scene.len() > 1 << 20);
+    assert_eq!(mlbvh::builder::cut::unit_len(scene.len()), 2);
+    scene
+}
+
+/// The CPU's streamed blocking: sorted runs spilled and merged twice, the
+/// cut on units of two triangles gathered from the first merge, and each
+/// block's triangles from the second. The same file as in memory.
+#[test]
+fn streamed_blocking_builds_the_in_memory_file() {
+    let scene = hundred_dragons();
+    let d = dir("streamed");
+    let (a, b) = (d.join("memory.mlbvh"), d.join("streamed.mlbvh"));
+    let device = Device::cpu(16 << 20);
+    let m = build(&device, &scene, None, &a).unwrap();
+    assert_eq!((m.sort_runs, m.run_bytes, m.spilled_bytes), (1, 0, 0));
+    let s = build(&device, &scene, Some(8 << 20), &b).unwrap();
+    // 4 MiB runs of 48-byte records.
+    let runs = scene.len().div_ceil((4 << 20) / 48);
+    assert_eq!(s.sort_runs as u64, runs);
+    assert_eq!(s.run_bytes, 48 * scene.len());
+    assert_eq!(s.spilled_bytes, 40 * scene.len());
+    assert_eq!((s.blocks, s.references), (m.blocks, m.references));
+    assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "files differ");
+    assert_eq!(others(&d, &["memory.mlbvh", "streamed.mlbvh"]), Vec::<String>::new());
+    std::fs::remove_dir_all(d).ok();
+}
+
 /// A scene that fails on pass `fail` (1 = the first `for_each_chunk`).
 struct Failing<'a> {
     scene: &'a Scene,
@@ -94,21 +141,7 @@ impl TriangleSource for Failing<'_> {
 
 #[test]
 fn no_scratch_is_left_whatever_pass_fails_and_a_crashed_ones_goes() {
-    let tris = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
-    // Several chunks, so that a pass fails half way.
-    let mut b = mlbvh::SceneBuilder::new();
-    for k in 0..100 {
-        tris.for_each_chunk(&mut |c| {
-            for t in c.triangles {
-                let o = glam::Vec3::new(k as f32 * 0.3, 0.0, 0.0);
-                b.push(t.vertex(0) + o, t.vertex(1) + o, t.vertex(2) + o)?;
-            }
-            Ok(())
-        })
-        .unwrap();
-    }
-    let scene = b.finish().unwrap();
-    assert!(scene.len() > 1 << 20);
+    let scene = hundred_dragons();
     let d = dir("fail");
     let out = d.join("out.mlbvh");
     let mut passes = 0;
@@ -124,8 +157,8 @@ fn no_scratch_is_left_whatever_pass_fails_and_a_crashed_ones_goes() {
         }
         assert_eq!(others(&d, &[]), Vec::<String>::new(), "after a failure in pass {fail}");
     }
-    // bounds, Morton codes, the SAH cut, the spill.
-    assert_eq!(passes, 4);
+    // Bounds and the sorted runs; the rest reads the runs.
+    assert_eq!(passes, 2);
     assert_eq!(others(&d, &["out.mlbvh"]), Vec::<String>::new());
     // A killed build's scratch (unlocked, of this output's temporaries'
     // name) goes with the next build of the output.

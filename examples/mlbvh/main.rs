@@ -60,6 +60,20 @@ enum Command {
     /// Check every checksum and every field of a .mlbvh file against the
     /// others (docs/FORMAT.md lists the checks).
     Verify(VerifyArgs),
+    /// Write copies:K[:SEED]:PATH (K copies of a scan under random rigid
+    /// transforms) as one binary PLY scene file, holding only the scan:
+    /// the input of a scale test past RAM. Building the file gives the
+    /// same .mlbvh as building the copies: spec.
+    Generate(GenerateArgs),
+}
+
+#[derive(Args)]
+struct GenerateArgs {
+    /// copies:K[:SEED]:PATH
+    scene: String,
+    /// The PLY file to write.
+    #[arg(short, long)]
+    output: PathBuf,
 }
 
 #[derive(Args)]
@@ -117,11 +131,12 @@ struct BuildArgs {
     /// memory holds through a build, at 128 bytes a triangle).
     #[arg(long, value_parser = parse_max_triangles)]
     max_triangles: Option<u64>,
-    /// Host memory for the blocks' triangles between the blocking and
-    /// their trees, e.g. 4GiB: past half of it they are spilled to a
-    /// scratch file beside the output, removed when the build ends; a
-    /// scene file is then streamed, parsed again on each of the build's
-    /// passes rather than held (default: no bound, loaded whole).
+    /// Host memory for the build, e.g. 4GiB: the scene file is streamed
+    /// (parsed again on each pass rather than held), and where the build
+    /// would pass half of it, the CPU backend sorts in runs spilled to
+    /// scratch and the blocks' triangles are spilled too (scratch beside
+    /// the output, removed when the build ends) (default: no bound, the
+    /// scene loaded whole).
     #[arg(long, value_parser = parse_size)]
     ram_budget: Option<u64>,
     /// Folder for the scratch file of --ram-budget (default: the output's).
@@ -208,7 +223,41 @@ fn run(cli: Cli) -> mlbvh::Result<()> {
             render::render(a)?.print(json)
         }
         Command::Verify(a) => verify(&a.file)?.print(a.json),
+        Command::Generate(a) => generate(a)?,
     }
+    Ok(())
+}
+
+fn generate(a: GenerateArgs) -> mlbvh::Result<()> {
+    use mlbvh::TriangleSource;
+    let not_copies = || mlbvh::Error::InvalidOption {
+        name: "scene",
+        what: format!("{}: generate writes copies:K[:SEED]:PATH", a.scene),
+    };
+    if !a.scene.starts_with("copies:") {
+        return Err(not_copies());
+    }
+    let Input::Copies(copies, base) = Input::load(Path::new(&a.scene), Cap::new(None), false)? else {
+        return Err(not_copies());
+    };
+    refuse_input(&a.output, "-o", base.files())?;
+    let t = Instant::now();
+    let file = mlbvh::format::AtomicFile::create(&a.output)?;
+    notice_removed(file.removed_stale());
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    let bar = Bar::new();
+    let io_err = |e| mlbvh::Error::Io { path: a.output.clone(), source: e };
+    let bytes = copies.write_ply(&mut out, &bar).map_err(io_err)?;
+    bar.clear();
+    out.into_inner().map_err(|e| io_err(e.into_error()))?.commit()?;
+    println!(
+        "{}: {} triangles ({} copies), {} bytes in {:.1} s",
+        a.output.display(),
+        copies.input_triangles(),
+        copies.copies(),
+        bytes,
+        t.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 
@@ -364,6 +413,8 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
         peak_gpu_bytes: r.peak_gpu_bytes,
         budget_bytes: device.budget(),
         spilled_bytes: r.spilled_bytes,
+        sort_runs: r.sort_runs,
+        run_bytes: r.run_bytes,
         backend: device.name(),
         adapter: device.adapter(),
         seconds: report::BuildSeconds {

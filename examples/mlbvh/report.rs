@@ -121,6 +121,10 @@ pub struct Build {
     pub budget_bytes: u64,
     /// The blocks' triangles spilled to scratch (`--ram-budget`), 0 if none.
     pub spilled_bytes: u64,
+    /// Sorted runs of the streamed blocking (1: sorted in memory), and
+    /// their bytes on scratch (0 when not spilled).
+    pub sort_runs: u32,
+    pub run_bytes: u64,
     pub backend: &'static str,
     pub adapter: String,
     pub seconds: BuildSeconds,
@@ -175,6 +179,10 @@ impl Report for Build {
             s.total - s.load
         ) + &if self.spilled_bytes > 0 {
             format!("\n{} of triangles spilled to scratch and read back", mib(self.spilled_bytes))
+        } else {
+            String::new()
+        } + &if self.run_bytes > 0 {
+            format!("\nsorted in {} runs on scratch ({})", self.sort_runs, mib(self.run_bytes))
         } else {
             String::new()
         }

@@ -16,16 +16,22 @@
 //! | architecture, 1M | 64 MiB | 0.939× (13) | 0.937× (17) |
 //! | architecture, 1M | 4 MiB | 1.012× (209) | 0.940× (187) |
 //!
-//! The split is object binning over triangle centroids (32 bins an axis,
-//! the usual SAH cost of box half areas times counts; a range of more
-//! than 2^17 triangles is binned on an evenly strided sample of about
-//! 2^17, then partitioned whole); a range whose
-//! centroids all coincide is halved by count. Every block holds at most
-//! the capacity, so the budget guarantees of [`super::blocks`] hold. It is
-//! deterministic (exact min/max merges, a stable partition), so both
-//! backends, which reach it with the same sorted ids, give the same
-//! blocks. It reads each triangle's box once more from the source and
-//! holds 28 bytes a triangle while it runs.
+//! The split is object binning over the centroids of units (32 bins an
+//! axis, the usual SAH cost of box half areas times triangle counts; a
+//! range of more than 2^17 units is binned on an evenly strided sample of
+//! about 2^17, then partitioned whole); a range whose centroids all
+//! coincide is halved. A unit is one triangle up to [`MAX_UNITS`]
+//! triangles, and beyond that [`unit_len`] consecutive triangles of the
+//! Morton order (a compact run: 96 triangles at 100M), so the cut holds
+//! at most 44 MiB (a box, a centroid and two indices a unit) whatever the
+//! scene size, and a build that streams the sorted triangles from disk
+//! ([`super::external`]) cuts the same blocks as one in memory. Every
+//! block holds at most the capacity, so the budget guarantees of
+//! [`super::blocks`] hold. It is deterministic (exact min/max merges, a
+//! stable partition), so both backends, which reach it with the same
+//! sorted ids, give the same blocks. In memory it reads each triangle's
+//! box once more from the source, by id (24 bytes a triangle while it
+//! runs).
 
 use super::blocks::Block;
 use crate::bvh::Aabb;
@@ -56,7 +62,7 @@ const SAMPLE: usize = 1 << 17;
 #[derive(Clone)]
 struct Bins {
     b: [[Aabb; BINS]; 3],
-    n: [[u32; BINS]; 3],
+    n: [[u64; BINS]; 3],
 }
 
 impl Bins {
@@ -80,25 +86,64 @@ fn bin_of(c: f32, lo: f32, scale: f32) -> usize {
     super::sbvh::object_bin(c, lo, scale, BINS - 1)
 }
 
+/// Most units the cut splits. A scene of more triangles is cut in units
+/// of [`unit_len`] consecutive triangles of the Morton order, so the
+/// cut's own arrays stay within 44 bytes a unit (44 MiB) whatever the
+/// scene size, and a RAM-bounded build ([`super::external`]), which
+/// gathers the units' boxes from a stream, cuts the same blocks as one in
+/// memory.
+pub const MAX_UNITS: u64 = 1 << 20;
+
+/// Triangles of one unit of the cut for `n` triangles (the last unit may
+/// hold fewer): 1 up to [`MAX_UNITS`] triangles.
+pub fn unit_len(n: u64) -> u64 {
+    n.div_ceil(MAX_UNITS).max(1)
+}
+
+/// The cut's input: the box of each unit of `k` consecutive sorted
+/// triangles (the last holds the rest of the `n`).
+#[derive(Clone, Debug)]
+pub struct Units {
+    pub boxes: Vec<Aabb>,
+    pub k: u64,
+    pub n: u64,
+}
+
+impl Units {
+    /// Triangles of unit `u`.
+    fn count(&self, u: u32) -> u64 {
+        let start = u as u64 * self.k;
+        self.k.min(self.n - start)
+    }
+}
+
+/// The cut's output: the units in their new order, and the blocks as
+/// ranges of the triangles in that order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct UnitCut {
+    pub perm: Vec<u32>,
+    pub blocks: Vec<Block>,
+}
+
 /// Cuts `ids` (and `keys`, kept beside them) into blocks of at most `cap`
 /// triangles by the SAH, reading the triangles' boxes from `source`;
 /// reorders both so that each block is a range, and returns the blocks in
 /// order.
-pub fn sah(source: &dyn TriangleSource, ids: &mut [u32], keys: &mut [u64], cap: u64) -> Result<Vec<Block>> {
+pub fn sah(
+    source: &dyn TriangleSource,
+    ids: &mut Vec<u32>,
+    keys: &mut Vec<u64>,
+    cap: u64,
+) -> Result<Vec<Block>> {
     let n = ids.len();
-    let cap = cap.max(1) as usize;
-    if n <= cap {
+    if n as u64 <= cap.max(1) {
         return Ok(vec![Block { start: 0, len: n as u64 }]);
     }
-    // Boxes by id, then by position.
+    // Boxes by id, then by unit.
     let max_id = ids.iter().copied().max().unwrap_or(0) as usize;
     let mut by_id = vec![Aabb::EMPTY; max_id + 1];
     source.for_each_chunk(&mut |c| {
-        let b: Vec<Aabb> = c
-            .triangles
-            .par_iter()
-            .map(|t| Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)]))
-            .collect();
+        let b: Vec<Aabb> = c.triangles.par_iter().map(triangle_box).collect();
         for (b, &id) in b.into_iter().zip(c.ids) {
             if let Some(slot) = by_id.get_mut(id as usize) {
                 *slot = b;
@@ -106,54 +151,93 @@ pub fn sah(source: &dyn TriangleSource, ids: &mut [u32], keys: &mut [u64], cap: 
         }
         Ok(())
     })?;
-    let boxes: Vec<Aabb> = ids.par_iter().map(|&id| by_id[id as usize]).collect();
+    let k = unit_len(n as u64);
+    let boxes: Vec<Aabb> = ids
+        .par_chunks(k as usize)
+        .map(|u| u.iter().fold(Aabb::EMPTY, |a, &id| a.union(by_id[id as usize])))
+        .collect();
     drop(by_id);
+    let cut = sah_units(&Units { boxes, k, n: n as u64 }, cap);
+    // Each unit's triangles, in the units' new order.
+    let mut new_ids = Vec::with_capacity(n);
+    let mut new_keys = Vec::with_capacity(n);
+    for &u in &cut.perm {
+        let r = (u as usize * k as usize)..((u as usize + 1) * k as usize).min(n);
+        new_ids.extend_from_slice(&ids[r.clone()]);
+        new_keys.extend_from_slice(&keys[r]);
+    }
+    (*ids, *keys) = (new_ids, new_keys);
+    Ok(cut.blocks)
+}
+
+/// A triangle's box, as the cut bins it.
+pub(crate) fn triangle_box(t: &crate::scene::Triangle) -> Aabb {
+    Aabb::of_points(&[t.vertex(0), t.vertex(1), t.vertex(2)])
+}
+
+/// Cuts `units` into blocks of at most `cap` triangles by the SAH (a unit
+/// of more than `cap` triangles is cut by count), depth first, left
+/// before right, so the blocks come out in order.
+pub fn sah_units(units: &Units, cap: u64) -> UnitCut {
+    let cap = cap.max(1);
+    let u = units.boxes.len();
+    let boxes = &units.boxes[..];
     let cent: Vec<Vec3> = boxes.par_iter().map(|b| b.centroid()).collect();
-    let mut perm: Vec<u32> = (0..n as u32).collect();
-    let mut scratch = vec![0u32; n];
-    let mut blocks = Vec::with_capacity(n.div_ceil(cap) * 2);
+    let mut perm: Vec<u32> = (0..u as u32).collect();
+    let mut scratch = vec![0u32; u];
+    let mut blocks = Vec::with_capacity((units.n.div_ceil(cap) * 2) as usize);
+    let mut start = 0u64;
+    let mut emit = |len: u64| {
+        blocks.push(Block { start, len });
+        start += len;
+    };
     let all = cent.par_iter().fold(|| Aabb::EMPTY, |a, &c| a.grow(c)).reduce(|| Aabb::EMPTY, Aabb::union);
-    // Depth first, left before right, so blocks come out in order.
-    let mut stack = vec![(0usize, n, all)];
-    while let Some((s, e, cb)) = stack.pop() {
-        if e - s <= cap {
-            blocks.push(Block { start: s as u64, len: (e - s) as u64 });
+    let count = |i: u32| units.count(i);
+    let mut stack = vec![(0usize, u, all, units.n)];
+    while let Some((s, e, cb, tris)) = stack.pop() {
+        if tris <= cap {
+            emit(tris);
             continue;
         }
-        match split(&mut perm[s..e], cb, &cent, &boxes, &mut scratch[s..e]) {
-            Some((m, cl, cr)) => {
-                stack.push((s + m, e, cr));
-                stack.push((s, s + m, cl));
+        if e - s == 1 {
+            // One unit over the capacity: cut by count, in order.
+            let mut left = tris;
+            while left > 0 {
+                emit(left.min(cap));
+                left -= left.min(cap);
             }
-            // Equal centroids: halved by count, in order.
+            continue;
+        }
+        match split(&mut perm[s..e], cb, &cent, boxes, &count, &mut scratch[s..e]) {
+            Some((m, cl, cr, lt)) => {
+                stack.push((s + m, e, cr, tris - lt));
+                stack.push((s, s + m, cl, lt));
+            }
+            // Equal centroids: halved by units, in order.
             None => {
                 let m = (s + e) / 2;
-                stack.push((m, e, cb));
-                stack.push((s, m, cb));
+                let lt: u64 = perm[s..m].iter().map(|&i| count(i)).sum();
+                stack.push((m, e, cb, tris - lt));
+                stack.push((s, m, cb, lt));
             }
         }
     }
-    let old_ids = ids.to_vec();
-    let old_keys = keys.to_vec();
-    ids.par_iter_mut().zip(keys.par_iter_mut()).zip(&perm).for_each(|((id, key), &p)| {
-        *id = old_ids[p as usize];
-        *key = old_keys[p as usize];
-    });
-    Ok(blocks)
+    UnitCut { perm, blocks }
 }
 
-/// The best SAH split of the positions `p` (centroid bounds `cb`,
-/// centroids `cent`, boxes `boxes`): partitions `p` stably in place
-/// (through `scratch`) and returns the left side's length and both sides'
-/// centroid bounds; `None` (and `p` untouched) when every centroid
-/// coincides.
+/// The best SAH split of the units `p` (centroid bounds `cb`, centroids
+/// `cent`, boxes `boxes`, triangles `count`): partitions `p` stably in
+/// place (through `scratch`) and returns the left side's length in units,
+/// both sides' centroid bounds and the left side's triangles; `None` (and
+/// `p` untouched) when every centroid coincides.
 fn split(
     p: &mut [u32],
     cb: Aabb,
     cent: &[Vec3],
     boxes: &[Aabb],
+    count: &(dyn Fn(u32) -> u64 + Sync),
     scratch: &mut [u32],
-) -> Option<(usize, Aabb, Aabb)> {
+) -> Option<(usize, Aabb, Aabb, u64)> {
     let ext = cb.max - cb.min;
     let live: [bool; 3] = std::array::from_fn(|a| ext[a] > 0.0);
     if !live.iter().any(|&l| l) {
@@ -168,7 +252,7 @@ fn split(
                 if live[a] {
                     let k = bin_of(x[a], cb.min[a], scale[a]);
                     b.b[a][k] = b.b[a][k].union(bx);
-                    b.n[a][k] += 1;
+                    b.n[a][k] += count(i);
                 }
             }
         }
@@ -188,14 +272,14 @@ fn split(
     };
     let mut best: Option<(f32, usize, usize)> = None;
     for a in (0..3).filter(|&a| live[a]) {
-        let mut right = [(Aabb::EMPTY, 0u32); BINS];
-        let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
+        let mut right = [(Aabb::EMPTY, 0u64); BINS];
+        let (mut acc, mut cnt) = (Aabb::EMPTY, 0u64);
         for k in (0..BINS).rev() {
             acc = acc.union(bins.b[a][k]);
             cnt += bins.n[a][k];
             right[k] = (acc, cnt);
         }
-        let (mut acc, mut cnt) = (Aabb::EMPTY, 0u32);
+        let (mut acc, mut cnt) = (Aabb::EMPTY, 0u64);
         for k in 0..BINS - 1 {
             acc = acc.union(bins.b[a][k]);
             cnt += bins.n[a][k];
@@ -225,15 +309,16 @@ fn split(
         (lrest, rrest) = (lt, rt);
         outs.push((*c, lo, ro));
     }
-    let (cl, cr) = outs
+    let (cl, cr, lt) = outs
         .into_par_iter()
         .map(|(c, lo, ro)| {
-            let (mut li, mut ri) = (0, 0);
+            let (mut li, mut ri, mut lt) = (0, 0, 0u64);
             let (mut bl, mut br) = (Aabb::EMPTY, Aabb::EMPTY);
             for &i in c {
                 if left(i) {
                     lo[li] = i;
                     li += 1;
+                    lt += count(i);
                     bl = bl.grow(cent[i as usize]);
                 } else {
                     ro[ri] = i;
@@ -241,11 +326,11 @@ fn split(
                     br = br.grow(cent[i as usize]);
                 }
             }
-            (bl, br)
+            (bl, br, lt)
         })
-        .reduce(|| (Aabb::EMPTY, Aabb::EMPTY), |x, y| (x.0.union(y.0), x.1.union(y.1)));
+        .reduce(|| (Aabb::EMPTY, Aabb::EMPTY, 0), |x, y| (x.0.union(y.0), x.1.union(y.1), x.2 + y.2));
     p.copy_from_slice(scratch);
-    Some((l_total, cl, cr))
+    Some((l_total, cl, cr, lt))
 }
 
 #[cfg(test)]

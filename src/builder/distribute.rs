@@ -80,6 +80,9 @@ pub struct Spilled {
     lens: Vec<u64>,
     /// The largest triangle id in any block.
     pub max_id: u32,
+    /// The records were written in another order than by id, and are
+    /// sorted by id when read.
+    sort_on_read: bool,
 }
 
 impl Spilled {
@@ -96,6 +99,10 @@ impl Spilled {
         f.seek(SeekFrom::Start(start * RECORD_BYTES))
             .and_then(|_| f.read_exact(bytemuck::cast_slice_mut(&mut records)))
             .map_err(|e| Error::io(&path, e))?;
+        drop(f);
+        if self.sort_on_read {
+            records.sort_unstable_by_key(|r| r.id);
+        }
         Ok(records.iter().map(|r| (Triangle { v: r.v }, r.id)).unzip())
     }
 }
@@ -107,50 +114,94 @@ impl Spilled {
 pub fn spill(blocked: &Blocked, source: &dyn TriangleSource, scratch: AtomicFile) -> Result<Spilled> {
     let (block_of, max_id) = block_of(blocked);
     let lens: Vec<u64> = blocked.blocks().iter().map(|b| b.len).collect();
-    let starts: Vec<u64> = lens
-        .iter()
-        .scan(0u64, |acc, &l| {
-            let s = *acc;
-            *acc += l;
-            Some(s)
-        })
-        .collect();
-    let per_block = (SPILL_BUFFER_BYTES / RECORD_BYTES / lens.len().max(1) as u64) as usize;
-    let cap = per_block.max(MIN_BUFFER_RECORDS);
-    let mut buffers: Vec<Vec<Record>> =
-        lens.iter().map(|&l| Vec::with_capacity(cap.min(l as usize))).collect();
-    let mut written = vec![0u64; lens.len()];
-    let mut file = scratch;
-    let path = file.temp_path().to_path_buf();
-    let mut flush = |file: &mut AtomicFile, b: usize, buf: &mut Vec<Record>| -> Result<()> {
-        file.seek(SeekFrom::Start((starts[b] + written[b]) * RECORD_BYTES))
-            .and_then(|_| file.write_all(bytemuck::cast_slice(buf)))
-            .map_err(|e| Error::io(&path, e))?;
-        written[b] += buf.len() as u64;
-        buf.clear();
-        Ok(())
-    };
+    let mut w = SpillWriter::new(scratch, lens);
     source.for_each_chunk(&mut |c| {
         for (t, &id) in c.triangles.iter().zip(c.ids) {
-            let b = block_of[id as usize] as usize;
-            buffers[b].push(Record { v: t.v, id });
-            if buffers[b].len() == buffers[b].capacity() {
-                flush(&mut file, b, &mut buffers[b])?;
-            }
+            w.push(block_of[id as usize] as usize, t, id)?;
         }
         Ok(())
     })?;
-    for (b, buf) in buffers.iter_mut().enumerate() {
-        if !buf.is_empty() {
-            flush(&mut file, b, buf)?;
+    w.finish(max_id, false)
+}
+
+/// Writes each block's records to its range of a scratch file, through a
+/// small buffer a block; a block's records arrive in their order.
+pub(crate) struct SpillWriter {
+    file: AtomicFile,
+    path: std::path::PathBuf,
+    starts: Vec<u64>,
+    lens: Vec<u64>,
+    buffers: Vec<Vec<Record>>,
+    written: Vec<u64>,
+}
+
+impl SpillWriter {
+    /// A writer of blocks of `lens` records, in order, into `scratch`.
+    pub(crate) fn new(scratch: AtomicFile, lens: Vec<u64>) -> SpillWriter {
+        let starts: Vec<u64> = lens
+            .iter()
+            .scan(0u64, |acc, &l| {
+                let s = *acc;
+                *acc += l;
+                Some(s)
+            })
+            .collect();
+        let per_block = (SPILL_BUFFER_BYTES / RECORD_BYTES / lens.len().max(1) as u64) as usize;
+        let cap = per_block.max(MIN_BUFFER_RECORDS);
+        let buffers = lens.iter().map(|&l| Vec::with_capacity(cap.min(l as usize))).collect();
+        let path = scratch.temp_path().to_path_buf();
+        SpillWriter { written: vec![0; lens.len()], file: scratch, path, starts, lens, buffers }
+    }
+
+    /// Appends triangle `t` (id `id`) to block `b`.
+    pub(crate) fn push(&mut self, b: usize, t: &Triangle, id: u32) -> Result<()> {
+        let buf = &mut self.buffers[b];
+        if self.written[b] + buf.len() as u64 >= self.lens[b] {
+            return Err(Error::Internal {
+                stage: "distribute",
+                what: format!("block {b} was given more than its {} triangles", self.lens[b]),
+            });
         }
+        buf.push(Record { v: t.v, id });
+        if buf.len() == buf.capacity() {
+            self.flush(b)?;
+        }
+        Ok(())
     }
-    file.flush().map_err(|e| Error::io(&path, e))?;
-    if written != lens {
-        return Err(Error::Internal {
-            stage: "distribute",
-            what: "the source gave other triangles than it was blocked with".into(),
-        });
+
+    fn flush(&mut self, b: usize) -> Result<()> {
+        let buf = &mut self.buffers[b];
+        self.file
+            .seek(SeekFrom::Start((self.starts[b] + self.written[b]) * RECORD_BYTES))
+            .and_then(|_| self.file.write_all(bytemuck::cast_slice(buf)))
+            .map_err(|e| Error::io(&self.path, e))?;
+        self.written[b] += buf.len() as u64;
+        buf.clear();
+        Ok(())
     }
-    Ok(Spilled { file: Mutex::new(file), starts, lens, max_id })
+
+    /// Writes what is buffered; every block must be full. `sort_on_read`:
+    /// the blocks' records came in another order than by id, and are to
+    /// be read back in id order (the order [`run`] gives).
+    pub(crate) fn finish(mut self, max_id: u32, sort_on_read: bool) -> Result<Spilled> {
+        for b in 0..self.buffers.len() {
+            if !self.buffers[b].is_empty() {
+                self.flush(b)?;
+            }
+        }
+        self.file.flush().map_err(|e| Error::io(&self.path, e))?;
+        if self.written != self.lens {
+            return Err(Error::Internal {
+                stage: "distribute",
+                what: "the source gave other triangles than it was blocked with".into(),
+            });
+        }
+        Ok(Spilled {
+            file: Mutex::new(self.file),
+            starts: self.starts,
+            lens: self.lens,
+            max_id,
+            sort_on_read,
+        })
+    }
 }

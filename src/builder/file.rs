@@ -5,7 +5,7 @@
 //! atomic commit.
 
 use super::sbvh::{self, SbvhOptions};
-use super::{BlockOptions, block_scene_with, distribute, top};
+use super::{BlockOptions, block_scene_with, distribute, external, top};
 use crate::bvh::{self, Aabb};
 use crate::device::Device;
 use crate::error::{Error, Result};
@@ -22,14 +22,19 @@ pub struct BuildOptions {
     pub sbvh: SbvhOptions,
     /// How the top level over the blocks is built.
     pub top: top::TopMethod,
-    /// Host memory for the blocks' triangles between the blocking and
-    /// their SBVHs: where they would take more than half of it (40 bytes
-    /// a triangle), they are spilled to a scratch file beside the output
-    /// (a hidden temporary of its name, removed when the build ends,
-    /// however it ends, and by the next build of the same output after a
-    /// crash) and read back a block at a time. `None`: no bound, in
-    /// memory. The blocking's own arrays (about 40 bytes a triangle while
-    /// it runs) are not bounded by it yet.
+    /// Host memory for the build, beside a fixed overhead (see
+    /// [`external`]): `None`, no bound, everything in memory. Under a
+    /// budget the CPU backend blocks in memory only where that takes at
+    /// most half of it ([`IN_MEMORY_BLOCKING_BYTES`] a triangle), and
+    /// otherwise streams the blocking through scratch files
+    /// ([`external`]: sorted runs, then each block's triangles), with the
+    /// same blocks and the same file. The GPU backend (and
+    /// `Cut::Morton`) keeps the blocking's keys and ids in memory (12
+    /// bytes a triangle) and bounds only the blocks' triangles (40 bytes
+    /// each), spilled past half the budget. Scratch files go beside the
+    /// output (hidden temporaries of its name, removed when the build
+    /// ends, however it ends, and by the next build of the same output
+    /// after a crash) or to [`BuildOptions::scratch`].
     pub ram_budget: Option<u64>,
     /// The folder of the scratch file ([`BuildOptions::ram_budget`]), which
     /// must exist; `None`: the output's folder. The scratch is named as a
@@ -53,6 +58,11 @@ pub struct BuildReport {
     /// Bytes of the blocks' triangles spilled to scratch
     /// ([`BuildOptions::ram_budget`]); 0 when they stayed in memory.
     pub spilled_bytes: u64,
+    /// Sorted runs of the RAM-bounded blocking ([`super::external`]): 1
+    /// when the sort ran in memory.
+    pub sort_runs: u32,
+    /// Bytes of the sorted runs spilled to scratch (0 when they were not).
+    pub run_bytes: u64,
     /// Blocks built at once: a worker per core on the CPU backend; on the
     /// GPU two when the budget holds two blocks' working sets, else one.
     pub workers: u32,
@@ -77,6 +87,20 @@ pub struct BuildSeconds {
     pub write: f64,
     pub build_write: f64,
     pub total: f64,
+}
+
+/// Bytes a triangle takes in the in-memory blocking at its peak: keys and
+/// ids (12), the radix sort's second copy (12), the cut's boxes by id
+/// (24) and the reordered keys and ids (12), rounded up.
+pub const IN_MEMORY_BLOCKING_BYTES: u64 = 64;
+
+/// Whether the build streams its blocking ([`external`]): the CPU backend,
+/// the SAH cut, and a RAM budget that the in-memory blocking of `n`
+/// triangles would take more than half of.
+fn external_applies(device: &Device, options: &BuildOptions, n: u64) -> bool {
+    matches!(device, Device::Cpu { .. })
+        && options.blocks.cut == super::cut::Cut::Sah
+        && options.ram_budget.is_some_and(|b| n.saturating_mul(IN_MEMORY_BLOCKING_BYTES) > b / 2)
 }
 
 /// Builds `source` into the `.mlbvh` file `out`.
@@ -112,31 +136,39 @@ pub fn build_file(
     }
     // Open the output first: an unwritable path fails before any work.
     let mut writer = Writer::create(out)?;
-    let blocked = block_scene_with(device, source, &options.blocks, progress)?;
-    writer.reserve(blocked.blocks().len() as u32)?;
-    let mut s = BuildSeconds {
-        bounds: blocked.seconds.bounds,
-        morton: blocked.seconds.morton,
-        sort: blocked.seconds.sort,
-        blocking: blocked.seconds.blocking,
-        ..Default::default()
+    let scratch = match (&options.scratch, out.file_name()) {
+        (Some(dir), Some(name)) => dir.join(name),
+        _ => out.to_path_buf(),
     };
-
-    let t = Instant::now();
-    let nblocks = blocked.blocks().len();
-    let in_memory = (blocked.ids.len() as u64).saturating_mul(distribute::RECORD_BYTES);
-    let input = if options.ram_budget.is_some_and(|b| in_memory > b / 2) {
-        let scratch = match (&options.scratch, out.file_name()) {
-            (Some(dir), Some(name)) => crate::format::AtomicFile::create(dir.join(name))?,
-            _ => crate::format::AtomicFile::create(out)?,
-        };
-        Input::Spilled(distribute::spill(&blocked, source, scratch)?)
+    let mut s = BuildSeconds::default();
+    let (blocks, triangles, input, runs, run_bytes) = if external_applies(device, options, source.len()) {
+        crate::gpu::budget::check_limit(device.budget())?;
+        let cap = options.blocks.working_set.capacity(device.budget());
+        let budget = options.ram_budget.unwrap_or(u64::MAX);
+        let e = external::block(source, cap, budget, &scratch, progress)?;
+        (s.bounds, s.morton, s.sort, s.blocking) =
+            (e.seconds.bounds, e.seconds.morton, e.seconds.sort, e.seconds.blocking);
+        s.distribute = e.distribute;
+        (e.blocks, e.triangles, Input::Spilled(e.spilled), e.runs, e.run_bytes)
     } else {
-        let d = distribute::run(&blocked, source)?;
-        Input::Memory(d.tris.into_iter().zip(d.ids).map(std::sync::Mutex::new).collect(), d.max_id)
+        let blocked = block_scene_with(device, source, &options.blocks, progress)?;
+        (s.bounds, s.morton, s.sort, s.blocking) =
+            (blocked.seconds.bounds, blocked.seconds.morton, blocked.seconds.sort, blocked.seconds.blocking);
+        let t = Instant::now();
+        let in_memory = (blocked.ids.len() as u64).saturating_mul(distribute::RECORD_BYTES);
+        let input = if options.ram_budget.is_some_and(|b| in_memory > b / 2) {
+            Input::Spilled(distribute::spill(&blocked, source, crate::format::AtomicFile::create(&scratch)?)?)
+        } else {
+            let d = distribute::run(&blocked, source)?;
+            Input::Memory(d.tris.into_iter().zip(d.ids).map(std::sync::Mutex::new).collect(), d.max_id)
+        };
+        s.distribute = t.elapsed().as_secs_f64();
+        let triangles = blocked.ids.len() as u64;
+        (blocked.blocking.blocks, triangles, input, 1, 0)
     };
+    let nblocks = blocks.len();
+    writer.reserve(nblocks as u32)?;
     let max_id = input.max_id();
-    s.distribute = t.elapsed().as_secs_f64();
 
     // Blocks build on `workers` threads (the CPU backend: one per core,
     // each block's levels also on rayon's pool; the GPU: see
@@ -146,7 +178,7 @@ pub fn build_file(
     let workers = match device {
         Device::Cpu { .. } => std::thread::available_parallelism().map_or(1, |n| n.get()).min(nblocks),
         Device::Gpu(g) => {
-            let largest = blocked.blocks().iter().map(|b| b.len).max().unwrap_or(0);
+            let largest = blocks.iter().map(|b| b.len).max().unwrap_or(0);
             gpu_workers(&options.blocks.working_set, largest, g.budget().limit()).min(nblocks)
         }
     };
@@ -241,8 +273,8 @@ pub fn build_file(
     let scene = top_nodes.first().map_or(Aabb::EMPTY, |n| n.aabb());
     let header = Header {
         input_triangles: source.input_triangles().max(max_id as u64 + 1),
-        triangles: blocked.ids.len() as u64,
-        flags: if refs > blocked.ids.len() as u64 { format::FLAG_SPATIAL_SPLITS } else { 0 },
+        triangles,
+        flags: if refs > triangles { format::FLAG_SPATIAL_SPLITS } else { 0 },
         scene_min: scene.min.to_array(),
         scene_max: scene.max.to_array(),
         sah,
@@ -254,7 +286,7 @@ pub fn build_file(
     let file_bytes = writer.finish(&top_nodes, header)?;
     s.total = t0.elapsed().as_secs_f64();
     Ok(BuildReport {
-        triangles: blocked.ids.len() as u64,
+        triangles,
         blocks: nblocks as u32,
         references: refs,
         nodes: nodes + top_nodes.len() as u64,
@@ -263,6 +295,8 @@ pub fn build_file(
         peak_gpu_bytes: device.gpu().map_or(0, |g| g.budget().peak()),
         workers: workers as u32,
         spilled_bytes,
+        sort_runs: runs as u32,
+        run_bytes,
         seconds: s,
     })
 }

@@ -20,6 +20,7 @@ pub mod blocks;
 pub mod bounds;
 pub mod cut;
 pub mod distribute;
+pub mod external;
 pub mod file;
 pub mod morton;
 pub mod sbvh;

@@ -218,6 +218,90 @@ impl Copies {
         Triangle { v: self.base[i].v.map(|v| t.apply(v)) }
     }
 
+    /// Writes every copy as one binary little-endian PLY to `out`: the
+    /// scale test's scene file (a scan's copies far past RAM, 12 bytes a
+    /// shared vertex and 13 a face). The base's vertices are shared again
+    /// (equal bits are one vertex) and written once a copy, transformed as
+    /// [`Copies::triangle`] transforms them, so loading the file gives
+    /// this scene: the same triangles, ids and drops. Holds only the base.
+    /// Returns the bytes written; `progress` sees ("generate", copies
+    /// written, copies) twice over, vertices then faces.
+    ///
+    /// ```
+    /// use mlbvh::TriangleSource;
+    /// use mlbvh::scene::synthetic::{Copies, Soup};
+    /// let copies = Copies::new(&Soup::new(1000, 7), 3, 1)?;
+    /// let path = std::env::temp_dir().join(format!("copies-doc-{}.ply", std::process::id()));
+    /// let mut f = std::io::BufWriter::new(std::fs::File::create(&path)?);
+    /// copies.write_ply(&mut f, &mlbvh::NoProgress)?;
+    /// drop(f);
+    /// let loaded = mlbvh::Scene::load(&path)?;
+    /// assert_eq!(loaded.len(), copies.len());
+    /// # std::fs::remove_file(path).ok();
+    /// # Ok::<(), Box<dyn std::error::Error>>(())
+    /// ```
+    pub fn write_ply(
+        &self,
+        out: &mut dyn std::io::Write,
+        progress: &dyn crate::Progress,
+    ) -> std::io::Result<u64> {
+        // The base indexed again: vertices by their bits, in first use.
+        let mut index = std::collections::HashMap::new();
+        let mut verts: Vec<[f32; 3]> = Vec::new();
+        let faces: Vec<[u32; 3]> = self
+            .base
+            .iter()
+            .map(|t| {
+                t.v.map(|v| {
+                    *index.entry(v.map(f32::to_bits)).or_insert_with(|| {
+                        verts.push(v);
+                        verts.len() as u32 - 1
+                    })
+                })
+            })
+            .collect();
+        let (nv, k) = (verts.len() as u64, self.transforms.len() as u64);
+        if nv * k > u32::MAX as u64 {
+            return Err(std::io::Error::other(format!("{} vertices pass 32-bit indices", nv * k)));
+        }
+        let header = format!(
+            "ply\nformat binary_little_endian 1.0\ncomment mlbvh synthetic::Copies, {k} copies\n\
+             element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
+             element face {}\nproperty list uchar uint vertex_indices\nend_header\n",
+            nv * k,
+            faces.len() as u64 * k
+        );
+        out.write_all(header.as_bytes())?;
+        let mut bytes = header.len() as u64;
+        let mut buf = Vec::with_capacity(1 << 20);
+        for (c, t) in self.transforms.iter().enumerate() {
+            for v in &verts {
+                buf.extend(t.apply(*v).iter().flat_map(|x| x.to_le_bytes()));
+                if buf.len() >= 1 << 20 {
+                    out.write_all(&buf)?;
+                    bytes += buf.len() as u64;
+                    buf.clear();
+                }
+            }
+            progress.update("generate", c as u64 + 1, k);
+        }
+        for c in 0..k {
+            let base = (c * nv) as u32;
+            for f in &faces {
+                buf.push(3);
+                buf.extend(f.iter().flat_map(|&i| (base + i).to_le_bytes()));
+                if buf.len() >= 1 << 20 {
+                    out.write_all(&buf)?;
+                    bytes += buf.len() as u64;
+                    buf.clear();
+                }
+            }
+            progress.update("generate", c + 1, k);
+        }
+        out.write_all(&buf)?;
+        Ok(bytes + buf.len() as u64)
+    }
+
     /// Triangles of the copies dropped for a defect of their own.
     pub fn dropped(&self) -> DropStats {
         self.dropped

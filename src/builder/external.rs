@@ -1,0 +1,387 @@
+//! The blocking within a RAM budget (the CPU backend's build under
+//! `BuildOptions::ram_budget`, where the in-memory blocking would not
+//! fit): the same stages as [`super::block_scene`] with nothing that grows
+//! with the scene held in memory, and the same blocks, each block's
+//! triangles in the same order.
+//!
+//! 1. Bounds: one pass over the source ([`super::bounds::cpu`]).
+//! 2. Morton codes in runs: a second pass fills a run buffer (half the
+//!    budget) with (key, triangle, id) records, 48 bytes each; a full run
+//!    is sorted by (key, id) and spilled to a scratch file.
+//! 3. A k-way merge of the runs from disk gives the sorted triangles as a
+//!    stream; the cut's units ([`cut::Units`], [`cut::MAX_UNITS`] at most)
+//!    gather their boxes from it, and the SAH cut ([`cut::sah_units`])
+//!    runs on them in memory, as it does for an in-memory build.
+//! 4. A second merge streams the sorted triangles again, each to its
+//!    block's range of the blocks' scratch file ([`Spilled`],
+//!    each block read back whole by its SBVH worker).
+//!
+//! A scene that fits one run never touches the runs' scratch file.
+//! Order is (key, id), as the in-memory radix sort's (stable, ids
+//! ascending in input order), so both paths see the same sequence.
+
+use super::cut::{self, Units};
+use super::distribute::{SpillWriter, Spilled};
+use super::morton::Quantizer;
+use super::{StageSeconds, blocks::Block, bounds};
+use crate::bvh::Aabb;
+use crate::error::{Error, Result};
+use crate::format::AtomicFile;
+use crate::progress::Progress;
+use crate::scene::{Triangle, TriangleSource};
+use rayon::prelude::*;
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// A triangle with its sort key and id, as a run holds it.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+struct Keyed {
+    key: u64,
+    v: [[f32; 3]; 3],
+    id: u32,
+}
+/// Bytes of one record of a sorted run.
+pub const RUN_RECORD_BYTES: u64 = size_of::<Keyed>() as u64;
+const _: () = assert!(RUN_RECORD_BYTES == 48);
+
+/// Smallest run buffer: below it the merge's fan-in (and its read
+/// buffers) would grow past any use.
+const MIN_RUN_BYTES: u64 = 4 << 20;
+/// Read buffer of one run during a merge: at least this, at most
+/// [`MAX_READ_BYTES`], a quarter of the budget over all runs.
+const MIN_READ_BYTES: u64 = 64 << 10;
+const MAX_READ_BYTES: u64 = 4 << 20;
+
+/// What the RAM-bounded blocking gives the build.
+pub(crate) struct External {
+    pub blocks: Vec<Block>,
+    /// Every block's triangles, in a scratch file.
+    pub spilled: Spilled,
+    pub triangles: u64,
+    /// Sorted runs (1: the scene fit one run, and nothing was spilled for
+    /// the sort).
+    pub runs: usize,
+    /// Bytes of the runs' scratch file (0 for one run).
+    pub run_bytes: u64,
+    pub seconds: StageSeconds,
+    /// Seconds of the pass that spilled the blocks' triangles.
+    pub distribute: f64,
+}
+
+/// Run records that `ram_budget` holds at once: half of it (the rest is
+/// the source's own memory and the merge's buffers).
+pub fn run_records(ram_budget: u64) -> u64 {
+    (ram_budget / 2).max(MIN_RUN_BYTES) / RUN_RECORD_BYTES
+}
+
+/// The RAM-bounded blocking of `source` into blocks of at most `cap`
+/// triangles: runs and blocks spilled to scratch files named as
+/// temporaries of `scratch` (removed when the build ends, however it
+/// ends).
+pub(crate) fn block(
+    source: &dyn TriangleSource,
+    cap: u64,
+    ram_budget: u64,
+    scratch: &Path,
+    progress: &dyn Progress,
+) -> Result<External> {
+    let mut s = StageSeconds::default();
+    let n = source.len();
+    let t = Instant::now();
+    progress.update("bounds", 0, n);
+    let bounds = bounds::cpu(source)?;
+    s.bounds = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    let runs = Runs::write(source, &Quantizer::new(&bounds), run_records(ram_budget), scratch, progress)?;
+    s.morton = t.elapsed().as_secs_f64();
+    if runs.total != n {
+        return Err(changed(n, runs.total));
+    }
+
+    // The units' boxes, from the first merge.
+    let t = Instant::now();
+    let read_bytes = (ram_budget / 4 / runs.count().max(1) as u64).clamp(MIN_READ_BYTES, MAX_READ_BYTES);
+    let k = cut::unit_len(n);
+    let mut boxes = vec![Aabb::EMPTY; n.div_ceil(k) as usize];
+    let mut p = 0u64;
+    progress.update("sort", 0, n);
+    runs.merge(read_bytes, &mut |r| {
+        let b = &mut boxes[(p / k) as usize];
+        *b = b.union(cut::triangle_box(&Triangle { v: r.v }));
+        p += 1;
+        if p % (1 << 20) == 0 {
+            progress.update("sort", p, n);
+        }
+        Ok(())
+    })?;
+    s.sort = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
+    progress.update(super::blocks::STAGE, 0, n);
+    let units = Units { boxes, k, n };
+    let unit_cut = cut::sah_units(&units, cap);
+    drop(units);
+    // Where each unit's first triangle goes in block order.
+    let mut dest = vec![0u64; unit_cut.perm.len()];
+    let mut at = 0u64;
+    for &u in &unit_cut.perm {
+        dest[u as usize] = at;
+        at += k.min(n - u as u64 * k);
+    }
+    let blocks = unit_cut.blocks;
+    drop(unit_cut.perm);
+    progress.update(super::blocks::STAGE, n, n);
+    s.blocking = t.elapsed().as_secs_f64();
+
+    // Each triangle to its block's range, from the second merge.
+    let t = Instant::now();
+    let lens: Vec<u64> = blocks.iter().map(|b| b.len).collect();
+    let mut w = SpillWriter::new(AtomicFile::create(scratch)?, lens);
+    let (mut p, mut max_id) = (0u64, 0u32);
+    progress.update("distribute", 0, n);
+    runs.merge(read_bytes, &mut |r| {
+        let pos = dest[(p / k) as usize] + p % k;
+        let b = blocks.partition_point(|b| b.start + b.len <= pos);
+        w.push(b, &Triangle { v: r.v }, r.id)?;
+        max_id = max_id.max(r.id);
+        p += 1;
+        if p % (1 << 20) == 0 {
+            progress.update("distribute", p, n);
+        }
+        Ok(())
+    })?;
+    // Each block's records came in Morton order; the SBVH takes them by id,
+    // as an in-memory build hands them over.
+    let spilled = w.finish(max_id, true)?;
+    let distribute = t.elapsed().as_secs_f64();
+    Ok(External {
+        blocks,
+        spilled,
+        triangles: n,
+        runs: runs.count(),
+        run_bytes: runs.file_bytes(),
+        seconds: s,
+        distribute,
+    })
+}
+
+fn changed(counted: u64, now: u64) -> Error {
+    Error::Internal {
+        stage: "sort",
+        what: format!("the source gave {now} triangles on this pass, {counted} when counted"),
+    }
+}
+
+/// The sorted runs: one in memory, or several in a scratch file.
+struct Runs {
+    /// The only run, when everything fit one.
+    memory: Option<Vec<Keyed>>,
+    file: Option<AtomicFile>,
+    path: PathBuf,
+    /// Each spilled run's first record and length.
+    spans: Vec<(u64, u64)>,
+    total: u64,
+}
+
+impl Runs {
+    /// One pass over `source`: records in runs of `per_run`, each sorted
+    /// and, when there is more than one, spilled.
+    fn write(
+        source: &dyn TriangleSource,
+        q: &Quantizer,
+        per_run: u64,
+        scratch: &Path,
+        progress: &dyn Progress,
+    ) -> Result<Runs> {
+        let n = source.len();
+        let per_run = per_run.max(1) as usize;
+        let mut buf: Vec<Keyed> = Vec::with_capacity(per_run.min(n as usize));
+        let mut runs =
+            Runs { memory: None, file: None, path: scratch.to_path_buf(), spans: Vec::new(), total: 0 };
+        progress.update("morton", 0, n);
+        source.for_each_chunk(&mut |c| {
+            let (mut tris, mut ids) = (c.triangles, c.ids);
+            while !tris.is_empty() {
+                let take = (per_run - buf.len()).min(tris.len());
+                buf.par_extend(tris[..take].par_iter().zip(&ids[..take]).map(|(t, &id)| Keyed {
+                    key: q.key(t),
+                    v: t.v,
+                    id,
+                }));
+                (tris, ids) = (&tris[take..], &ids[take..]);
+                if buf.len() == per_run {
+                    runs.spill(&mut buf)?;
+                }
+            }
+            progress.update("morton", runs.total + buf.len() as u64, n);
+            Ok(())
+        })?;
+        if runs.spans.is_empty() {
+            buf.par_sort_unstable_by_key(|r| (r.key, r.id));
+            runs.total = buf.len() as u64;
+            runs.memory = Some(buf);
+        } else if !buf.is_empty() {
+            runs.spill(&mut buf)?;
+        }
+        Ok(runs)
+    }
+
+    /// Sorts `buf` and appends it to the scratch file as a run.
+    fn spill(&mut self, buf: &mut Vec<Keyed>) -> Result<()> {
+        buf.par_sort_unstable_by_key(|r| (r.key, r.id));
+        if self.file.is_none() {
+            let f = AtomicFile::create(&self.path)?;
+            self.path = f.temp_path().to_path_buf();
+            self.file = Some(f);
+        }
+        let f = self.file.as_mut().expect("runs file");
+        f.write_all(bytemuck::cast_slice(buf)).map_err(|e| Error::io(&self.path, e))?;
+        self.spans.push((self.total, buf.len() as u64));
+        self.total += buf.len() as u64;
+        buf.clear();
+        Ok(())
+    }
+
+    fn count(&self) -> usize {
+        self.spans.len().max(1)
+    }
+
+    fn file_bytes(&self) -> u64 {
+        if self.file.is_some() { self.total * RUN_RECORD_BYTES } else { 0 }
+    }
+
+    /// Calls `f` with every record in (key, id) order: a k-way merge of
+    /// the spilled runs, each read through `read_bytes` of buffer.
+    fn merge(&self, read_bytes: u64, f: &mut dyn FnMut(&Keyed) -> Result<()>) -> Result<()> {
+        if let Some(m) = &self.memory {
+            return m.iter().try_for_each(f);
+        }
+        // The runs were written straight to the file (no buffer), so
+        // other handles see them.
+        if self.file.is_none() {
+            return Ok(());
+        }
+        let per = (read_bytes / RUN_RECORD_BYTES).max(1) as usize;
+        let mut readers = self
+            .spans
+            .iter()
+            .map(|&(start, len)| RunReader::open(&self.path, start, len, per))
+            .collect::<Result<Vec<_>>>()?;
+        let mut heap = BinaryHeap::with_capacity(readers.len());
+        for (i, r) in readers.iter_mut().enumerate() {
+            if let Some(h) = r.head()? {
+                heap.push(Reverse((h.key, h.id, i)));
+            }
+        }
+        let mut seen = 0u64;
+        while let Some(Reverse((_, _, i))) = heap.pop() {
+            let r = &mut readers[i];
+            let rec = r.take();
+            f(&rec)?;
+            seen += 1;
+            // This run's records below the next head go without the heap.
+            let limit = heap.peek().map(|Reverse((k, id, _))| (*k, *id));
+            loop {
+                match r.head()? {
+                    Some(h) if limit.is_none_or(|l| (h.key, h.id) < l) => {
+                        let rec = r.take();
+                        f(&rec)?;
+                        seen += 1;
+                    }
+                    Some(h) => {
+                        heap.push(Reverse((h.key, h.id, i)));
+                        break;
+                    }
+                    None => break,
+                }
+            }
+        }
+        if seen != self.total {
+            return Err(Error::Internal {
+                stage: "sort",
+                what: format!("{}: the runs gave {seen} of {} records", self.path.display(), self.total),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One spilled run read in pieces through its own handle.
+struct RunReader {
+    file: std::fs::File,
+    path: PathBuf,
+    /// Records of the run not yet read from the file.
+    left: u64,
+    buf: Vec<Keyed>,
+    at: usize,
+    per: usize,
+}
+
+impl RunReader {
+    fn open(path: &Path, start: u64, len: u64, per: usize) -> Result<RunReader> {
+        let io = |e| Error::io(path, e);
+        let mut file = std::fs::File::open(path).map_err(io)?;
+        file.seek(SeekFrom::Start(start * RUN_RECORD_BYTES)).map_err(io)?;
+        Ok(RunReader { file, path: path.to_path_buf(), left: len, buf: Vec::new(), at: 0, per })
+    }
+
+    /// The run's next record, reading the next piece when the buffer is
+    /// used up; `None` at its end.
+    fn head(&mut self) -> Result<Option<Keyed>> {
+        if self.at == self.buf.len() {
+            if self.left == 0 {
+                return Ok(None);
+            }
+            let n = (self.per as u64).min(self.left) as usize;
+            self.buf.resize(n, bytemuck::Zeroable::zeroed());
+            self.file
+                .read_exact(bytemuck::cast_slice_mut(&mut self.buf))
+                .map_err(|e| Error::io(&self.path, e))?;
+            self.left -= n as u64;
+            self.at = 0;
+        }
+        Ok(Some(self.buf[self.at]))
+    }
+
+    fn take(&mut self) -> Keyed {
+        self.at += 1;
+        self.buf[self.at - 1]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scene::synthetic::Soup;
+
+    /// Several spilled runs merge into the one order an in-memory sort
+    /// gives.
+    #[test]
+    fn runs_merge_in_key_id_order() {
+        let soup = Soup::new(50_000, 9);
+        let dir = std::env::temp_dir().join(format!("mlbvh-runs-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let q = Quantizer::new(&bounds::cpu(&soup).unwrap());
+        let mut got = Vec::new();
+        {
+            let runs = Runs::write(&soup, &q, 7_000, &dir.join("x.mlbvh"), &crate::NoProgress).unwrap();
+            assert_eq!(runs.count(), 8);
+            runs.merge(4096, &mut |r| {
+                got.push((r.key, r.id));
+                Ok(())
+            })
+            .unwrap();
+        }
+        let (mut keys, mut ids) = super::super::morton::cpu(&soup, &q).unwrap();
+        super::super::sort::cpu(&mut keys, &mut ids);
+        assert!(got.iter().copied().eq(keys.into_iter().zip(ids)));
+        // The runs' file went with them.
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0);
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
