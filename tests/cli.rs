@@ -1543,18 +1543,22 @@ fn cut_and_top_choose_and_are_checked() {
 /// a bad size is one line.
 #[test]
 fn build_with_a_ram_budget_streams_spills_and_writes_the_same_file() {
+    // The RAM-bounded path on a scene large against tight budgets: 2M
+    // triangles (a generated PLY of ten dragons), an 8 MiB GPU budget and
+    // 64 MiB of RAM, where the in-memory build would take some 300 MB.
     let dir = scratch("ram-budget");
+    let ply = dir.join("ten.ply");
+    let spec = format!("copies:10:1:{}", common::data("good/dragon_vrip_res2.ply.gz").display());
+    let made = cli().args(["generate", &spec, "-o", ply.to_str().unwrap()]).output().unwrap();
+    assert!(made.status.success(), "{}", String::from_utf8_lossy(&made.stderr));
     let (a, b) = (dir.join("whole.mlbvh"), dir.join("bounded.mlbvh"));
-    let scene = common::data("good/dragon_vrip_res2.ply.gz");
-    let scene = scene.to_str().unwrap();
     let args = |out: &std::path::Path| {
-        vec![
-            "build",
-            scene,
+        [
+            ply.to_str().unwrap(),
             "-o",
             out.to_str().unwrap(),
             "--gpu-budget",
-            "16MiB",
+            "8MiB",
             "--backend",
             "cpu",
             "--json",
@@ -1563,16 +1567,48 @@ fn build_with_a_ram_budget_streams_spills_and_writes_the_same_file() {
         .map(String::from)
         .collect::<Vec<_>>()
     };
-    let whole = cli().args(args(&a)).output().unwrap();
+    let whole = cli().arg("build").args(args(&a)).output().unwrap();
     assert!(whole.status.success(), "{}", String::from_utf8_lossy(&whole.stderr));
-    assert_eq!(json_of(&whole)["spilled_bytes"], 0);
-    let bounded = cli().args(args(&b)).args(["--ram-budget", "1MiB"]).output().unwrap();
+    let w = json_of(&whole);
+    assert_eq!(
+        (w["triangles"].as_u64(), w["spilled_bytes"].as_u64(), w["sort_runs"].as_u64()),
+        (Some(2_025_200), Some(0), Some(1))
+    );
+    let bounded = cli().arg("build").args(args(&b)).args(["--ram-budget", "64MiB"]).output().unwrap();
     assert!(bounded.status.success(), "{}", String::from_utf8_lossy(&bounded.stderr));
-    assert_eq!(json_of(&bounded)["spilled_bytes"], 40 * 202_520);
+    let j = json_of(&bounded);
+    assert_eq!(j["spilled_bytes"], 40 * 2_025_200);
+    assert_eq!(j["run_bytes"], 48 * 2_025_200);
+    assert!(j["sort_runs"].as_u64().unwrap() > 2, "{j}");
+    assert_eq!(
+        (j["blocks"].clone(), j["references"].clone()),
+        (w["blocks"].clone(), w["references"].clone())
+    );
     assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "files differ");
     assert_eq!(temporaries(&dir), Vec::<String>::new());
-    let bad = cli().args(args(&b)).args(["--ram-budget", "lots"]).output().unwrap();
+    // The same hits from a trace within a few MiB of RAM as from one with
+    // the default budget.
+    let trace = |file: &std::path::Path, hits: &std::path::Path, budget: Option<&str>| {
+        let mut c = cli();
+        c.args(["trace", file.to_str().unwrap(), "--random", "100000", "--backend", "cpu", "-o"]).arg(hits);
+        if let Some(b) = budget {
+            c.args(["--ram-budget", b]);
+        }
+        let out = c.output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        std::fs::read(hits).unwrap()
+    };
+    let free = trace(&a, &dir.join("a.hits"), None);
+    assert!(free == trace(&b, &dir.join("b.hits"), Some("4MiB")), "hits differ");
+    // A budget that cannot hold a pass over the scene is one error line
+    // (after the load's notes) naming it.
+    let small = cli().arg("build").args(args(&b)).args(["--ram-budget", "1MiB"]).output().unwrap();
+    let e = String::from_utf8_lossy(&small.stderr);
+    let errors: Vec<&str> = e.lines().filter(|l| l.contains("error")).collect();
+    assert!(!small.status.success() && errors.len() == 1 && errors[0].contains("RAM budget"), "{e}");
+    let bad = cli().arg("build").args(args(&b)).args(["--ram-budget", "lots"]).output().unwrap();
     let e = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && e.lines().count() == 1 && e.contains("--ram-budget"), "{e}");
+    assert_eq!(temporaries(&dir), Vec::<String>::new());
     std::fs::remove_dir_all(&dir).ok();
 }

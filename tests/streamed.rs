@@ -1,12 +1,13 @@
 //! Streamed scenes (`scene::StreamedScene`): the same triangles, ids and
-//! drops as a loaded scene, pass after pass, over more than one chunk; the
+//! drops as a loaded scene, pass after pass, over many (smaller) chunks,
+//! and the bytes a pass holds counted; the
 //! same `.mlbvh` file; a reader's error stops the pass (no hang); a file
 //! that changes between passes is an error.
 
 mod common;
 
 use mlbvh::builder::file::{BuildOptions, build_file};
-use mlbvh::scene::{CHUNK_TRIANGLES, StreamedScene};
+use mlbvh::scene::{CHUNK_TRIANGLES, STREAM_CHUNK_TRIANGLES, StreamedScene};
 use mlbvh::{Device, Error, NoProgress, Scene, TriangleSource};
 use std::io::Write;
 use std::path::PathBuf;
@@ -17,19 +18,19 @@ fn tmp(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-/// A chunk's ids and its triangles' bits.
-type Bits = (Vec<u32>, Vec<[[u32; 3]; 3]>);
+/// Every triangle's id and bits, in order, and the chunks' sizes.
+type Bits = (Vec<(u32, [[u32; 3]; 3])>, Vec<usize>);
 
-/// Every chunk of `s`.
-fn chunks(s: &dyn TriangleSource) -> Vec<Bits> {
-    let mut v = Vec::new();
+/// Every triangle of `s` and its chunks' sizes.
+fn chunks(s: &dyn TriangleSource) -> Bits {
+    let (mut v, mut sizes) = (Vec::new(), Vec::new());
     s.for_each_chunk(&mut |c| {
-        let bits = c.triangles.iter().map(|t| t.v.map(|p| p.map(f32::to_bits))).collect();
-        v.push((c.ids.to_vec(), bits));
+        v.extend(c.ids.iter().zip(c.triangles).map(|(&id, t)| (id, t.v.map(|p| p.map(f32::to_bits)))));
+        sizes.push(c.triangles.len());
         Ok(())
     })
     .unwrap();
-    v
+    (v, sizes)
 }
 
 /// A binary little-endian PLY of `n` triangles (three vertices each, every
@@ -79,13 +80,28 @@ fn streamed_scenes_give_the_loaded_scenes_chunks_pass_after_pass() {
         assert_eq!(streamed.input_triangles(), loaded.input_triangles());
         assert_eq!(streamed.dropped(), loaded.dropped());
         assert_eq!(streamed.files(), loaded.files());
-        let want = chunks(&loaded);
-        assert!(chunks(&streamed) == want, "{}: chunks differ", f.display());
-        assert!(chunks(&streamed) == want, "{}: a second pass differs", f.display());
+        let want = chunks(&loaded).0;
+        let (got, sizes) = chunks(&streamed);
+        assert!(got == want, "{}: triangles differ", f.display());
+        assert!(chunks(&streamed).0 == want, "{}: a second pass differs", f.display());
+        // Smaller chunks than a loaded scene's, all full but the last.
+        let full = STREAM_CHUNK_TRIANGLES;
+        assert!(
+            sizes.iter().rev().skip(1).all(|&n| n == full) && sizes.iter().all(|&n| (1..=full).contains(&n))
+        );
     }
     let streamed = StreamedScene::open(&big, &Default::default()).unwrap();
-    let c = chunks(&streamed);
-    assert_eq!(c.len(), 2, "more than one chunk");
+    let sizes = chunks(&streamed).1;
+    assert!(sizes.len() > CHUNK_TRIANGLES / STREAM_CHUNK_TRIANGLES, "{} chunks", sizes.len());
+    // The loader's vertex array (3 vertices a triangle, 12 bytes each, grown
+    // by doubling) and three chunks in flight.
+    let verts = 3 * (CHUNK_TRIANGLES + 300_000) as u64 * 12;
+    let chunks_bytes = 3 * STREAM_CHUNK_TRIANGLES as u64 * 40;
+    assert!(
+        (verts + chunks_bytes..=2 * verts + chunks_bytes).contains(&streamed.pass_bytes()),
+        "{}",
+        streamed.pass_bytes()
+    );
     assert_eq!(streamed.dropped().degenerate, (CHUNK_TRIANGLES as u64 + 300_000).div_ceil(1000));
     std::fs::remove_file(big).ok();
 }

@@ -135,8 +135,9 @@ struct BuildArgs {
     /// (parsed again on each pass rather than held), and where the build
     /// would pass half of it, the CPU backend sorts in runs spilled to
     /// scratch and the blocks' triangles are spilled too (scratch beside
-    /// the output, removed when the build ends) (default: no bound, the
-    /// scene loaded whole).
+    /// the output, removed when the build ends) (default: half of physical
+    /// memory, and the scene loaded whole unless its file is past a
+    /// sixteenth of that).
     #[arg(long, value_parser = parse_size)]
     ram_budget: Option<u64>,
     /// Folder for the scratch file of --ram-budget (default: the output's).
@@ -245,7 +246,7 @@ fn generate(a: GenerateArgs) -> mlbvh::Result<()> {
     let file = mlbvh::format::AtomicFile::create(&a.output)?;
     notice_removed(file.removed_stale());
     let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
-    let bar = Bar::new();
+    let bar = Bar::new(false);
     let io_err = |e| mlbvh::Error::Io { path: a.output.clone(), source: e };
     let bytes = copies.write_ply(&mut out, &bar).map_err(io_err)?;
     bar.clear();
@@ -349,7 +350,7 @@ fn blocks(a: BlocksArgs) -> mlbvh::Result<report::Blocks> {
         load_and_open(&a.scene, Cap::new(a.max_triangles), &[], a.backend, a.gpu_budget, true, false)?;
     let (src, dropped) = (input.source(), input.dropped());
     let options = BlockOptions { cut: a.cut, ..Default::default() };
-    let bar = Bar::new();
+    let bar = Bar::new(a.json);
     let r = mlbvh::builder::block_scene_with(&device, src, &options, &bar)?;
     bar.clear();
     let sizes = min_max(r.blocks().iter().map(|b| b.len));
@@ -385,18 +386,25 @@ fn build(a: BuildArgs) -> mlbvh::Result<report::Build> {
         refuse_input(&a.output, "-o", &[PathBuf::from(&a.scene)])?;
     }
     let outputs = [(a.output.as_path(), "-o")];
+    let ram_budget = a.ram_budget.or_else(mlbvh::builder::file::default_ram_budget);
+    // A RAM budget given streams the scene file (parsed on every pass, not
+    // held), and so does the default one for a file past a sixteenth of
+    // it (loaded, a binary PLY takes about twice its bytes, a gzipped one
+    // up to eight times).
+    let file_bytes = std::fs::metadata(&a.scene).map(|m| m.len()).ok();
+    let stream = a.ram_budget.is_some() || file_bytes.zip(ram_budget).is_some_and(|(f, r)| f > r / 16);
+    let cap = if stream && a.max_triangles.is_none() { Cap::ids() } else { Cap::new(a.max_triangles) };
     let Loaded { input, load, device } =
-        // A RAM budget streams the scene file: parsed on every pass, not held.
-        load_and_open(&a.scene, Cap::new(a.max_triangles), &outputs, a.backend, a.gpu_budget, false, a.ram_budget.is_some())?;
+        load_and_open(&a.scene, cap, &outputs, a.backend, a.gpu_budget, false, stream)?;
     let dropped = input.dropped();
     let options = mlbvh::builder::file::BuildOptions {
         sbvh: mlbvh::builder::sbvh::SbvhOptions { max_leaf: a.leaf_size, ..Default::default() },
         blocks: BlockOptions { cut: a.cut, ..Default::default() },
         top: a.top,
-        ram_budget: a.ram_budget,
+        ram_budget,
         scratch: a.scratch.clone(),
     };
-    let bar = Bar::new();
+    let bar = Bar::new(a.json);
     let r = build_into(&device, &input, &options, &a.output, &bar)?;
     bar.clear();
     let s = r.seconds;
@@ -552,7 +560,7 @@ fn trace(a: TraceArgs) -> mlbvh::Result<report::Trace> {
         gpu_cache: a.gpu_cache.unwrap_or(u64::MAX),
     };
     let t = Instant::now();
-    let bar = Bar::new();
+    let bar = Bar::new(a.json);
     let overall = Overall::new(&bar, total);
     let mut tracer = mlbvh::trace::Tracer::new(&f, &device, options)?.with_progress(&overall);
     // Tracing time only: not reading, generating or writing.

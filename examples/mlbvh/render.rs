@@ -221,7 +221,7 @@ fn build_scene(a: &RenderArgs, device: &mlbvh::Device, out: &Path) -> mlbvh::Res
     )?;
     // The blocks are sized for the device's budget (`--gpu-budget`).
     let options = mlbvh::builder::file::BuildOptions::default();
-    let r = crate::build_into(device, &scene, &options, out, &Bar::new())?;
+    let r = crate::build_into(device, &scene, &options, out, &Bar::new(a.json))?;
     eprintln!(
         "built {}: {} triangles in {} blocks, SAH {:.2}, {:.2} s",
         out.display(),
@@ -427,7 +427,7 @@ pub fn render(a: RenderArgs) -> mlbvh::Result<report::Render> {
     let cam = parse_camera(&a.camera, lo, hi)?;
     let (w, h) = (a.width as usize, a.height as usize);
     let rays = mlbvh::trace::pinhole_rays(w, h, cam.eye, cam.at, cam.fov);
-    let bar = Bar::new();
+    let bar = Bar::new(a.json);
     let overall = Overall::new(&bar, rays.len() as u64);
     let options = mlbvh::trace::TraceOptions { ram_budget: a.ram_budget, ..Default::default() };
     let tracer = Tracer::new(&f, &device, options)?.with_progress(&overall);

@@ -24,18 +24,8 @@ pub fn parse_max_triangles(s: &str) -> Result<u64, String> {
     }
 }
 
-/// Physical memory (Linux: MemTotal), where it is known.
 fn physical_memory() -> Option<u64> {
-    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let kib: u64 = info
-        .lines()
-        .find_map(|l| l.strip_prefix("MemTotal:"))?
-        .trim()
-        .strip_suffix("kB")?
-        .trim()
-        .parse()
-        .ok()?;
-    kib.checked_mul(1024)
+    mlbvh::builder::file::physical_memory()
 }
 
 /// The triangle cap of a scene load: `--max-triangles`, or what physical
@@ -61,6 +51,11 @@ impl Cap {
                 memory,
             },
         }
+    }
+    /// The id limit, for a scene streamed within a RAM budget (which
+    /// memory does not cap).
+    pub fn ids() -> Cap {
+        Cap { max: mlbvh::scene::MAX_TRIANGLE_IDS, given: false, memory: None }
     }
     /// The cap as a message says it: the flag, the number, and where a
     /// default came from.

@@ -48,8 +48,8 @@ struct Keyed {
 pub const RUN_RECORD_BYTES: u64 = size_of::<Keyed>() as u64;
 const _: () = assert!(RUN_RECORD_BYTES == 48);
 
-/// Smallest run buffer: below it the merge's fan-in (and its read
-/// buffers) would grow past any use.
+/// Smallest run buffer, whatever the budget (part of the build's fixed
+/// overhead): below it the merge's fan-in would grow past any use.
 const MIN_RUN_BYTES: u64 = 4 << 20;
 /// Read buffer of one run during a merge: at least this, at most
 /// [`MAX_READ_BYTES`], a quarter of the budget over all runs.
@@ -72,10 +72,11 @@ pub(crate) struct External {
     pub distribute: f64,
 }
 
-/// Run records that `ram_budget` holds at once: half of it (the rest is
-/// the source's own memory and the merge's buffers).
-pub fn run_records(ram_budget: u64) -> u64 {
-    (ram_budget / 2).max(MIN_RUN_BYTES) / RUN_RECORD_BYTES
+/// Run records that `room` bytes (the RAM budget less what a pass over
+/// the source holds, [`TriangleSource::pass_bytes`]) hold: half of it,
+/// leaving a margin for what the sort and the allocator keep.
+pub fn run_records(room: u64) -> u64 {
+    (room / 2).max(MIN_RUN_BYTES) / RUN_RECORD_BYTES
 }
 
 /// The RAM-bounded blocking of `source` into blocks of at most `cap`
@@ -92,12 +93,21 @@ pub(crate) fn block(
     let mut s = StageSeconds::default();
     let n = source.len();
     let t = Instant::now();
-    progress.update("bounds", 0, n);
-    let bounds = bounds::cpu(source)?;
+    let bounds = bounds::cpu(&super::Reporting { source, stage: "bounds", progress })?;
     s.bounds = t.elapsed().as_secs_f64();
 
+    let held = source.pass_bytes();
+    if held >= ram_budget {
+        return Err(Error::InvalidOption {
+            name: "RAM budget",
+            what: format!(
+                "{ram_budget} bytes does not hold the {held} a pass over the scene takes (its vertex arrays and chunks in flight); give more"
+            ),
+        });
+    }
+    let room = ram_budget - held;
     let t = Instant::now();
-    let runs = Runs::write(source, &Quantizer::new(&bounds), run_records(ram_budget), scratch, progress)?;
+    let runs = Runs::write(source, &Quantizer::new(&bounds), run_records(room), scratch, progress)?;
     s.morton = t.elapsed().as_secs_f64();
     if runs.total != n {
         return Err(changed(n, runs.total));

@@ -16,14 +16,15 @@ use std::path::Path;
 use std::time::Instant;
 
 /// Options of [`build_file`].
-#[derive(Clone, Debug, Default)]
+#[derive(Clone, Debug)]
 pub struct BuildOptions {
     pub blocks: BlockOptions,
     pub sbvh: SbvhOptions,
     /// How the top level over the blocks is built.
     pub top: top::TopMethod,
     /// Host memory for the build, beside a fixed overhead (see
-    /// [`external`]): `None`, no bound, everything in memory. Under a
+    /// [`external`]); by default [`default_ram_budget`], half of physical
+    /// memory where it is known. `None`: no bound, everything in memory. Under a
     /// budget the CPU backend blocks in memory only where that takes at
     /// most half of it ([`IN_MEMORY_BLOCKING_BYTES`] a triangle), and
     /// otherwise streams the blocking through scratch files
@@ -41,6 +42,39 @@ pub struct BuildOptions {
     /// temporary of the output's name there, so the next build of that
     /// output with the same folder removes one a crash left.
     pub scratch: Option<std::path::PathBuf>,
+}
+
+impl Default for BuildOptions {
+    fn default() -> Self {
+        BuildOptions {
+            blocks: BlockOptions::default(),
+            sbvh: SbvhOptions::default(),
+            top: top::TopMethod::default(),
+            ram_budget: default_ram_budget(),
+            scratch: None,
+        }
+    }
+}
+
+/// Physical memory (Linux: `MemTotal` of `/proc/meminfo`), where known.
+pub fn physical_memory() -> Option<u64> {
+    let info = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib: u64 = info
+        .lines()
+        .find_map(|l| l.strip_prefix("MemTotal:"))?
+        .trim()
+        .strip_suffix("kB")?
+        .trim()
+        .parse()
+        .ok()?;
+    kib.checked_mul(1024)
+}
+
+/// The default [`BuildOptions::ram_budget`]: half of physical memory, where
+/// it is known (`None` elsewhere: no bound). A build that fits in memory
+/// within it runs in memory, as fast as unbounded; a larger one streams.
+pub fn default_ram_budget() -> Option<u64> {
+    physical_memory().map(|m| m / 2)
 }
 
 /// What a build did.
@@ -156,6 +190,7 @@ pub fn build_file(
             (blocked.seconds.bounds, blocked.seconds.morton, blocked.seconds.sort, blocked.seconds.blocking);
         let t = Instant::now();
         let in_memory = (blocked.ids.len() as u64).saturating_mul(distribute::RECORD_BYTES);
+        let source = &super::Reporting { source, stage: "distribute", progress };
         let input = if options.ram_budget.is_some_and(|b| in_memory > b / 2) {
             Input::Spilled(distribute::spill(&blocked, source, crate::format::AtomicFile::create(&scratch)?)?)
         } else {

@@ -38,6 +38,36 @@ use blocks::{Block, Blocking, WorkingSet};
 use morton::Quantizer;
 use std::time::Instant;
 
+/// `source`, reporting each pass's progress as `stage` after every chunk
+/// (a pass over a streamed file of 100M triangles takes half a minute).
+pub(crate) struct Reporting<'a> {
+    pub source: &'a dyn TriangleSource,
+    pub stage: &'static str,
+    pub progress: &'a dyn Progress,
+}
+
+impl TriangleSource for Reporting<'_> {
+    fn len(&self) -> u64 {
+        self.source.len()
+    }
+    fn input_triangles(&self) -> u64 {
+        self.source.input_triangles()
+    }
+    fn pass_bytes(&self) -> u64 {
+        self.source.pass_bytes()
+    }
+    fn for_each_chunk(&self, f: &mut dyn FnMut(crate::scene::Chunk<'_>) -> Result<()>) -> Result<()> {
+        let (n, mut done) = (self.source.len(), 0u64);
+        self.progress.update(self.stage, 0, n);
+        self.source.for_each_chunk(&mut |c| {
+            done += c.triangles.len() as u64;
+            f(c)?;
+            self.progress.update(self.stage, done, n);
+            Ok(())
+        })
+    }
+}
+
 /// Options of [`block_scene`]. The budget is the device's
 /// ([`Device::budget`]).
 #[derive(Clone, Copy, Debug, Default)]
@@ -151,8 +181,8 @@ pub fn block_scene_with(
         // blocking, whose level and counts stay in `blocking` as found.
         let t = Instant::now();
         let n = source.len();
-        progress.update(blocks::STAGE, 0, n);
-        blocked.blocking.blocks = cut::sah(source, &mut blocked.ids, &mut blocked.keys, cap)?;
+        let source = Reporting { source, stage: blocks::STAGE, progress };
+        blocked.blocking.blocks = cut::sah(&source, &mut blocked.ids, &mut blocked.keys, cap)?;
         blocked.blocking.large = 0;
         progress.update(blocks::STAGE, n, n);
         blocked.seconds.blocking += t.elapsed().as_secs_f64();
@@ -164,12 +194,11 @@ fn block_cpu(source: &dyn TriangleSource, cap: u64, progress: &dyn Progress) -> 
     let mut s = StageSeconds::default();
     let n = source.len();
     let t = Instant::now();
-    progress.update("bounds", 0, n);
-    let bounds = bounds::cpu(source)?;
+    let bounds = bounds::cpu(&Reporting { source, stage: "bounds", progress })?;
     s.bounds = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    progress.update("morton", 0, n);
-    let (mut keys, mut ids) = morton::cpu(source, &Quantizer::new(&bounds))?;
+    let (mut keys, mut ids) =
+        morton::cpu(&Reporting { source, stage: "morton", progress }, &Quantizer::new(&bounds))?;
     s.morton = t.elapsed().as_secs_f64();
     let t = Instant::now();
     progress.update("sort", 0, n);

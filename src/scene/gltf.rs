@@ -166,6 +166,7 @@ pub fn load(path: &Path, options: &LoadOptions, out: &mut SceneBuilder) -> Resul
         )));
     }
     let buffers = load_buffers(path, &root, bin, out)?;
+    out.hold(bytes.len() as u64 + buffers.iter().map(|(b, _)| b.len() as u64).sum::<u64>());
     let buffers: Vec<&[u8]> = buffers.iter().map(|(b, len)| &b[..*len]).collect();
     let mut acc = Accessors::new(&root, &buffers);
     let fault = |m: usize, j: usize| {

@@ -68,6 +68,11 @@ impl From<&str> for Fault {
 /// Triangles per chunk of a [`Scene`]: 1 Mi triangles, 36 MiB of vertices.
 pub const CHUNK_TRIANGLES: usize = 1 << 20;
 
+/// Triangles of a chunk a [`StreamedScene`] hands on: smaller than a loaded
+/// scene's, so that its chunks in flight (three, 40 bytes a triangle) take
+/// 7.5 MiB of a RAM budget, not 120.
+pub const STREAM_CHUNK_TRIANGLES: usize = 1 << 16;
+
 /// Longest line the text loaders accept: 1 MiB (a face line of 100k
 /// vertices fits). Bounds what one line can take however the file ends.
 pub const MAX_LINE_BYTES: usize = 1 << 20;
@@ -215,6 +220,12 @@ pub trait TriangleSource {
     /// Calls `f` for each chunk in id order. Chunks hold at most
     /// [`CHUNK_TRIANGLES`] triangles.
     fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()>;
+    /// Bytes a pass allocates for itself while it runs (a streamed file's
+    /// vertex arrays and chunks in flight): what a RAM budget must leave
+    /// it. 0 for a source that holds its triangles already.
+    fn pass_bytes(&self) -> u64 {
+        0
+    }
 }
 
 /// A scene in host memory, in chunks.
@@ -226,6 +237,9 @@ pub struct Scene {
     dropped: DropStats,
     /// Every file the load read: the scene file, then a glTF's buffers.
     files: Vec<PathBuf>,
+    /// Most bytes the loader held beside the chunks (the vertex arrays
+    /// that faces index).
+    held: u64,
 }
 
 impl Scene {
@@ -273,6 +287,9 @@ impl Scene {
         let ext = base.rsplit_once('.').map(|(_, e)| e).unwrap_or("");
         let mut builder = SceneBuilder::named(path.display().to_string());
         builder.max_triangles = options.max_triangles;
+        if !matches!(sink, Sink::Keep) {
+            builder.chunk = STREAM_CHUNK_TRIANGLES;
+        }
         builder.sink = sink;
         builder.read_file(path);
         match ext {
@@ -350,6 +367,9 @@ pub struct SceneBuilder {
     /// Where full chunks go: kept in `scene`, or (a [`StreamedScene`]'s
     /// passes) dropped after counting or sent to the pass's reader.
     sink: Sink,
+    /// Triangles of a full chunk: [`CHUNK_TRIANGLES`], or a stream's
+    /// smaller [`STREAM_CHUNK_TRIANGLES`].
+    chunk: usize,
 }
 
 /// What a [`SceneBuilder`] does with a full chunk.
@@ -367,6 +387,7 @@ impl Default for SceneBuilder {
             name: None,
             max_triangles: MAX_TRIANGLE_IDS,
             sink: Sink::Keep,
+            chunk: CHUNK_TRIANGLES,
         }
     }
 }
@@ -418,14 +439,14 @@ impl SceneBuilder {
             Some(Defect::NonFinite) => s.dropped.non_finite += 1,
             Some(Defect::Degenerate) => s.dropped.degenerate += 1,
             None => {
-                if s.chunks.last().is_none_or(|c| c.0.len() == CHUNK_TRIANGLES) {
+                if s.chunks.last().is_none_or(|c| c.0.len() == self.chunk) {
                     s.chunks.push((Vec::with_capacity(1024), Vec::with_capacity(1024)));
                 }
                 let c = s.chunks.last_mut().expect("pushed above");
                 c.0.push(t);
                 c.1.push(id);
                 s.len += 1;
-                if c.0.len() == CHUNK_TRIANGLES {
+                if c.0.len() == self.chunk {
                     self.pass_on()?;
                 }
             }
@@ -453,6 +474,11 @@ impl SceneBuilder {
     /// Number of input triangles pushed so far.
     pub fn input_triangles(&self) -> u64 {
         self.scene.input_triangles
+    }
+    /// The loader holds `bytes` beside the chunks now (its vertex arrays):
+    /// the most is kept ([`TriangleSource::pass_bytes`] of a stream).
+    pub(crate) fn hold(&mut self, bytes: u64) {
+        self.scene.held = self.scene.held.max(bytes);
     }
     /// Finishes the scene. An empty scene (no kept triangle) is an error.
     pub fn finish(mut self) -> Result<Scene> {

@@ -64,6 +64,7 @@ pub fn load(path: &Path, options: &LoadOptions, out: &mut SceneBuilder) -> Resul
             _ => {}
         }
     }
+    out.hold((verts.capacity() * size_of::<Vec3>()) as u64);
     Ok(())
 }
 

@@ -381,6 +381,7 @@ pub(crate) fn load_from(r: &mut dyn BufRead, out: &mut SceneBuilder) -> std::res
                     })?;
                     v.push(Vec3::from_array(p));
                 }
+                out.hold((v.capacity() * size_of::<Vec3>()) as u64);
                 vertices = Some(v);
             }
             "face" => {

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 /// A scene file as a [`TriangleSource`] that parses the file on every
 /// pass instead of holding it: the same triangles, ids and drops as
 /// [`Scene::load_with`], with at most three chunks
-/// ([`super::CHUNK_TRIANGLES`] triangles each, 40 bytes a triangle) in
+/// ([`super::STREAM_CHUNK_TRIANGLES`] triangles each, 40 bytes a triangle) in
 /// memory at once, the parse running on its own thread a chunk ahead of
 /// the reader. What the loaders themselves keep is kept on each pass: the
 /// vertex arrays that faces index (OBJ and PLY: 12 bytes a vertex, about
@@ -44,6 +44,8 @@ pub struct StreamedScene {
     input_triangles: u64,
     dropped: DropStats,
     files: Vec<PathBuf>,
+    /// The loader's own arrays on a pass, as counted at open.
+    held: u64,
 }
 
 impl StreamedScene {
@@ -61,6 +63,7 @@ impl StreamedScene {
             input_triangles: counted.input_triangles,
             dropped: counted.dropped,
             files: counted.files,
+            held: counted.held,
         })
     }
     /// Number of kept triangles.
@@ -82,6 +85,12 @@ impl TriangleSource for StreamedScene {
     }
     fn input_triangles(&self) -> u64 {
         self.input_triangles
+    }
+    /// The loader's vertex arrays (as the count at open found them) and
+    /// three chunks in flight.
+    fn pass_bytes(&self) -> u64 {
+        self.held
+            + 3 * super::STREAM_CHUNK_TRIANGLES as u64 * (size_of::<Triangle>() + size_of::<u32>()) as u64
     }
     fn for_each_chunk(&self, f: &mut dyn FnMut(Chunk<'_>) -> Result<()>) -> Result<()> {
         // One chunk in the channel, one being parsed, one being read.
