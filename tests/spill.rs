@@ -87,26 +87,36 @@ fn hundred_dragons() -> Scene {
     scene
 }
 
-/// The CPU's streamed blocking: sorted runs spilled and merged twice, the
-/// cut on units of two triangles gathered from the first merge, and each
-/// block's triangles from the second. The same file as in memory.
+/// The streamed blocking: sorted runs (CPU, or keyed and sorted on the
+/// GPU) spilled and merged twice, the cut on units of two triangles
+/// gathered from the first merge, and each block's triangles from the
+/// second. The same file as the CPU's in memory, on both backends.
 #[test]
 fn streamed_blocking_builds_the_in_memory_file() {
     let scene = hundred_dragons();
     let d = dir("streamed");
     let (a, b) = (d.join("memory.mlbvh"), d.join("streamed.mlbvh"));
-    let device = Device::cpu(16 << 20);
-    let m = build(&device, &scene, None, &a).unwrap();
+    let cpu = Device::cpu(16 << 20);
+    let m = build(&cpu, &scene, None, &a).unwrap();
     assert_eq!((m.sort_runs, m.run_bytes, m.spilled_bytes), (1, 0, 0));
-    let s = build(&device, &scene, Some(8 << 20), &b).unwrap();
-    // 4 MiB runs of 48-byte records.
-    let runs = scene.len().div_ceil((4 << 20) / 48);
-    assert_eq!(s.sort_runs as u64, runs);
-    assert_eq!(s.run_bytes, 48 * scene.len());
-    assert_eq!(s.spilled_bytes, 40 * scene.len());
-    assert_eq!((s.blocks, s.references), (m.blocks, m.references));
-    assert!(std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(), "files differ");
-    assert_eq!(others(&d, &["memory.mlbvh", "streamed.mlbvh"]), Vec::<String>::new());
+    let a_bytes = std::fs::read(&a).unwrap();
+    let mut devices = vec![cpu];
+    if let Some(g) = common::gpu_with(mlbvh::GpuOptions { budget_bytes: 16 << 20, ..Default::default() }) {
+        devices.push(Device::Gpu(Box::new(g)));
+    }
+    for device in &devices {
+        let s = build(device, &scene, Some(8 << 20), &b).unwrap();
+        // 4 MiB runs: of 48-byte records on the CPU; on the GPU, of 100
+        // host bytes a triangle while it sorts them.
+        let per = if device.gpu().is_some() { 100 } else { 48 };
+        let runs = scene.len().div_ceil((4 << 20) / per);
+        assert_eq!(s.sort_runs as u64, runs, "{}", device.name());
+        assert_eq!(s.run_bytes, 48 * scene.len());
+        assert_eq!(s.spilled_bytes, 40 * scene.len());
+        assert_eq!((s.blocks, s.references), (m.blocks, m.references));
+        assert!(a_bytes == std::fs::read(&b).unwrap(), "{}: files differ", device.name());
+        assert_eq!(others(&d, &["memory.mlbvh", "streamed.mlbvh"]), Vec::<String>::new());
+    }
     std::fs::remove_dir_all(d).ok();
 }
 

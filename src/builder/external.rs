@@ -1,13 +1,17 @@
-//! The blocking within a RAM budget (the CPU backend's build under
-//! `BuildOptions::ram_budget`, where the in-memory blocking would not
-//! fit): the same stages as [`super::block_scene`] with nothing that grows
-//! with the scene held in memory, and the same blocks, each block's
-//! triangles in the same order.
+//! The blocking within a RAM budget (a build under
+//! `BuildOptions::ram_budget` where the in-memory blocking would not
+//! fit): the same stages as [`super::block_scene`], on the same device,
+//! with nothing that grows with the scene held in memory, and the same
+//! blocks, each block's triangles in the same order.
 //!
-//! 1. Bounds: one pass over the source ([`super::bounds::cpu`]).
-//! 2. Morton codes in runs: a second pass fills a run buffer (half the
-//!    budget) with (key, triangle, id) records, 48 bytes each; a full run
-//!    is sorted by (key, id) and spilled to a scratch file.
+//! 1. Bounds: one pass over the source ([`bounds::cpu`] or
+//!    [`bounds::gpu`]).
+//! 2. Morton codes in runs: a second pass fills a run (half the budget
+//!    left beside the pass's own memory) with (key, triangle, id) records,
+//!    48 bytes each, and sorts it by (key, id): on the CPU in place, on
+//!    the GPU by the in-memory build's Morton and segmented sort stages
+//!    over the run's triangles (100 host bytes a triangle while it runs);
+//!    a full run is spilled to a scratch file.
 //! 3. A k-way merge of the runs from disk gives the sorted triangles as a
 //!    stream; the cut's units ([`cut::Units`], [`cut::MAX_UNITS`] at most)
 //!    gather their boxes from it, and the SAH cut ([`cut::sah_units`])
@@ -22,11 +26,13 @@
 
 use super::cut::{self, Units};
 use super::distribute::{SpillWriter, Spilled};
-use super::morton::Quantizer;
-use super::{StageSeconds, blocks::Block, bounds};
+use super::morton::{self, Quantizer};
+use super::{GpuPlan, StageSeconds, blocks::Block, bounds, sort};
 use crate::bvh::Aabb;
+use crate::device::Device;
 use crate::error::{Error, Result};
 use crate::format::AtomicFile;
+use crate::gpu::GpuContext;
 use crate::progress::Progress;
 use crate::scene::{Triangle, TriangleSource};
 use rayon::prelude::*;
@@ -72,11 +78,85 @@ pub(crate) struct External {
     pub distribute: f64,
 }
 
-/// Run records that `room` bytes (the RAM budget less what a pass over
-/// the source holds, [`TriangleSource::pass_bytes`]) hold: half of it,
-/// leaving a margin for what the sort and the allocator keep.
-pub fn run_records(room: u64) -> u64 {
-    (room / 2).max(MIN_RUN_BYTES) / RUN_RECORD_BYTES
+/// Host bytes a triangle of a run takes while the GPU sorts it: the
+/// uploaded triangle and id (40), the sorted key and id read back (12),
+/// and its record (48).
+const GPU_RUN_BYTES: u64 = 100;
+
+/// Triangles of a run within `room` bytes (the RAM budget less what a
+/// pass over the source holds, [`TriangleSource::pass_bytes`]): half of
+/// it, leaving a margin for what the sort and the allocator keep, at
+/// `bytes` a triangle (a record, or [`GPU_RUN_BYTES`]).
+fn run_len(room: u64, bytes: u64) -> u64 {
+    (room / 2).max(MIN_RUN_BYTES) / bytes
+}
+
+/// Where the runs' keys are computed and sorted: on the CPU, or, on the
+/// GPU backend, by the Morton and sort stages of an in-memory build
+/// ([`morton::gpu_into`], [`super::sort`]), a run at a time.
+enum Sorter<'a> {
+    Cpu,
+    Gpu(&'a GpuContext, GpuPlan),
+}
+
+impl Sorter<'_> {
+    /// Triangles of one run in `room` bytes.
+    fn run_len(&self, room: u64) -> u64 {
+        match self {
+            Sorter::Cpu => run_len(room, RUN_RECORD_BYTES),
+            Sorter::Gpu(..) => run_len(room, GPU_RUN_BYTES),
+        }
+    }
+
+    /// The records of a run of consecutive source triangles (ids
+    /// ascending), in (key, id) order: `buf` on the CPU, sorted in place;
+    /// on the GPU, `tris` and `ids` keyed and sorted there.
+    fn sort(&self, q: &Quantizer, buf: &mut Vec<Keyed>, tris: &[Triangle], ids: &[u32]) -> Result<()> {
+        match self {
+            Sorter::Cpu => {
+                buf.par_sort_unstable_by_key(|r| (r.key, r.id));
+                Ok(())
+            }
+            Sorter::Gpu(ctx, plan) => {
+                let run = HostRun { tris, ids };
+                let mut seg = sort::Segments::new(ctx, plan.segment, run.len(), &crate::NoProgress);
+                morton::gpu_into(ctx, &run, q, plan, &mut seg, &crate::NoProgress)?;
+                let sorted = seg.finish()?;
+                buf.clear();
+                buf.par_extend(sorted.keys.par_iter().zip(&sorted.ids).map(|(&key, &id)| {
+                    // Ids ascend in a run; one the sort made up is a bug.
+                    let i = ids.binary_search(&id).unwrap_or(usize::MAX);
+                    Keyed { key, v: tris.get(i).map_or([[f32::NAN; 3]; 3], |t| t.v), id }
+                }));
+                if buf.len() != tris.len() || buf.iter().any(|r| r.v[0][0].is_nan()) {
+                    return Err(Error::Internal {
+                        stage: "sort",
+                        what: "the GPU sort gave back other ids than the run's".into(),
+                    });
+                }
+                Ok(())
+            }
+        }
+    }
+}
+
+/// A run's triangles as a source for the GPU stages.
+struct HostRun<'a> {
+    tris: &'a [Triangle],
+    ids: &'a [u32],
+}
+
+impl TriangleSource for HostRun<'_> {
+    fn len(&self) -> u64 {
+        self.tris.len() as u64
+    }
+    fn for_each_chunk(&self, f: &mut dyn FnMut(crate::scene::Chunk<'_>) -> Result<()>) -> Result<()> {
+        let n = crate::scene::CHUNK_TRIANGLES;
+        for (triangles, ids) in self.tris.chunks(n).zip(self.ids.chunks(n)) {
+            f(crate::scene::Chunk { triangles, ids })?;
+        }
+        Ok(())
+    }
 }
 
 /// The RAM-bounded blocking of `source` into blocks of at most `cap`
@@ -84,6 +164,7 @@ pub fn run_records(room: u64) -> u64 {
 /// temporaries of `scratch` (removed when the build ends, however it
 /// ends).
 pub(crate) fn block(
+    device: &Device,
     source: &dyn TriangleSource,
     cap: u64,
     ram_budget: u64,
@@ -93,7 +174,14 @@ pub(crate) fn block(
     let mut s = StageSeconds::default();
     let n = source.len();
     let t = Instant::now();
-    let bounds = bounds::cpu(&super::Reporting { source, stage: "bounds", progress })?;
+    let reporting = super::Reporting { source, stage: "bounds", progress };
+    let (bounds, sorter) = match device {
+        Device::Cpu { .. } => (bounds::cpu(&reporting)?, Sorter::Cpu),
+        Device::Gpu(ctx) => {
+            let plan = GpuPlan::new(ctx);
+            (bounds::gpu(ctx, &reporting, &plan, progress)?, Sorter::Gpu(ctx, plan))
+        }
+    };
     s.bounds = t.elapsed().as_secs_f64();
 
     let held = source.pass_bytes();
@@ -107,7 +195,7 @@ pub(crate) fn block(
     }
     let room = ram_budget - held;
     let t = Instant::now();
-    let runs = Runs::write(source, &Quantizer::new(&bounds), run_records(room), scratch, progress)?;
+    let runs = Runs::write(source, &Quantizer::new(&bounds), &sorter, room, scratch, progress)?;
     s.morton = t.elapsed().as_secs_f64();
     if runs.total != n {
         return Err(changed(n, runs.total));
@@ -199,40 +287,58 @@ struct Runs {
 }
 
 impl Runs {
-    /// One pass over `source`: records in runs of `per_run`, each sorted
-    /// and, when there is more than one, spilled.
+    /// One pass over `source`: records in runs that fit `room` bytes,
+    /// each sorted by `sorter` and, when there is more than one, spilled.
     fn write(
         source: &dyn TriangleSource,
         q: &Quantizer,
-        per_run: u64,
+        sorter: &Sorter<'_>,
+        room: u64,
         scratch: &Path,
         progress: &dyn Progress,
     ) -> Result<Runs> {
         let n = source.len();
-        let per_run = per_run.max(1) as usize;
-        let mut buf: Vec<Keyed> = Vec::with_capacity(per_run.min(n as usize));
+        let per_run = sorter.run_len(room).max(1) as usize;
+        let gpu = matches!(sorter, Sorter::Gpu(..));
+        let mut buf: Vec<Keyed> = Vec::with_capacity(if gpu { 0 } else { per_run.min(n as usize) });
+        // The GPU's run: its triangles and ids as the source gave them.
+        let (mut tris, mut ids): (Vec<Triangle>, Vec<u32>) = (Vec::new(), Vec::new());
         let mut runs =
             Runs { memory: None, file: None, path: scratch.to_path_buf(), spans: Vec::new(), total: 0 };
+        let mut held = 0usize;
         progress.update("morton", 0, n);
         source.for_each_chunk(&mut |c| {
-            let (mut tris, mut ids) = (c.triangles, c.ids);
-            while !tris.is_empty() {
-                let take = (per_run - buf.len()).min(tris.len());
-                buf.par_extend(tris[..take].par_iter().zip(&ids[..take]).map(|(t, &id)| Keyed {
-                    key: q.key(t),
-                    v: t.v,
-                    id,
-                }));
-                (tris, ids) = (&tris[take..], &ids[take..]);
-                if buf.len() == per_run {
+            let (mut ct, mut ci) = (c.triangles, c.ids);
+            while !ct.is_empty() {
+                let take = (per_run - held).min(ct.len());
+                if gpu {
+                    tris.extend_from_slice(&ct[..take]);
+                    ids.extend_from_slice(&ci[..take]);
+                } else {
+                    buf.par_extend(ct[..take].par_iter().zip(&ci[..take]).map(|(t, &id)| Keyed {
+                        key: q.key(t),
+                        v: t.v,
+                        id,
+                    }));
+                }
+                held += take;
+                (ct, ci) = (&ct[take..], &ci[take..]);
+                if held == per_run {
+                    sorter.sort(q, &mut buf, &tris, &ids)?;
                     runs.spill(&mut buf)?;
+                    held = 0;
+                    tris.clear();
+                    ids.clear();
                 }
             }
-            progress.update("morton", runs.total + buf.len() as u64, n);
+            progress.update("morton", runs.total + held as u64, n);
             Ok(())
         })?;
+        if held > 0 || runs.spans.is_empty() {
+            sorter.sort(q, &mut buf, &tris, &ids)?;
+        }
+        drop((tris, ids));
         if runs.spans.is_empty() {
-            buf.par_sort_unstable_by_key(|r| (r.key, r.id));
             runs.total = buf.len() as u64;
             runs.memory = Some(buf);
         } else if !buf.is_empty() {
@@ -241,9 +347,8 @@ impl Runs {
         Ok(runs)
     }
 
-    /// Sorts `buf` and appends it to the scratch file as a run.
+    /// Appends the sorted `buf` to the scratch file as a run.
     fn spill(&mut self, buf: &mut Vec<Keyed>) -> Result<()> {
-        buf.par_sort_unstable_by_key(|r| (r.key, r.id));
         if self.file.is_none() {
             let f = AtomicFile::create(&self.path)?;
             self.path = f.temp_path().to_path_buf();
@@ -373,14 +478,16 @@ mod tests {
     /// gives.
     #[test]
     fn runs_merge_in_key_id_order() {
-        let soup = Soup::new(50_000, 9);
+        let soup = Soup::new(600_000, 9);
         let dir = std::env::temp_dir().join(format!("mlbvh-runs-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let q = Quantizer::new(&bounds::cpu(&soup).unwrap());
         let mut got = Vec::new();
         {
-            let runs = Runs::write(&soup, &q, 7_000, &dir.join("x.mlbvh"), &crate::NoProgress).unwrap();
-            assert_eq!(runs.count(), 8);
+            // Runs of 87,381 records: the smallest.
+            let runs =
+                Runs::write(&soup, &q, &Sorter::Cpu, 0, &dir.join("x.mlbvh"), &crate::NoProgress).unwrap();
+            assert_eq!(runs.count(), 7);
             runs.merge(4096, &mut |r| {
                 got.push((r.key, r.id));
                 Ok(())

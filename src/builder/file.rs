@@ -25,14 +25,14 @@ pub struct BuildOptions {
     /// Host memory for the build, beside a fixed overhead (see
     /// [`external`]); by default [`default_ram_budget`], half of physical
     /// memory where it is known. `None`: no bound, everything in memory. Under a
-    /// budget the CPU backend blocks in memory only where that takes at
+    /// budget the build blocks in memory only where that takes at
     /// most half of it ([`IN_MEMORY_BLOCKING_BYTES`] a triangle), and
     /// otherwise streams the blocking through scratch files
     /// ([`external`]: sorted runs, then each block's triangles), with the
-    /// same blocks and the same file. The GPU backend (and
-    /// `Cut::Morton`) keeps the blocking's keys and ids in memory (12
-    /// bytes a triangle) and bounds only the blocks' triangles (40 bytes
-    /// each), spilled past half the budget. Scratch files go beside the
+    /// same blocks and the same file, on either backend. `Cut::Morton`
+    /// keeps the blocking's keys and ids in memory (12 bytes a triangle)
+    /// and bounds only the blocks' triangles (40 bytes each), spilled past
+    /// half the budget. Scratch files go beside the
     /// output (hidden temporaries of its name, removed when the build
     /// ends, however it ends, and by the next build of the same output
     /// after a crash) or to [`BuildOptions::scratch`].
@@ -128,12 +128,11 @@ pub struct BuildSeconds {
 /// (24) and the reordered keys and ids (12), rounded up.
 pub const IN_MEMORY_BLOCKING_BYTES: u64 = 64;
 
-/// Whether the build streams its blocking ([`external`]): the CPU backend,
-/// the SAH cut, and a RAM budget that the in-memory blocking of `n`
-/// triangles would take more than half of.
-fn external_applies(device: &Device, options: &BuildOptions, n: u64) -> bool {
-    matches!(device, Device::Cpu { .. })
-        && options.blocks.cut == super::cut::Cut::Sah
+/// Whether the build streams its blocking ([`external`]): the SAH cut, and
+/// a RAM budget that the in-memory blocking of `n` triangles would take
+/// more than half of.
+fn external_applies(options: &BuildOptions, n: u64) -> bool {
+    options.blocks.cut == super::cut::Cut::Sah
         && options.ram_budget.is_some_and(|b| n.saturating_mul(IN_MEMORY_BLOCKING_BYTES) > b / 2)
 }
 
@@ -175,11 +174,11 @@ pub fn build_file(
         _ => out.to_path_buf(),
     };
     let mut s = BuildSeconds::default();
-    let (blocks, triangles, input, runs, run_bytes) = if external_applies(device, options, source.len()) {
+    let (blocks, triangles, input, runs, run_bytes) = if external_applies(options, source.len()) {
         crate::gpu::budget::check_limit(device.budget())?;
         let cap = options.blocks.working_set.capacity(device.budget());
         let budget = options.ram_budget.unwrap_or(u64::MAX);
-        let e = external::block(source, cap, budget, &scratch, progress)?;
+        let e = external::block(device, source, cap, budget, &scratch, progress)?;
         (s.bounds, s.morton, s.sort, s.blocking) =
             (e.seconds.bounds, e.seconds.morton, e.seconds.sort, e.seconds.blocking);
         s.distribute = e.distribute;
