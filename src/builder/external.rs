@@ -212,7 +212,7 @@ pub(crate) fn block(
         let b = &mut boxes[(p / k) as usize];
         *b = b.union(cut::triangle_box(&Triangle { v: r.v }));
         p += 1;
-        if p % (1 << 20) == 0 {
+        if p.is_multiple_of(1 << 20) {
             progress.update("sort", p, n);
         }
         Ok(())
@@ -248,7 +248,7 @@ pub(crate) fn block(
         w.push(b, &Triangle { v: r.v }, r.id)?;
         max_id = max_id.max(r.id);
         p += 1;
-        if p % (1 << 20) == 0 {
+        if p.is_multiple_of(1 << 20) {
             progress.update("distribute", p, n);
         }
         Ok(())
