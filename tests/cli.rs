@@ -1513,7 +1513,7 @@ fn a_stopped_trace_or_render_leaves_no_temporary_file() {
 /// and a bad value is one usage line.
 #[test]
 fn cut_and_top_choose_and_are_checked() {
-    let dir = std::env::temp_dir().join(format!("mlbvh-cli-cut-{}", std::process::id()));
+    let dir = std::env::temp_dir().join(format!("mlbvh-cli-cut-top-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let build = |extra: &[&str]| {
         let out = dir.join(format!("b{}.mlbvh", extra.join("-")));

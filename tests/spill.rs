@@ -67,7 +67,7 @@ fn spilled_blocks_build_the_in_memory_file_on_both_backends() {
 
 /// 100 copies of the small dragon side by side: 1.27M triangles, over
 /// one chunk and over [`mlbvh::builder::cut::MAX_UNITS`], so the cut
-/// works on units of two triangles.
+/// works on units of several triangles.
 fn hundred_dragons() -> Scene {
     let tris = Scene::load(common::data("good/dragon_vrip_res4.ply.gz")).unwrap();
     let mut b = mlbvh::SceneBuilder::new();
@@ -83,14 +83,14 @@ fn hundred_dragons() -> Scene {
     }
     let scene = b.finish().unwrap();
     assert!(scene.len() > 1 << 20);
-    assert_eq!(mlbvh::builder::cut::unit_len(scene.len()), 2);
+    assert!(scene.len() > mlbvh::builder::cut::MAX_UNITS);
     scene
 }
 
 /// The streamed blocking: sorted runs (CPU, or keyed and sorted on the
-/// GPU) spilled and merged twice, the cut on units of two triangles
-/// gathered from the first merge, and each block's triangles from the
-/// second. The same file as the CPU's in memory, on both backends.
+/// GPU) spilled and merged three times, the cut on units of several
+/// triangles gathered from the first two merges, and each block's
+/// triangles from the third. The same file as the CPU's in memory, on both backends.
 #[test]
 fn streamed_blocking_builds_the_in_memory_file() {
     let scene = hundred_dragons();

@@ -21,10 +21,11 @@
 //! range of more than 2^17 units is binned on an evenly strided sample of
 //! about 2^17, then partitioned whole); a range whose centroids all
 //! coincide is halved. A unit is one triangle up to [`MAX_UNITS`]
-//! triangles, and beyond that [`unit_len`] consecutive triangles of the
-//! Morton order (a compact run: 96 triangles at 100M), so the cut holds
-//! at most 44 MiB (a box, a centroid and two indices a unit) whatever the
-//! scene size, and a build that streams the sorted triangles from disk
+//! triangles, and beyond that a run of consecutive triangles of the
+//! Morton order within one fine Morton cell ([`UnitRule`]), so the cut
+//! holds at most 60 MiB (a box, a centroid, two indices and a start a
+//! unit, and a destination in the streamed build) whatever the scene
+//! size, and a build that streams the sorted triangles from disk
 //! ([`super::external`]) cuts the same blocks as one in memory. Every
 //! block holds at most the capacity, so the budget guarantees of
 //! [`super::blocks`] hold. It is deterministic (exact min/max merges, a
@@ -86,34 +87,94 @@ fn bin_of(c: f32, lo: f32, scale: f32) -> usize {
     super::sbvh::object_bin(c, lo, scale, BINS - 1)
 }
 
-/// Most units the cut splits. A scene of more triangles is cut in units
-/// of [`unit_len`] consecutive triangles of the Morton order, so the
-/// cut's own arrays stay within 44 bytes a unit (44 MiB) whatever the
-/// scene size, and a RAM-bounded build ([`super::external`]), which
-/// gathers the units' boxes from a stream, cuts the same blocks as one in
-/// memory.
+/// Most units the cut splits (about). A scene of more triangles is cut
+/// in units of consecutive triangles of the Morton order ([`UnitRule`]),
+/// so the cut's own arrays stay within 60 bytes a unit (60 MiB) whatever
+/// the scene size, and a RAM-bounded build ([`super::external`]), which
+/// gathers the units from a stream, cuts the same blocks as one in memory.
 pub const MAX_UNITS: u64 = 1 << 20;
 
-/// Triangles of one unit of the cut for `n` triangles (the last unit may
-/// hold fewer): 1 up to [`MAX_UNITS`] triangles.
-pub fn unit_len(n: u64) -> u64 {
-    n.div_ceil(MAX_UNITS).max(1)
+/// Where units start in the sorted triangles. Up to [`MAX_UNITS`]
+/// triangles each is one. Past that, a unit holds at most `len`
+/// triangles and never crosses a Morton cell boundary of `prefix` bits:
+/// consecutive keys can lie far apart where the curve jumps between
+/// cells, and one unit across a jump would stretch its block's box over
+/// both sides (units of two consecutive triangles regardless of cells cost
+/// 14% of the SAH on 35 dragons). `prefix` is the finest level with at
+/// most `MAX_UNITS / 2` boundaries, and `len` keeps the rest within
+/// `MAX_UNITS / 2` more.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct UnitRule {
+    pub prefix: u32,
+    pub len: u64,
 }
 
-/// The cut's input: the box of each unit of `k` consecutive sorted
-/// triangles (the last holds the rest of the `n`).
+impl UnitRule {
+    /// The rule for `n` sorted keys whose adjacent pairs share `hist[p]`
+    /// times a prefix of exactly `p` bits (of 64; [`key_prefix`]).
+    pub fn new(hist: &[u64; 65], n: u64) -> UnitRule {
+        if n <= MAX_UNITS {
+            return UnitRule { prefix: 65, len: 1 };
+        }
+        let half = MAX_UNITS / 2;
+        let (mut prefix, mut below) = (0u32, 0u64);
+        for (p, &h) in hist.iter().enumerate() {
+            if below + h > half {
+                break;
+            }
+            below += h;
+            prefix = p as u32 + 1;
+        }
+        UnitRule { prefix, len: n.div_ceil(half) }
+    }
+    /// Whether the triangle after a unit of `held` triangles whose last
+    /// key is `prev` starts a new unit, its key being `key`.
+    pub fn starts(&self, held: u64, prev: u64, key: u64) -> bool {
+        held == self.len || key_prefix(prev, key) < self.prefix
+    }
+}
+
+/// Bits two sort keys share from the top (64 when equal).
+pub fn key_prefix(a: u64, b: u64) -> u32 {
+    (a ^ b).leading_zeros()
+}
+
+/// The histogram [`UnitRule::new`] takes, of sorted `keys`.
+pub fn prefix_histogram(keys: &[u64]) -> [u64; 65] {
+    keys.par_windows(2)
+        .fold(
+            || [0u64; 65],
+            |mut h, w| {
+                h[key_prefix(w[0], w[1]) as usize] += 1;
+                h
+            },
+        )
+        .reduce(
+            || [0u64; 65],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    *x += y;
+                }
+                a
+            },
+        )
+}
+
+/// The cut's input: each unit's box, and where each starts in the sorted
+/// triangles (`starts[u]..starts[u + 1]`, the last entry the count).
 #[derive(Clone, Debug)]
 pub struct Units {
     pub boxes: Vec<Aabb>,
-    pub k: u64,
-    pub n: u64,
+    pub starts: Vec<u64>,
 }
 
 impl Units {
     /// Triangles of unit `u`.
     fn count(&self, u: u32) -> u64 {
-        let start = u as u64 * self.k;
-        self.k.min(self.n - start)
+        self.starts[u as usize + 1] - self.starts[u as usize]
+    }
+    fn triangles(&self) -> u64 {
+        self.starts.last().copied().unwrap_or(0)
     }
 }
 
@@ -125,10 +186,10 @@ pub struct UnitCut {
     pub blocks: Vec<Block>,
 }
 
-/// Cuts `ids` (and `keys`, kept beside them) into blocks of at most `cap`
-/// triangles by the SAH, reading the triangles' boxes from `source`;
-/// reorders both so that each block is a range, and returns the blocks in
-/// order.
+/// Cuts `ids` (and `keys`, sorted, kept beside them) into blocks of at
+/// most `cap` triangles by the SAH, reading the triangles' boxes from
+/// `source`; reorders both so that each block is a range, and returns the
+/// blocks in order.
 pub fn sah(
     source: &dyn TriangleSource,
     ids: &mut Vec<u32>,
@@ -151,18 +212,28 @@ pub fn sah(
         }
         Ok(())
     })?;
-    let k = unit_len(n as u64);
-    let boxes: Vec<Aabb> = ids
-        .par_chunks(k as usize)
-        .map(|u| u.iter().fold(Aabb::EMPTY, |a, &id| a.union(by_id[id as usize])))
-        .collect();
+    let rule = UnitRule::new(&prefix_histogram(keys), n as u64);
+    let mut starts = vec![0u64];
+    let mut boxes = Vec::new();
+    let mut acc = Aabb::EMPTY;
+    for i in 0..n {
+        if i > 0 && rule.starts(i as u64 - starts.last().expect("a start"), keys[i - 1], keys[i]) {
+            starts.push(i as u64);
+            boxes.push(acc);
+            acc = Aabb::EMPTY;
+        }
+        acc = acc.union(by_id[ids[i] as usize]);
+    }
+    boxes.push(acc);
+    starts.push(n as u64);
     drop(by_id);
-    let cut = sah_units(&Units { boxes, k, n: n as u64 }, cap);
+    let units = Units { boxes, starts };
+    let cut = sah_units(&units, cap);
     // Each unit's triangles, in the units' new order.
     let mut new_ids = Vec::with_capacity(n);
     let mut new_keys = Vec::with_capacity(n);
     for &u in &cut.perm {
-        let r = (u as usize * k as usize)..((u as usize + 1) * k as usize).min(n);
+        let r = units.starts[u as usize] as usize..units.starts[u as usize + 1] as usize;
         new_ids.extend_from_slice(&ids[r.clone()]);
         new_keys.extend_from_slice(&keys[r]);
     }
@@ -185,7 +256,7 @@ pub fn sah_units(units: &Units, cap: u64) -> UnitCut {
     let cent: Vec<Vec3> = boxes.par_iter().map(|b| b.centroid()).collect();
     let mut perm: Vec<u32> = (0..u as u32).collect();
     let mut scratch = vec![0u32; u];
-    let mut blocks = Vec::with_capacity((units.n.div_ceil(cap) * 2) as usize);
+    let mut blocks = Vec::with_capacity((units.triangles().div_ceil(cap) * 2) as usize);
     let mut start = 0u64;
     let mut emit = |len: u64| {
         blocks.push(Block { start, len });
@@ -193,7 +264,7 @@ pub fn sah_units(units: &Units, cap: u64) -> UnitCut {
     };
     let all = cent.par_iter().fold(|| Aabb::EMPTY, |a, &c| a.grow(c)).reduce(|| Aabb::EMPTY, Aabb::union);
     let count = |i: u32| units.count(i);
-    let mut stack = vec![(0usize, u, all, units.n)];
+    let mut stack = vec![(0usize, u, all, units.triangles())];
     while let Some((s, e, cb, tris)) = stack.pop() {
         if tris <= cap {
             emit(tris);

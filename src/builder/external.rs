@@ -13,10 +13,12 @@
 //!    over the run's triangles (100 host bytes a triangle while it runs);
 //!    a full run is spilled to a scratch file.
 //! 3. A k-way merge of the runs from disk gives the sorted triangles as a
-//!    stream; the cut's units ([`cut::Units`], [`cut::MAX_UNITS`] at most)
-//!    gather their boxes from it, and the SAH cut ([`cut::sah_units`])
-//!    runs on them in memory, as it does for an in-memory build.
-//! 4. A second merge streams the sorted triangles again, each to its
+//!    stream: a first one the histogram of adjacent keys' shared prefixes
+//!    (the cut's [`UnitRule`]), a second the units' boxes ([`cut::Units`],
+//!    about [`cut::MAX_UNITS`] at most), and the SAH cut
+//!    ([`cut::sah_units`]) runs on them in memory, as it does for an
+//!    in-memory build.
+//! 4. A third merge streams the sorted triangles again, each to its
 //!    block's range of the blocks' scratch file ([`Spilled`],
 //!    each block read back whole by its SBVH worker).
 //!
@@ -24,7 +26,7 @@
 //! Order is (key, id), as the in-memory radix sort's (stable, ids
 //! ascending in input order), so both paths see the same sequence.
 
-use super::cut::{self, Units};
+use super::cut::{self, UnitRule, Units};
 use super::distribute::{SpillWriter, Spilled};
 use super::morton::{self, Quantizer};
 use super::{GpuPlan, StageSeconds, blocks::Block, bounds, sort};
@@ -201,49 +203,75 @@ pub(crate) fn block(
         return Err(changed(n, runs.total));
     }
 
-    // The units' boxes, from the first merge.
+    // The units' rule from the first merge, their boxes from the second.
     let t = Instant::now();
     let read_bytes = (ram_budget / 4 / runs.count().max(1) as u64).clamp(MIN_READ_BYTES, MAX_READ_BYTES);
-    let k = cut::unit_len(n);
-    let mut boxes = vec![Aabb::EMPTY; n.div_ceil(k) as usize];
+    progress.update("sort", 0, 2 * n);
+    let mut hist = [0u64; 65];
+    let mut prev: Option<u64> = None;
     let mut p = 0u64;
-    progress.update("sort", 0, n);
     runs.merge(read_bytes, &mut |r| {
-        let b = &mut boxes[(p / k) as usize];
-        *b = b.union(cut::triangle_box(&Triangle { v: r.v }));
+        if let Some(k) = prev {
+            hist[cut::key_prefix(k, r.key) as usize] += 1;
+        }
+        prev = Some(r.key);
         p += 1;
         if p.is_multiple_of(1 << 20) {
-            progress.update("sort", p, n);
+            progress.update("sort", p, 2 * n);
         }
         Ok(())
     })?;
+    let rule = UnitRule::new(&hist, n);
+    let (mut starts, mut boxes) = (vec![0u64], Vec::new());
+    let mut acc = Aabb::EMPTY;
+    let (mut p, mut prev) = (0u64, 0u64);
+    runs.merge(read_bytes, &mut |r| {
+        if p > 0 && rule.starts(p - starts.last().expect("a start"), prev, r.key) {
+            starts.push(p);
+            boxes.push(acc);
+            acc = Aabb::EMPTY;
+        }
+        acc = acc.union(cut::triangle_box(&Triangle { v: r.v }));
+        prev = r.key;
+        p += 1;
+        if p.is_multiple_of(1 << 20) {
+            progress.update("sort", n + p, 2 * n);
+        }
+        Ok(())
+    })?;
+    boxes.push(acc);
+    starts.push(n);
     s.sort = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
     progress.update(super::blocks::STAGE, 0, n);
-    let units = Units { boxes, k, n };
+    let units = Units { boxes, starts };
     let unit_cut = cut::sah_units(&units, cap);
-    drop(units);
+    let Units { boxes, starts } = units;
+    drop(boxes);
     // Where each unit's first triangle goes in block order.
     let mut dest = vec![0u64; unit_cut.perm.len()];
     let mut at = 0u64;
     for &u in &unit_cut.perm {
         dest[u as usize] = at;
-        at += k.min(n - u as u64 * k);
+        at += starts[u as usize + 1] - starts[u as usize];
     }
     let blocks = unit_cut.blocks;
     drop(unit_cut.perm);
     progress.update(super::blocks::STAGE, n, n);
     s.blocking = t.elapsed().as_secs_f64();
 
-    // Each triangle to its block's range, from the second merge.
+    // Each triangle to its block's range, from the third merge.
     let t = Instant::now();
     let lens: Vec<u64> = blocks.iter().map(|b| b.len).collect();
     let mut w = SpillWriter::new(AtomicFile::create(scratch)?, lens);
-    let (mut p, mut max_id) = (0u64, 0u32);
+    let (mut p, mut max_id, mut u) = (0u64, 0u32, 0usize);
     progress.update("distribute", 0, n);
     runs.merge(read_bytes, &mut |r| {
-        let pos = dest[(p / k) as usize] + p % k;
+        while p == starts[u + 1] {
+            u += 1;
+        }
+        let pos = dest[u] + (p - starts[u]);
         let b = blocks.partition_point(|b| b.start + b.len <= pos);
         w.push(b, &Triangle { v: r.v }, r.id)?;
         max_id = max_id.max(r.id);
