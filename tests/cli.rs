@@ -1612,3 +1612,51 @@ fn build_with_a_ram_budget_streams_spills_and_writes_the_same_file() {
     assert_eq!(temporaries(&dir), Vec::<String>::new());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A full disk under a streamed build: a 4 MiB tmpfs as the scratch
+/// folder, where the sorted runs (48 bytes a triangle) of a 2M-triangle
+/// scene cannot fit. The build exits non-zero with one error line naming
+/// the scratch file and the full disk, and leaves nothing in either
+/// folder. Needs root to mount the tmpfs (CI runs as root); elsewhere it
+/// says so and checks nothing.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_full_scratch_disk_is_one_clear_error_and_leaves_nothing() {
+    let dir = scratch("full-disk");
+    let small = dir.join("small");
+    std::fs::create_dir_all(&small).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=4m", "tmpfs", small.to_str().unwrap()])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !mounted {
+        eprintln!("skipped: cannot mount a tmpfs here (not root?)");
+        std::fs::remove_dir_all(&dir).ok();
+        return;
+    }
+    let out = dir.join("out.mlbvh");
+    let o = cli()
+        .args(["build", "synthetic:2000000", "-o", out.to_str().unwrap(), "--gpu-budget", "8MiB"])
+        .args(["--backend", "cpu", "--ram-budget", "32MiB", "--scratch", small.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let entries = |d: &std::path::Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(d)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    let left = entries(&small);
+    let umount = std::process::Command::new("umount").arg(&small).status();
+    let e = String::from_utf8_lossy(&o.stderr);
+    let errors: Vec<&str> = e.lines().filter(|l| l.contains("error")).collect();
+    assert!(!o.status.success(), "{e}");
+    assert!(errors.len() == 1 && errors[0].contains("No space left") && errors[0].contains("small"), "{e}");
+    assert_eq!(left, Vec::<String>::new(), "scratch left on the full disk");
+    assert!(!out.exists());
+    assert_eq!(entries(&dir), vec!["small".to_string()]);
+    assert!(umount.is_ok_and(|s| s.success()));
+    std::fs::remove_dir_all(&dir).ok();
+}
