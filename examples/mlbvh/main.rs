@@ -155,7 +155,8 @@ struct TraceArgs {
     /// Any hit (occlusion) instead of closest hit.
     #[arg(long)]
     any: bool,
-    /// RAM for cached blocks.
+    /// RAM for everything the tracer holds: cached blocks, the read-ahead,
+    /// and the rays, hits and records of the sweep being traced.
     #[arg(long, default_value = "1GiB", value_parser = parse_size)]
     ram_budget: u64,
     /// GPU memory for everything the tracer holds: rays, records, hits
@@ -166,9 +167,10 @@ struct TraceArgs {
     /// as the GPU budget leaves).
     #[arg(long, value_parser = parse_size)]
     gpu_cache: Option<u64>,
-    /// Rays traced together (smaller where the GPU budget needs it),
-    /// 1..=16777216; rays are read or made, and hits written, a batch
-    /// at a time.
+    /// Rays traced together where the blocks stay cached in RAM or on the
+    /// GPU (where they cannot, a sweep takes all the RAM budget leaves),
+    /// and most rays of a GPU batch; 1..=16777216. Rays are read or made,
+    /// and hits written, a sweep at a time.
     #[arg(long, default_value_t = 1 << 20)]
     batch: usize,
     /// Where the tracer runs.
@@ -415,25 +417,25 @@ fn info(file: &Path) -> mlbvh::Result<report::Info> {
     })
 }
 
-/// Where a trace's rays come from, a batch at a time: a ray file, or the
-/// generator (whose sequence does not depend on the batching).
+/// Where a trace's rays come from, as the tracer takes them: a ray file,
+/// or the generator (whose sequence does not depend on the batching).
 enum RaySource {
     File(mlbvh::trace::RayReader),
-    Random { rays: mlbvh::trace::RandomRays, left: u64 },
+    Random(mlbvh::trace::RayIter<std::iter::Take<mlbvh::trace::RandomRays>>),
 }
 
 impl RaySource {
     fn open(a: &TraceArgs, h: &mlbvh::format::Header) -> mlbvh::Result<RaySource> {
         match (&a.rays, a.random) {
             (Some(p), None) => Ok(RaySource::File(mlbvh::trace::RayReader::open(p)?)),
-            (None, Some(n)) => Ok(RaySource::Random {
-                rays: mlbvh::trace::RandomRays::new(
+            (None, Some(n)) => Ok(RaySource::Random(mlbvh::trace::RayIter(
+                mlbvh::trace::RandomRays::new(
                     glam::Vec3::from_array(h.scene_min),
                     glam::Vec3::from_array(h.scene_max),
                     a.seed,
-                ),
-                left: n as u64,
-            }),
+                )
+                .take(n),
+            ))),
             _ => Err(mlbvh::Error::InvalidOption {
                 name: "rays",
                 what: "give --rays FILE or --random N".into(),
@@ -442,25 +444,23 @@ impl RaySource {
     }
     /// Rays to come, where the file says (0 where it does not).
     fn total(&self) -> u64 {
+        use mlbvh::trace::RaySource as _;
+        self.remaining().unwrap_or(0)
+    }
+}
+
+impl mlbvh::trace::RaySource for RaySource {
+    fn next_rays(&mut self, max: usize, out: &mut Vec<mlbvh::trace::Ray>) -> mlbvh::Result<usize> {
         match self {
-            RaySource::File(r) => r.rays().unwrap_or(0),
-            RaySource::Random { left, .. } => *left,
+            RaySource::File(r) => r.next_rays(max, out),
+            RaySource::Random(r) => r.next_rays(max, out),
         }
     }
-    /// The next at most `batch` rays into `out` (cleared first); none at the end.
-    fn next_batch(&mut self, batch: usize, out: &mut Vec<mlbvh::trace::Ray>) -> mlbvh::Result<()> {
-        out.clear();
+    fn remaining(&self) -> Option<u64> {
         match self {
-            RaySource::File(r) => {
-                r.read(batch, out)?;
-            }
-            RaySource::Random { rays, left } => {
-                let n = (*left).min(batch as u64) as usize;
-                out.extend(rays.by_ref().take(n));
-                *left -= n as u64;
-            }
+            RaySource::File(r) => r.remaining(),
+            RaySource::Random(r) => r.remaining(),
         }
-        Ok(())
     }
 }
 
@@ -504,22 +504,19 @@ fn trace(a: TraceArgs) -> mlbvh::Result<report::Trace> {
     let bar = Bar::new();
     let overall = Overall::new(&bar, total);
     let mut tracer = mlbvh::trace::Tracer::new(&f, &device, options)?.with_progress(&overall);
-    // Tracing time only: not reading, generating or writing.
+    // Tracing time only: not writing hits (rays are read or made as the
+    // tracer takes them, inside its time).
     let mut secs = t.elapsed().as_secs_f64();
-    let mut st = mlbvh::trace::TraceStats::default();
-    let mut chunk = Vec::with_capacity(batch.min(total.max(1) as usize));
-    loop {
-        source.next_batch(batch, &mut chunk)?;
-        if chunk.is_empty() {
-            break;
-        }
+    let t = Instant::now();
+    let mut writing = 0.0;
+    // The tracer hands the hits over in ray order, a sweep at a time.
+    let st = tracer.trace_stream(&mut source, query, |_, hits| {
         let t = Instant::now();
-        let (hits, s) = tracer.trace(&chunk, query)?;
-        secs += t.elapsed().as_secs_f64();
-        st.add(&s);
-        overall.advance(chunk.len() as u64);
-        out.write_all(bytemuck::cast_slice::<mlbvh::trace::Hit, u8>(&hits)).map_err(io_err)?;
-    }
+        out.write_all(bytemuck::cast_slice::<mlbvh::trace::Hit, u8>(hits)).map_err(io_err)?;
+        writing += t.elapsed().as_secs_f64();
+        Ok(())
+    })?;
+    secs += t.elapsed().as_secs_f64() - writing;
     bar.clear();
     out.into_inner().map_err(|e| io_err(e.into_error()))?.commit()?;
     Ok(report::Trace::new(a.file, &h, &st, secs, &device, a.ram_budget))

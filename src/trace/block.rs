@@ -16,26 +16,26 @@
 //! so `tally` never runs over them). Both count a ray whose hit names a
 //! triangle ([`Hit::is_hit`]), once.
 
-use super::cluster::{Record, RecordKey, Sorted, entry_key};
-use super::cpu::split;
+use super::cluster::{RecordKey, Sorted};
 use super::gpu::GpuTracer;
 use super::intersect::{RaySlabs, RayTriangles, within};
 use super::paging::{self, Beam, BlockCache, Report};
 use super::ray::{Hit, Query, Ray};
 use super::stats::{IoTimes, TraceStats};
+use super::sweep::Buckets;
 use crate::error::{Error, Result};
 use crate::format::{BlockData, MlbvhFile};
 use crate::gpu::shaders::{self, trace_block};
 use crate::gpu::{GpuBuffer, GpuContext, Kernel, UNUSED_SLOT_BYTES};
-use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Instant;
 
 /// One batch's block pass on one backend, driven by [`run`].
 pub(super) trait BlockPass {
     /// Traces the beam of `block`: `data` is the block from RAM or the disk,
-    /// `None` where it is on the GPU already.
-    fn beam(&mut self, block: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()>;
+    /// `None` where it is on the GPU already. Returns the bytes of host
+    /// records it freed (repaid to the RAM budget).
+    fn beam(&mut self, block: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<u64>;
     /// After the walk over the beams, whether or not it succeeded.
     fn walked(&mut self) {}
     /// After the last beam: completes the batch's hits and returns how many
@@ -66,71 +66,77 @@ pub(super) fn run(
     Ok(())
 }
 
-/// The CPU's block pass over a batch's records grouped by block
-/// ([`super::cluster::group_by_block`]), each beam split over the threads.
+/// The CPU's block pass over a sweep's records bucketed by block, each
+/// beam split over the threads a step of pages at a time (so the new hits
+/// held before they are written stay a fixed size).
 pub(super) struct CpuBlockPass<'p> {
     rays: &'p [Ray],
     hits: &'p mut [Hit],
     query: Query,
-    /// The records of each block with any.
-    beams: Vec<&'p [Record]>,
-    /// Each block's index in `beams`.
-    at: HashMap<u32, usize>,
+    buckets: &'p mut Buckets,
+    /// Each block's box in the top tree: a record's entry distance.
+    boxes: &'p [([f32; 3], [f32; 3])],
 }
 
 impl<'p> CpuBlockPass<'p> {
-    /// The pass over `records` (grouped by block) of `rays`, improving `hits`.
-    pub(super) fn new(rays: &'p [Ray], hits: &'p mut [Hit], query: Query, records: &'p [Record]) -> Self {
-        let beams: Vec<&[Record]> = records.chunk_by(|a, b| a.block == b.block).collect();
-        let at = beams.iter().enumerate().map(|(k, b)| (b[0].block, k)).collect();
-        CpuBlockPass { rays, hits, query, beams, at }
-    }
-
-    /// The beams in [`paging::order_beams`]'s order (as the GPU's); every
-    /// block needs its data.
-    pub(super) fn order(&self, cache: &BlockCache) -> Vec<Beam> {
-        let near =
-            |b: u32| self.beams[self.at[&b]].iter().map(|r| entry_key(r.t_entry)).min().unwrap_or(u32::MAX);
-        let mut order: Vec<Beam> =
-            self.beams.iter().map(|b| Beam { block: b[0].block, needs_data: true }).collect();
-        paging::order_beams(&mut order, cache, near);
-        order
+    /// The pass over `buckets` of `rays`, improving `hits`.
+    pub(super) fn new(
+        rays: &'p [Ray],
+        hits: &'p mut [Hit],
+        query: Query,
+        buckets: &'p mut Buckets,
+        boxes: &'p [([f32; 3], [f32; 3])],
+    ) -> Self {
+        CpuBlockPass { rays, hits, query, buckets, boxes }
     }
 }
 
+/// Where ray `r` enters the box `b` (a block's, in the top tree): the
+/// entry distance of its record, found again as the top-level pass found
+/// it (the same test on the same values). A ray that no longer enters it
+/// is never skipped.
+pub(super) fn entry(r: &Ray, b: &([f32; 3], [f32; 3])) -> f32 {
+    RaySlabs::new(r).enter(&b.0, &b.1, r.tmax).unwrap_or(0.0)
+}
+
 impl BlockPass for CpuBlockPass<'_> {
-    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()> {
-        let Some(block) = data else { return Ok(()) };
-        let (rays, query) = (self.rays, self.query);
-        let beam = self.beams[self.at[&b]];
-        let hits_now: &[Hit] = self.hits;
-        let parts = split(beam, |recs| {
-            let mut stack: Vec<(u32, f32)> = Vec::with_capacity(64);
-            let mut out = Vec::with_capacity(recs.len());
-            let mut skip = 0u64;
-            for rec in recs {
-                let mut h = hits_now[rec.ray as usize];
-                let done = match query {
-                    Query::Closest => !within(rec.t_entry, h.t),
-                    Query::Any => h.is_hit(),
-                };
-                if done {
-                    skip += 1;
-                    continue;
+    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<u64> {
+        if let Some(block) = data {
+            let (rays, query) = (self.rays, self.query);
+            let bx = self.boxes[b as usize];
+            for step in self.buckets.beam(b).chunks(super::cpu::step_pages()) {
+                let hits_now: &[Hit] = self.hits;
+                let least = super::cpu::CHUNK.div_ceil(super::sweep::PAGE);
+                let parts = super::cpu::split_by(step, least, |pages| {
+                    let mut stack: Vec<(u32, f32)> = Vec::with_capacity(64);
+                    let mut out = Vec::new();
+                    let mut skip = 0u64;
+                    for &ray in pages.iter().flatten() {
+                        let r = &rays[ray as usize];
+                        let mut h = hits_now[ray as usize];
+                        let done = match query {
+                            Query::Closest => !within(entry(r, &bx), h.t),
+                            Query::Any => h.is_hit(),
+                        };
+                        if done {
+                            skip += 1;
+                            continue;
+                        }
+                        if intersect_block(block, r, query, &mut h, &mut stack) {
+                            out.push((ray, h));
+                        }
+                    }
+                    (out, skip)
+                });
+                for (out, skip) in parts {
+                    stats.records_skipped += skip;
+                    for (ray, h) in out {
+                        self.hits[ray as usize] = h;
+                    }
                 }
-                if intersect_block(block, &rays[rec.ray as usize], query, &mut h, &mut stack) {
-                    out.push((rec.ray, h));
-                }
-            }
-            (out, skip)
-        });
-        for (out, skip) in parts {
-            stats.records_skipped += skip;
-            for (ray, h) in out {
-                self.hits[ray as usize] = h;
             }
         }
-        Ok(())
+        Ok(self.buckets.free(b))
     }
 
     fn finish(self, _: &mut TraceStats) -> Result<u64> {
@@ -323,7 +329,7 @@ impl<'p, 'a> GpuBlockPass<'p, 'a> {
 }
 
 impl BlockPass for GpuBlockPass<'_, '_> {
-    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()> {
+    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<u64> {
         self.gpu.enter_beam(b, data, stats)?;
         let ctx = self.gpu.ctx;
         let slot = self.gpu.slot(b)?;
@@ -355,7 +361,7 @@ impl BlockPass for GpuBlockPass<'_, '_> {
         self.gpu.pending = true;
         self.gpu.leave_beam();
         self.uniforms.push(bp);
-        Ok(())
+        Ok(0)
     }
 
     fn walked(&mut self) {
@@ -396,57 +402,62 @@ const CHUNK_ROOM_RECORDS: usize = 1 << 16;
 /// 48), with a margin.
 const CHUNK_SPARE_BYTES: u64 = 256;
 
-/// The block pass of a batch clustered on the host: each block (paged in
+/// Most records of a clustered beam's chunk: its host copies (rays, hits,
+/// keys, entries, ray indices and the hits read back, 80 bytes a record)
+/// stay a fixed size, outside the sweep's share of the RAM budget.
+pub(super) const CHUNK_HOST_RECORDS: usize = 1 << 17;
+
+/// The block pass of a sweep clustered on the host: each block (paged in
 /// once) traces its beam's rays and current hits sent up in chunks that fit
 /// beside it, the hits read back; they are counted on the host.
 pub(super) struct ClusteredBlockPass<'p, 'a> {
     gpu: &'p mut GpuTracer<'a>,
     rays: &'p [Ray],
     hits: &'p mut [Hit],
-    /// The batch's records grouped by block.
-    records: &'p [Record],
-    /// Where each block's beam starts in `records`.
-    start: Vec<usize>,
+    /// The sweep's records bucketed by block.
+    buckets: &'p mut Buckets,
+    /// Each block's box in the top tree: a record's entry distance.
+    boxes: &'p [([f32; 3], [f32; 3])],
     any_hit: u32,
     kernel: Arc<Kernel>,
     counters: GpuBuffer,
 }
 
 impl<'p, 'a> ClusteredBlockPass<'p, 'a> {
-    /// The pass over `records` (grouped by block, `count` per block) of
-    /// `rays`, improving `hits`; its counters are made (and cleared) now.
+    /// The pass over `buckets` of `rays`, improving `hits`; its counters
+    /// are made (and cleared) now.
     pub(super) fn new(
         gpu: &'p mut GpuTracer<'a>,
         rays: &'p [Ray],
         hits: &'p mut [Hit],
-        records: &'p [Record],
-        count: &[u32],
+        buckets: &'p mut Buckets,
+        boxes: &'p [([f32; 3], [f32; 3])],
         query: Query,
     ) -> Result<Self> {
-        let start = super::cluster::beam_starts(count);
         let any_hit = (query == Query::Any) as u32;
         let ctx = gpu.ctx;
         let kb = ctx.kernel(shaders::TRACE_BLOCK)?;
         let counters = gpu.buffer_for::<BlockCounters>(1)?;
         let zero: BlockCounters = bytemuck::Zeroable::zeroed();
         ctx.write("trace", &counters, 0, bytemuck::bytes_of(&zero))?;
-        Ok(ClusteredBlockPass { gpu, rays, hits, records, start, any_hit, kernel: kb, counters })
+        Ok(ClusteredBlockPass { gpu, rays, hits, buckets, boxes, any_hit, kernel: kb, counters })
     }
 }
 
 impl BlockPass for ClusteredBlockPass<'_, '_> {
-    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<()> {
+    fn beam(&mut self, b: u32, data: Option<&BlockData>, stats: &mut TraceStats) -> Result<u64> {
         self.gpu.enter_beam(b, data, stats)?;
         let ctx = self.gpu.ctx;
         let max_chunk = (ctx.max_binding_bytes() / size_of::<Ray>() as u64) as usize;
-        let (lo, hi) = (self.start[b as usize], self.start[b as usize + 1]);
-        let mut i = lo;
-        while i < hi {
+        let bx = self.boxes[b as usize];
+        let mut left = self.buckets.len(b);
+        let mut ids = self.buckets.beam(b).iter().flatten().copied();
+        while left > 0 {
             // A chunk of the beam: its rays, hits, keys and t_entry in what
             // the budget has left.
             let per =
                 (size_of::<Ray>() + size_of::<Hit>() + size_of::<RecordKey>() + size_of::<u32>()) as u64;
-            let want = (hi - i).min(max_chunk);
+            let want = left.min(max_chunk).min(CHUNK_HOST_RECORDS);
             self.gpu.room(per * want.min(CHUNK_ROOM_RECORDS) as u64)?;
             let spare = self.gpu.headroom + CHUNK_SPARE_BYTES;
             let len = ((ctx.budget().available().saturating_sub(spare) / per) as usize).min(want);
@@ -458,15 +469,16 @@ impl BlockPass for ClusteredBlockPass<'_, '_> {
                     budget: ctx.budget().limit(),
                 });
             }
-            let recs = &self.records[i..i + len];
-            let chunk_rays: Vec<Ray> = recs.iter().map(|r| self.rays[r.ray as usize]).collect();
-            let chunk_hits: Vec<Hit> = recs.iter().map(|r| self.hits[r.ray as usize]).collect();
+            let recs: Vec<u32> = ids.by_ref().take(len).collect();
+            let chunk_rays: Vec<Ray> = recs.iter().map(|&r| self.rays[r as usize]).collect();
+            let chunk_hits: Vec<Hit> = recs.iter().map(|&r| self.hits[r as usize]).collect();
             let chunk_keys: Vec<RecordKey> = (0..len as u32).map(|k| [k, b]).collect();
-            let chunk_t: Vec<u32> = recs.iter().map(|r| r.t_entry.to_bits()).collect();
+            let chunk_t: Vec<u32> = chunk_rays.iter().map(|r| entry(r, &bx).to_bits()).collect();
             let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_rays))?;
             let hit_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_hits))?;
             let key_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_keys))?;
             let t_buf = ctx.upload("trace", bytemuck::cast_slice(&chunk_t))?;
+            drop((chunk_rays, chunk_hits, chunk_keys, chunk_t));
             let bp = ctx.uniform(
                 "trace",
                 &BlockParams { start: 0, len: len as u32, any_hit: self.any_hit, _pad: 0 },
@@ -484,13 +496,13 @@ impl BlockPass for ClusteredBlockPass<'_, '_> {
             ctx.run("trace", enc)?;
             drop((ray_buf, key_buf, t_buf));
             let back: Vec<Hit> = ctx.read_pod("trace", &hit_buf, len)?;
-            for (r, h) in recs.iter().zip(back) {
-                self.hits[r.ray as usize] = h;
+            for (&r, h) in recs.iter().zip(back) {
+                self.hits[r as usize] = h;
             }
-            i += len;
+            left -= len;
         }
         self.gpu.leave_beam();
-        Ok(())
+        Ok(self.buckets.free(b))
     }
 
     fn walked(&mut self) {

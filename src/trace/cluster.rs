@@ -1,6 +1,7 @@
 //! Clustering (phase 2): a batch's records grouped by block into beams.
-//! On the CPU (and for the GPU's host-clustered batches) a stable counting
-//! sort; the GPU's own batches sort on the GPU (`GpuTracer::cluster`).
+//! On the CPU (and for the GPU's host-clustered sweeps) they are bucketed
+//! by block as the top pass makes them (`sweep.rs`); the GPU's own batches
+//! sort on the GPU (`GpuTracer::cluster`).
 
 use super::gpu::GpuTracer;
 use super::top::{BlockCounts, TopRecords};
@@ -22,14 +23,6 @@ const _: () = assert!(std::mem::size_of::<Record>() == 16);
 /// (`vec2<u32>` in WGSL), its entry distance's bits in a `u32` beside it.
 pub(crate) type RecordKey = [u32; 2];
 
-/// Records one batch may hold in host RAM: as many as the tracer's RAM
-/// budget holds at 16 bytes a record (at least 16 MiB of them). The CPU
-/// tracer and the GPU's host-clustered batches cut a batch where its
-/// top-level pass passes this (by at most one round of rays).
-pub(crate) fn record_cap(ram_budget: u64) -> usize {
-    usize::try_from(ram_budget.max(16 << 20) / size_of::<Record>() as u64).unwrap_or(usize::MAX)
-}
-
 /// Where each block's beam starts among records grouped by block, from the
 /// records per block; one entry more: the total.
 pub(crate) fn beam_starts(counts: &[u32]) -> Vec<usize> {
@@ -39,24 +32,6 @@ pub(crate) fn beam_starts(counts: &[u32]) -> Vec<usize> {
         at.push(at[at.len() - 1] + c as usize);
     }
     at
-}
-
-/// `records` (in ray order) stably grouped by block, so in (block, ray)
-/// order: a counting sort, the clustering of the CPU tracer and of the GPU
-/// tracer's host-clustered batches.
-pub(crate) fn group_by_block(records: Vec<Record>, blocks: usize) -> Vec<Record> {
-    let mut counts = vec![0u32; blocks];
-    for r in &records {
-        counts[r.block as usize] += 1;
-    }
-    let mut at = beam_starts(&counts);
-    let mut out = vec![Record { ray: 0, block: 0, t_entry: 0.0, _pad: 0 }; records.len()];
-    for r in records {
-        let k = &mut at[r.block as usize];
-        out[*k] = r;
-        *k += 1;
-    }
-    out
 }
 
 /// A beam's entry distance as the beam order compares it: the bits of a

@@ -3,19 +3,19 @@
 //! phase is split over the CPU's threads; the results do not depend on how.
 
 use super::block::{self, CpuBlockPass};
-use super::cluster::{Record, group_by_block};
-use super::paging::{BlockCache, Report};
-use super::ray::{Hit, Query, Ray};
+use super::paging::{self, Beam, BlockCache, Report};
+use super::ray::{Hit, Query};
+use super::source::{Carry, RaySource};
 use super::stats::TraceStats;
+use super::sweep::{PlanInput, ROUND_RAYS, Sweep};
 use super::top::{self, TopThread};
-use super::tracer::{Backend, Rays};
-use crate::Progress;
+use super::tracer::Backend;
 use crate::error::Result;
 use crate::format::MlbvhFile;
 use std::time::Instant;
 
 /// Rays a thread takes at once; smaller beams stay on one thread.
-const CHUNK: usize = 4096;
+pub(super) const CHUNK: usize = 4096;
 
 fn threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -24,7 +24,12 @@ fn threads() -> usize {
 /// Splits `items` over the CPU's threads in chunks of at least [`CHUNK`];
 /// returns each chunk's result in order.
 pub(super) fn split<T: Sync, R: Send>(items: &[T], f: impl Fn(&[T]) -> R + Sync) -> Vec<R> {
-    let per = items.len().div_ceil(threads()).max(CHUNK);
+    split_by(items, CHUNK, f)
+}
+
+/// [`split`] in chunks of at least `least` items.
+pub(super) fn split_by<T: Sync, R: Send>(items: &[T], least: usize, f: impl Fn(&[T]) -> R + Sync) -> Vec<R> {
+    let per = items.len().div_ceil(threads()).max(least.max(1));
     if items.len() <= per {
         return vec![f(items)];
     }
@@ -34,66 +39,98 @@ pub(super) fn split<T: Sync, R: Send>(items: &[T], f: impl Fn(&[T]) -> R + Sync)
     })
 }
 
+/// Threads a beam's pages are split over at once: a step of the beam
+/// holds each thread's new hits (20 bytes a record) for this many pages.
+pub(super) fn step_pages() -> usize {
+    threads() * 128
+}
+
 /// The CPU backend of a [`super::Tracer`]: the file, its threaded top
-/// tree, and the records a batch may hold.
+/// tree and its blocks' boxes.
 pub(super) struct CpuTracer<'a> {
     file: &'a MlbvhFile,
     top: Vec<TopThread>,
-    /// A batch is cut where its records pass this
-    /// ([`super::cluster::record_cap`]).
-    record_cap: usize,
+    boxes: Vec<([f32; 3], [f32; 3])>,
 }
 
 impl<'a> CpuTracer<'a> {
-    /// `top` is the file's top tree threaded ([`super::thread_top`]);
-    /// `ram_budget` the tracer's.
-    pub(super) fn new(file: &'a MlbvhFile, top: Vec<TopThread>, ram_budget: u64) -> Self {
-        CpuTracer { file, top, record_cap: super::cluster::record_cap(ram_budget) }
+    /// `top` is the file's top tree threaded ([`super::thread_top`]).
+    pub(super) fn new(file: &'a MlbvhFile, top: Vec<TopThread>) -> Self {
+        let boxes = top::leaf_boxes(&top, file.blocks().len());
+        CpuTracer { file, top, boxes }
     }
+}
 
-    /// Traces a prefix of `rays` as one batch: as many as the top-level pass
-    /// reaches before its records pass the record cap (at least one round of
-    /// rays). Returns how many rays it traced; `report` places the batch in
-    /// the call.
-    fn batch(
-        &self,
-        cache: &mut BlockCache,
-        rays: &[Ray],
-        hits: &mut [Hit],
-        query: Query,
-        report: Report<'_>,
-        stats: &mut TraceStats,
-    ) -> Result<usize> {
-        let cap = self.record_cap;
-        // 1. Top-level pass, in rounds small enough that one round cannot make
-        //    more than `cap` records even if every ray entered every block: a
-        //    file whose blocks all overlap cannot make a batch blow up memory.
-        let t = Instant::now();
-        let round = (cap / self.file.blocks().len().max(1)).clamp(1, 1 << 16);
-        let mut records: Vec<Record> = Vec::new();
-        let mut used = 0usize;
-        while used < rays.len() && (used == 0 || records.len() < cap) {
-            let end = (used + round).min(rays.len());
-            top::cpu_pass(&self.top, rays, used as u32..end as u32, &mut records, stats);
-            used = end;
+/// Records one thread's part of a round of the CPU's top-level pass may
+/// hold before they are bucketed (16 bytes each, outside the sweep's share
+/// of the RAM budget: 1 MiB a thread, and a record more a block).
+pub(super) const PART_RECORDS: usize = 1 << 16;
+
+/// Phase 1 of a sweep on the CPU: rays pulled from `src` in rounds, each
+/// round's records bucketed by block (the bucket pages they open lent from
+/// the budget first), until the sweep is full or the source ends, or the
+/// records do not fit: then the rays from the first part that does not fit
+/// go back to `src` for the next sweep.
+pub(super) fn fill(
+    file: &MlbvhFile,
+    top: &[TopThread],
+    cache: &mut BlockCache,
+    sweep: &mut Sweep,
+    src: &mut Carry<'_>,
+    stats: &mut TraceStats,
+) -> Result<()> {
+    let mut counts = vec![0u32; file.blocks().len()];
+    // Rounds whose parts are expected to stay under PART_RECORDS.
+    let expect = (threads() * PART_RECORDS) as f64 / (sweep.plan.records_per_ray.max(1e-3) * 1.5);
+    let round = (expect as usize).clamp(1, ROUND_RAYS);
+    while sweep.free_rays() > 0 {
+        let start = sweep.rays.len();
+        let got = src.next_rays(round.min(sweep.free_rays()), &mut sweep.rays)?;
+        if got == 0 {
+            break;
         }
-        let (rays, hits) = (&rays[..used], &mut hits[..used]);
-        let report = Report { batch: used as u64, ..report };
-        stats.records += records.len() as u64;
-        stats.batches += 1;
-        stats.seconds_top += t.elapsed().as_secs_f64();
+        sweep.hits.resize(sweep.rays.len(), Hit::MISS);
+        let (end, mut pos) = (start + got, start);
+        while pos < end {
+            for part in top::cpu_pass(top, &sweep.rays, pos as u32..end as u32, PART_RECORDS) {
+                counts.fill(0);
+                for r in &part.records {
+                    counts[r.block as usize] += 1;
+                }
+                let grow = sweep.buckets.growth(|b| counts[b] as usize);
+                if grow > sweep.room() {
+                    let first = part.rays.start as usize;
+                    if first == 0 {
+                        return Err(ram_too_small(grow, sweep.room()));
+                    }
+                    // Out of room: these rays and the rest wait for the next sweep.
+                    src.unread(sweep.rays.drain(first..));
+                    sweep.hits.truncate(first);
+                    return Ok(());
+                }
+                sweep.lend(cache, file, grow)?;
+                for r in part.records {
+                    sweep.buckets.push(r.ray, r.block, r.t_entry);
+                }
+                stats.invalid_rays += part.invalid;
+                pos = part.rays.end as usize;
+                if !part.whole {
+                    // Later parts are walked again from here.
+                    break;
+                }
+            }
+        }
+    }
+    Ok(())
+}
 
-        // 2. Clustering: beams of one block, rays in order, in the GPU's
-        //    beam order.
-        let t = Instant::now();
-        let records = group_by_block(records, self.file.blocks().len());
-        let pass = CpuBlockPass::new(rays, hits, query, &records);
-        let beams = pass.order(cache);
-        stats.seconds_cluster += t.elapsed().as_secs_f64();
-
-        // 3. Block pass.
-        block::run(self.file, cache, &beams, &report, stats, pass)?;
-        Ok(used)
+/// A sweep that cannot take one ray: the plan should have prevented it.
+pub(super) fn ram_too_small(need: u64, room: u64) -> crate::Error {
+    crate::Error::InvalidOption {
+        name: "RAM budget",
+        what: format!(
+            "a sweep needs {need} bytes for its first ray's records and has {room} left of the budget"
+        ),
     }
 }
 
@@ -102,29 +139,46 @@ impl Backend for CpuTracer<'_> {
         "cpu"
     }
 
-    /// Traces `rays` in batches of at most `batch` rays whose records (held
-    /// at once) stay near the record cap: a batch is cut where its top-level
-    /// pass passes it.
-    fn trace(
+    fn plan_input(&self, batch: usize, records_per_ray: f64, left: Option<u64>) -> PlanInput {
+        PlanInput { batch, records_per_ray: Some(records_per_ray), gpu_resident: false, left }
+    }
+
+    fn sweep(
         &mut self,
         cache: &mut BlockCache,
-        rays: Rays<'_>,
+        sweep: &mut Sweep,
+        src: &mut Carry<'_>,
         query: Query,
-        batch: usize,
-        progress: &dyn Progress,
-    ) -> Result<(Vec<Hit>, TraceStats)> {
-        let Rays::Host(rays) = rays else { return Err(super::tracer::needs_gpu()) };
-        let mut stats = TraceStats::default();
-        let mut hits = vec![Hit::MISS; rays.len()];
-        let batch = batch.max(1);
-        let total = rays.len() as u64;
-        let mut at = 0;
-        while at < rays.len() {
-            let end = (at + batch).min(rays.len());
-            let report = Report { progress, done: at as u64, batch: (end - at) as u64, total };
-            at += self.batch(cache, &rays[at..end], &mut hits[at..end], query, report, &mut stats)?;
+        _batch: usize,
+        report: Report<'_>,
+        stats: &mut TraceStats,
+    ) -> Result<()> {
+        // 1. Top-level pass, bucketed by block: the clustering (phase 2).
+        let t = Instant::now();
+        fill(self.file, &self.top, cache, sweep, src, stats)?;
+        if sweep.rays.is_empty() {
+            return Ok(());
         }
-        stats.rays += rays.len() as u64;
-        Ok((hits, stats))
+        stats.records += sweep.buckets.records;
+        stats.batches += 1;
+        stats.seconds_top += t.elapsed().as_secs_f64();
+        let report = Report { batch: sweep.rays.len() as u64, ..report };
+
+        // 2. The beams in the GPU's order.
+        let t = Instant::now();
+        let mut beams: Vec<Beam> =
+            sweep.buckets.blocks().map(|block| Beam { block, needs_data: true }).collect();
+        let near = &sweep.buckets.near;
+        paging::order_beams(&mut beams, cache, |b| near[b as usize]);
+        stats.seconds_cluster += t.elapsed().as_secs_f64();
+
+        // 3. Block pass.
+        let mut buckets = std::mem::replace(&mut sweep.buckets, super::sweep::Buckets::none());
+        let before = buckets.bytes();
+        let pass = CpuBlockPass::new(&sweep.rays, &mut sweep.hits, query, &mut buckets, &self.boxes);
+        let done = block::run(self.file, cache, &beams, &report, stats, pass);
+        sweep.freed(before - buckets.bytes());
+        sweep.buckets = buckets;
+        done
     }
 }

@@ -6,10 +6,12 @@
 //! a block is uploaded again only after it had to go.
 
 use super::block::{self, BatchBuffers, BlockCounters, BlockParams, ClusteredBlockPass, GpuBlockPass};
-use super::cluster::{Record, RecordKey, group_by_block, record_cap};
+use super::cluster::RecordKey;
 use super::paging::{self, Beam, BlockCache, Report};
 use super::ray::{Hit, Query, Ray};
+use super::source::{Carry, RaySource};
 use super::stats::TraceStats;
+use super::sweep::{PlanInput, Sweep};
 use super::top::{BlockCounts, TopCounts, TopThread};
 use super::tracer::{Backend, Rays};
 use crate::Progress;
@@ -60,6 +62,8 @@ pub(crate) struct GpuTracer<'a> {
     awaiting: std::collections::HashSet<u32>,
     /// Slots freed so far.
     evictions: u64,
+    /// Each block's box in the top tree (a clustered record's entry).
+    boxes: std::sync::Arc<Vec<([f32; 3], [f32; 3])>>,
 }
 
 /// GPU bytes of one block's slot: its nodes and its triangles (the rest
@@ -138,6 +142,7 @@ impl<'a> GpuTracer<'a> {
                 ),
             });
         }
+        let boxes = std::sync::Arc::new(super::top::leaf_boxes(top, file.blocks().len()));
         let top = ctx.upload("trace", bytemuck::cast_slice(top))?;
         Ok(GpuTracer {
             ctx,
@@ -155,6 +160,7 @@ impl<'a> GpuTracer<'a> {
             pinned: None,
             awaiting: Default::default(),
             evictions: 0,
+            boxes,
         })
     }
 
@@ -356,144 +362,143 @@ impl<'a> GpuTracer<'a> {
         Ok(out)
     }
 
-    /// One batch of host rays clustered on the host: the top pass in pieces
-    /// that fit the GPU, records back to RAM (12 bytes each), grouped by
-    /// block (a stable counting sort: pieces and their records are in ray
-    /// order), then block by block — each paged in once — its beam's rays
-    /// and hits sent up in chunks that fit beside it and the hits read back.
-    /// It may stop short of `rays` at the record cap: returns the hits of
-    /// the rays it traced.
-    fn batch_clustered(
+    /// Whether a sweep's blocks all stay on the GPU beside a batch of
+    /// `batch` rays (then batches run all on the GPU and their records
+    /// never come to the host); otherwise sweeps are clustered on the host.
+    fn blocks_stay(&self, batch: usize) -> bool {
+        let len = self.batch_size((batch.max(1) as u64).min(1 << 30), true);
+        let others = self.ctx.budget().in_use().saturating_sub(self.resident_bytes);
+        self.all_blocks <= self.cache_cap
+            && others + self.all_blocks + self.headroom + batch_bytes(len, len, 1, true)
+                <= self.ctx.budget().limit()
+    }
+
+    /// Phase 1 of a sweep clustered on the host: rays pulled from `src`,
+    /// the top pass run on them in pieces that fit the GPU, each piece's
+    /// records read back (8 bytes each, while they are bucketed) and
+    /// bucketed by block, until the sweep is full, out of room or the
+    /// source ends. A piece whose records do not fit the sweep's room is
+    /// redone smaller; where not even the smallest fits, its rays go back
+    /// to `src` for the next sweep.
+    fn fill(
         &mut self,
         cache: &mut BlockCache,
-        rays: &[Ray],
-        query: Query,
-        report: &Report<'_>,
+        sweep: &mut Sweep,
+        src: &mut Carry<'_>,
         stats: &mut TraceStats,
-    ) -> std::result::Result<Vec<Hit>, BatchError> {
+    ) -> Result<()> {
         let ctx = self.ctx;
-        let nb = self.file.blocks().len();
-        let t = Instant::now();
-        let mut records: Vec<Record> = Vec::new();
-        let mut count = vec![0u32; nb];
-        let mut near = vec![u32::MAX; nb];
+        let file = self.file;
+        let nb = file.blocks().len();
         let g = granule(ctx);
-        let mut piece = self.batch_size(rays.len() as u64, true);
-        let mut at = 0usize;
-        // Records come back to RAM: the batch ends where they pass the
-        // cap (by at most one piece, which the GPU budget bounds).
-        let cap = record_cap(cache.budget());
-        while at < rays.len() && (at == 0 || records.len() < cap) {
-            let len = (piece as usize).min(rays.len() - at);
-            self.room(bytes_of::<Ray>(len as u64))?;
-            let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&rays[at..at + len]))?;
-            match self.top_pass(&ray_buf, len as u64) {
-                Ok(top) => {
-                    let r = top.records;
-                    let k: Vec<RecordKey> = ctx.read_pod("trace", &top.keys, r as usize)?;
-                    let v: Vec<u32> = ctx.read_pod("trace", &top.t_entry, r as usize)?;
-                    records.extend(k.iter().zip(v).map(|(&[ray, block], t)| Record {
-                        ray: ray + at as u32,
-                        block,
-                        t_entry: f32::from_bits(t),
-                        _pad: 0,
-                    }));
-                    let per = BlockCounts::read(ctx, &top.per_block, nb)?;
-                    for b in 0..nb {
-                        count[b] += per.records[b];
-                        near[b] = near[b].min(per.near[b]);
+        let mut piece = self.batch_size(sweep.plan.cap as u64, true);
+        while sweep.free_rays() > 0 {
+            let start = sweep.rays.len();
+            let got = src.next_rays((piece as usize).min(sweep.free_rays()), &mut sweep.rays)?;
+            if got == 0 {
+                break;
+            }
+            sweep.hits.resize(sweep.rays.len(), Hit::MISS);
+            let mut at = start;
+            while at < start + got {
+                let len = (piece as usize).min(start + got - at);
+                self.room(bytes_of::<Ray>(len as u64))?;
+                let ray_buf = ctx.upload("trace", bytemuck::cast_slice(&sweep.rays[at..at + len]))?;
+                let top = match self.top_pass(&ray_buf, len as u64) {
+                    Ok(top) => top,
+                    Err(BatchError::TooBig(_) | BatchError::Other(Error::Budget { .. }))
+                        if len as u64 > g =>
+                    {
+                        piece = (len as u64 / 2).next_multiple_of(g);
+                        stats.batch_retries += 1;
+                        continue;
                     }
-                    stats.invalid_rays += per.invalid as u64;
-                    self.note_records(r, len as u64);
-                    at += len;
+                    Err(BatchError::TooBig(t)) => {
+                        return Err(Error::Budget {
+                            stage: "trace batch",
+                            requested: t.records,
+                            in_use: ctx.budget().in_use(),
+                            budget: ctx.budget().limit(),
+                        });
+                    }
+                    Err(BatchError::Other(e)) => return Err(e),
+                };
+                drop(ray_buf);
+                let r = top.records;
+                let per = BlockCounts::read(ctx, &top.per_block, nb)?;
+                let need = sweep.buckets.growth(|b| per.records[b] as usize);
+                if need > sweep.room() {
+                    if len as u64 > g {
+                        piece = (len as u64 / 2).next_multiple_of(g);
+                        stats.batch_retries += 1;
+                        continue;
+                    }
+                    if at == 0 {
+                        return Err(super::cpu::ram_too_small(need, sweep.room()));
+                    }
+                    // Out of room: the rest waits for the next sweep.
+                    src.unread(sweep.rays.drain(at..));
+                    sweep.hits.truncate(at);
+                    return Ok(());
                 }
-                Err(BatchError::TooBig(_) | BatchError::Other(Error::Budget { .. })) if len as u64 > g => {
-                    piece = (len as u64 / 2).next_multiple_of(g);
-                    stats.batch_retries += 1;
+                sweep.lend(cache, file, need)?;
+                // Read back in pieces, so what is held before bucketing
+                // stays a fixed size.
+                let mut done = 0u64;
+                while done < r {
+                    let n = (r - done).min(KEYS_READ as u64);
+                    let bytes =
+                        ctx.read("trace", &top.keys, bytes_of::<RecordKey>(done), bytes_of::<RecordKey>(n))?;
+                    for key in bytes.chunks_exact(size_of::<RecordKey>()) {
+                        let [ray, block]: RecordKey = bytemuck::pod_read_unaligned(key);
+                        if block as usize >= nb || ray as usize >= len {
+                            return Err(Error::Internal {
+                                stage: "trace",
+                                what: format!("the top pass wrote a record of ray {ray} in block {block}"),
+                            });
+                        }
+                        sweep.buckets.push_ray(ray + at as u32, block);
+                    }
+                    done += n;
                 }
-                Err(e) => return Err(e),
+                drop(top);
+                sweep.buckets.merge_near(&per.near);
+                stats.invalid_rays += per.invalid as u64;
+                stats.records += r;
+                self.note_records(r, len as u64);
+                at += len;
             }
         }
-        let rays = &rays[..at];
-        stats.records += records.len() as u64;
-        stats.batches += 1;
-        stats.seconds_top += t.elapsed().as_secs_f64();
-
-        // Clustering on the host, as the CPU tracer's; the beams in the
-        // same order as the GPU-resident batches'.
-        let t = Instant::now();
-        let records = group_by_block(records, nb);
-        let beams = self.schedule(cache, &count, &near);
-        stats.seconds_cluster += t.elapsed().as_secs_f64();
-
-        let mut hits = vec![Hit::MISS; rays.len()];
-        let file = self.file;
-        let pass = ClusteredBlockPass::new(self, rays, &mut hits, &records, &count, query)?;
-        block::run(file, cache, &beams, report, stats, pass)?;
-        Ok(hits)
-    }
-}
-
-impl Backend for GpuTracer<'_> {
-    fn name(&self) -> &'static str {
-        "gpu"
+        Ok(())
     }
 
-    fn resident_blocks(&self) -> usize {
-        self.slots.len()
-    }
-
-    fn evictions(&self) -> u64 {
-        self.evictions
-    }
-
-    fn gpu_budget(&self) -> Option<&crate::gpu::Budget> {
-        Some(self.ctx.budget())
-    }
-
-    /// Traces `rays` in batches of at most `batch` rays, each sized to fit
-    /// the budget (and one binding); one that still does not fit is retried
-    /// smaller. Returns the hits of host rays (none for device rays).
-    fn trace(
+    /// Traces host or device rays in batches of at most `batch` rays, all
+    /// on the GPU, each sized to fit the budget (and one binding); one that
+    /// still does not fit is retried smaller. `done` rays of the call came
+    /// before, of `total`. Returns the hits of host rays (none for device
+    /// rays).
+    fn batches(
         &mut self,
         cache: &mut BlockCache,
         rays: Rays<'_>,
         query: Query,
         batch: usize,
-        progress: &dyn Progress,
-    ) -> Result<(Vec<Hit>, TraceStats)> {
-        let mut stats = TraceStats::default();
+        progress: (&dyn Progress, u64, u64),
+        stats: &mut TraceStats,
+    ) -> Result<Vec<Hit>> {
+        let (progress, done, total) = progress;
         let n = rays.len();
         let g = granule(self.ctx);
         let host = matches!(rays, Rays::Host(_));
         let mut cap = (batch.max(1) as u64).min(1 << 30);
-        let mut hits = Vec::new();
+        let mut hits = Vec::with_capacity(if host { n as usize } else { 0 });
         let mut at = 0u64;
         while at < n {
-            let mut len = self.batch_size(cap, host).min(n - at);
+            let len = self.batch_size(cap, host).min(n - at);
             let mut s = TraceStats::default();
-            // Host rays that would need several batches while the blocks
-            // do not all stay on the GPU beside one: one batch clustered on
-            // the host instead, so each block is paged in once for it.
-            let outer = cap.min(n - at);
-            let others = self.ctx.budget().in_use().saturating_sub(self.resident_bytes);
-            let clustered = len < outer
-                && others + self.all_blocks + self.headroom + batch_bytes(len, len, 1, true)
-                    > self.ctx.budget().limit();
-            if clustered {
-                len = outer;
-            }
-            let report = Report { progress, done: at, batch: len, total: n };
-            let result = match rays {
-                Rays::Host(r) if clustered => {
-                    self.batch_clustered(cache, &r[at as usize..(at + len) as usize], query, &report, &mut s)
-                }
-                _ => self.batch_on_gpu(cache, rays, at..at + len, query, &report, &mut s),
-            };
-            match result {
+            let report = Report { progress, done: done + at, batch: len, total };
+            match self.batch_on_gpu(cache, rays, at..at + len, query, &report, &mut s) {
                 Ok(h) => {
-                    // A clustered batch may stop short at its record cap.
-                    let len = if clustered { h.len() as u64 } else { len };
                     hits.extend(h);
                     self.note_records(s.records, len);
                     stats.add(&s);
@@ -524,10 +529,104 @@ impl Backend for GpuTracer<'_> {
                 Err(BatchError::Other(e)) => return Err(e),
             }
         }
-        stats.rays += n;
-        Ok((hits, stats))
+        Ok(hits)
     }
 }
+
+impl Backend for GpuTracer<'_> {
+    fn name(&self) -> &'static str {
+        "gpu"
+    }
+
+    fn resident_blocks(&self) -> usize {
+        self.slots.len()
+    }
+
+    fn evictions(&self) -> u64 {
+        self.evictions
+    }
+
+    fn gpu_budget(&self) -> Option<&crate::gpu::Budget> {
+        Some(self.ctx.budget())
+    }
+
+    fn plan_input(&self, batch: usize, records_per_ray: f64, left: Option<u64>) -> PlanInput {
+        let gpu_resident = self.blocks_stay(batch);
+        PlanInput { batch, records_per_ray: (!gpu_resident).then_some(records_per_ray), gpu_resident, left }
+    }
+
+    fn sweep(
+        &mut self,
+        cache: &mut BlockCache,
+        sweep: &mut Sweep,
+        src: &mut Carry<'_>,
+        query: Query,
+        batch: usize,
+        report: Report<'_>,
+        stats: &mut TraceStats,
+    ) -> Result<()> {
+        if !sweep.plan.buckets {
+            // The blocks stay on the GPU: batches all on the GPU.
+            while sweep.free_rays() > 0 && src.next_rays(sweep.free_rays(), &mut sweep.rays)? > 0 {}
+            if sweep.rays.is_empty() {
+                return Ok(());
+            }
+            let rays = std::mem::take(&mut sweep.rays);
+            let progress = (report.progress, report.done, report.total.max(report.done + rays.len() as u64));
+            let hits = self.batches(cache, Rays::Host(&rays), query, batch, progress, stats);
+            sweep.rays = rays;
+            sweep.hits = hits?;
+            return Ok(());
+        }
+        // 1. Top-level pass on the GPU, records bucketed on the host (the
+        //    clustering, phase 2).
+        let t = Instant::now();
+        self.fill(cache, sweep, src, stats)?;
+        if sweep.rays.is_empty() {
+            return Ok(());
+        }
+        stats.batches += 1;
+        stats.seconds_top += t.elapsed().as_secs_f64();
+        let report = Report { batch: sweep.rays.len() as u64, ..report };
+
+        // 2. The beams in the GPU-resident batches' order.
+        let t = Instant::now();
+        let nb = self.file.blocks().len();
+        let counts: Vec<u32> = (0..nb as u32).map(|b| sweep.buckets.len(b) as u32).collect();
+        let beams = self.schedule(cache, &counts, &sweep.buckets.near);
+        stats.seconds_cluster += t.elapsed().as_secs_f64();
+
+        // 3. Block pass, each block paged in once.
+        let mut buckets = std::mem::replace(&mut sweep.buckets, super::sweep::Buckets::none());
+        let before = buckets.bytes();
+        let boxes = self.boxes.clone();
+        let file = self.file;
+        let done = ClusteredBlockPass::new(self, &sweep.rays, &mut sweep.hits, &mut buckets, &boxes, query)
+            .and_then(|pass| block::run(file, cache, &beams, &report, stats, pass));
+        sweep.freed(before - buckets.bytes());
+        sweep.buckets = buckets;
+        done
+    }
+
+    fn trace_device(
+        &mut self,
+        cache: &mut BlockCache,
+        rays: Rays<'_>,
+        query: Query,
+        batch: usize,
+        progress: &dyn Progress,
+    ) -> Result<TraceStats> {
+        let mut stats = TraceStats::default();
+        let n = rays.len();
+        self.batches(cache, rays, query, batch, (progress, 0, n), &mut stats)?;
+        stats.rays += n;
+        Ok(stats)
+    }
+}
+
+/// Record keys a clustered sweep reads back at once (2 MiB, twice while
+/// they are bucketed).
+const KEYS_READ: usize = 1 << 18;
 
 /// Batches start at multiples of this many rays, so a caller's ray and hit
 /// buffers can be bound from there (a granule's hits fill an alignment).

@@ -50,7 +50,9 @@ mod oracle;
 mod paging;
 mod ray;
 mod ray_file;
+mod source;
 mod stats;
+mod sweep;
 pub(crate) mod top;
 mod tracer;
 
@@ -60,6 +62,7 @@ pub use intersect::{RaySlabs, RayTriangles, SLAB_PAD, TriHit, ray_box, ray_trian
 pub use oracle::{RefHit, agreement};
 pub use ray::{Hit, MAX_DIR, Query, Ray};
 pub use ray_file::{RayReader, read_rays, write_hits};
+pub use source::{RayIter, RaySource};
 pub use stats::TraceStats;
 pub use top::{TopThread, thread_top};
 pub use tracer::{TraceOptions, Tracer};

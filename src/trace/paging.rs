@@ -1,6 +1,11 @@
 //! Paging blocks from disk into RAM for both tracers: an LRU cache within
 //! the RAM budget, and a walk over a batch's beams that reads the next
 //! uncached block on an I/O thread while the current one is intersected.
+//!
+//! The cache is also the RAM budget's ledger: a sweep's rays, hits and
+//! records are *lent* from it ([`BlockCache::lend`], evicting blocks to
+//! make the room) and repaid as they are freed, so blocks, read-ahead and
+//! the sweep together stay within the one budget.
 
 use super::stats::IoTimes;
 use crate::Progress;
@@ -11,12 +16,14 @@ use std::sync::{Arc, mpsc};
 use std::time::Instant;
 
 /// An LRU cache of blocks within a byte budget. A read-ahead reserves its
-/// bytes before it starts, so cached plus in-flight bytes stay within the
-/// budget.
+/// bytes before it starts, and a sweep borrows its bytes ([`Self::lend`]),
+/// so cached, in-flight and lent bytes together stay within the budget.
 pub(crate) struct BlockCache {
     budget: u64,
     held: u64,
     reserved: u64,
+    /// Bytes lent to the sweep being traced (rays, hits, records).
+    lent: u64,
     peak: u64,
     blocks: HashMap<u32, Arc<BlockData>>,
     order: VecDeque<u32>,
@@ -30,7 +37,7 @@ pub(crate) struct CacheCounts {
     /// Blocks read from disk.
     pub reads: u64,
     pub bytes_read: u64,
-    /// Most bytes held at once (cache and read-ahead).
+    /// Most bytes held at once (cache, read-ahead and sweep).
     pub peak: u64,
 }
 
@@ -44,6 +51,7 @@ impl BlockCache {
             budget,
             held: 0,
             reserved: 0,
+            lent: 0,
             peak: 0,
             blocks: HashMap::new(),
             order: VecDeque::new(),
@@ -55,6 +63,28 @@ impl BlockCache {
     /// Blocks read from disk so far, their bytes, and the peak bytes held.
     pub(crate) fn counts(&self) -> CacheCounts {
         CacheCounts { reads: self.reads, bytes_read: self.bytes_read, peak: self.peak }
+    }
+
+    /// Lends `bytes` of the budget to a sweep, evicting cached blocks to
+    /// make the room; false (nothing lent) if even an empty cache has not.
+    /// Only between walks: a block in use must not be evicted under it.
+    pub(crate) fn lend(&mut self, file: &MlbvhFile, bytes: u64) -> bool {
+        if !self.make_room(file, bytes, None) {
+            return false;
+        }
+        self.lent += bytes;
+        self.peak = self.peak.max(self.held + self.reserved + self.lent);
+        true
+    }
+
+    /// Takes back `bytes` lent (freed by the sweep).
+    pub(crate) fn repay(&mut self, bytes: u64) {
+        self.lent -= bytes.min(self.lent);
+    }
+
+    /// Bytes lent now.
+    pub(crate) fn lent(&self) -> u64 {
+        self.lent
     }
 
     pub(crate) fn contains(&self, b: u32) -> bool {
@@ -70,7 +100,7 @@ impl BlockCache {
     /// bytes fit. False if they cannot.
     fn make_room(&mut self, file: &MlbvhFile, len: u64, keep: Option<u32>) -> bool {
         let mut kept = Vec::new();
-        while self.held + self.reserved + len > self.budget {
+        while self.held + self.reserved + self.lent + len > self.budget {
             let Some(old) = self.order.pop_front() else { break };
             if Some(old) == keep {
                 kept.push(old);
@@ -82,7 +112,7 @@ impl BlockCache {
         for k in kept {
             self.order.push_front(k);
         }
-        self.held + self.reserved + len <= self.budget
+        self.held + self.reserved + self.lent + len <= self.budget
     }
 
     /// Block `b`, from the cache or read (and checksum-verified) now.
@@ -117,7 +147,7 @@ impl BlockCache {
         self.reads += 1;
         self.bytes_read += len;
         self.held += len;
-        self.peak = self.peak.max(self.held + self.reserved);
+        self.peak = self.peak.max(self.held + self.reserved + self.lent);
         self.blocks.insert(b, d.clone());
         self.touch(b);
         d
@@ -164,14 +194,16 @@ impl Report<'_> {
 /// block, the next block that needs reading is read on an I/O thread (when
 /// the RAM budget has room for both). Blocks already on the GPU are visited
 /// without data. Seconds spent waiting for reads and reading (on either
-/// thread) are added to `io`.
+/// thread) are added to `io`. `visit` returns the bytes of the sweep it
+/// freed (a beam's records), repaid to the cache's ledger, so later blocks
+/// may stay cached for the next sweep.
 pub(crate) fn walk(
     file: &MlbvhFile,
     cache: &mut BlockCache,
     order: &[Beam],
     io: &mut IoTimes,
     report: &Report<'_>,
-    visit: &mut dyn FnMut(u32, Option<&BlockData>) -> Result<()>,
+    visit: &mut dyn FnMut(u32, Option<&BlockData>) -> Result<u64>,
 ) -> Result<()> {
     std::thread::scope(|s| {
         let (want_tx, want_rx) = mpsc::channel::<u32>();
@@ -218,7 +250,8 @@ pub(crate) fn walk(
                     want_tx.send(next).map_err(|_| lost())?;
                     ahead = Some(next);
                 }
-                visit(b, data.as_deref())?;
+                let freed = visit(b, data.as_deref())?;
+                cache.repay(freed);
                 report.beam(k + 1, order.len());
             }
             Ok(())

@@ -78,6 +78,11 @@ impl RayReader {
         self.len
     }
 
+    /// Rays not yet read, where known (a regular file).
+    pub fn rays_left(&self) -> Option<u64> {
+        self.len.map(|n| n - self.bytes / RAY_BYTES as u64)
+    }
+
     /// Appends up to `max` rays to `out`; returns how many (0 at the end).
     pub fn read(&mut self, max: usize, out: &mut Vec<Ray>) -> crate::Result<usize> {
         use std::io::Read;

@@ -19,15 +19,21 @@ pub struct TraceStats {
     /// Blocks freed from GPU memory to make room (paging on the GPU).
     pub gpu_evictions: u64,
     pub bytes_uploaded: u64,
-    /// Ray batches traced (each runs all three phases).
+    /// Ray batches traced (each runs all three phases): a sweep whose
+    /// records are bucketed in RAM is one; a sweep whose blocks stay on the
+    /// GPU runs as many as fit its budget.
     pub batches: u64,
+    /// Sweeps: sets of rays held at once, each a walk over their blocks.
+    pub sweeps: u64,
     /// GPU batches redone smaller because they did not fit.
     pub batch_retries: u64,
     /// Beams traced (a block with records in a batch is one beam).
     pub beams: u64,
     /// Beams whose block was already on the GPU (no upload).
     pub resident_beams: u64,
-    /// Most bytes of blocks held in RAM at once (cache and read-ahead).
+    /// Most bytes of the RAM budget held at once: cached blocks, the
+    /// read-ahead, and the sweep's rays, hits and records (over the
+    /// tracer's life).
     pub peak_ram_bytes: u64,
     /// Most GPU bytes held at once (0 on the CPU).
     pub peak_gpu_bytes: u64,
@@ -43,6 +49,12 @@ pub struct TraceStats {
 }
 
 impl TraceStats {
+    /// The share of `seconds` (a trace's wall time) spent waiting for
+    /// blocks to come off the disk.
+    pub fn io_wait_share(&self, seconds: f64) -> f64 {
+        if seconds > 0.0 { self.seconds_io_wait / seconds } else { 0.0 }
+    }
+
     /// Adds a block pass that took `secs` in all, `io` of it spent on
     /// block reads.
     pub(crate) fn add_block_pass(&mut self, secs: f64, io: IoTimes) {
@@ -64,6 +76,7 @@ impl TraceStats {
         self.gpu_evictions += o.gpu_evictions;
         self.bytes_uploaded += o.bytes_uploaded;
         self.batches += o.batches;
+        self.sweeps += o.sweeps;
         self.batch_retries += o.batch_retries;
         self.beams += o.beams;
         self.resident_beams += o.resident_beams;

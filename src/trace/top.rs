@@ -7,7 +7,6 @@ use super::cpu::split;
 use super::gpu::{BatchError, GpuTracer, TooBig};
 use super::intersect::RaySlabs;
 use super::ray::Ray;
-use super::stats::TraceStats;
 use crate::error::Result;
 use crate::gpu::shaders::{self, trace_top};
 use crate::gpu::{GpuBuffer, GpuContext, UNUSED_SLOT_BYTES, bytes_of, sort};
@@ -61,47 +60,84 @@ pub fn thread_top(top: &[crate::bvh::Node]) -> Vec<TopThread> {
     out
 }
 
-/// Phase 1 on the CPU for rays `ids` (stackless, as trace_top.wgsl): their
-/// records, in ray order, appended to `records`; invalid rays counted.
-pub(super) fn cpu_pass(
-    top: &[TopThread],
-    rays: &[Ray],
-    ids: std::ops::Range<u32>,
-    records: &mut Vec<Record>,
-    stats: &mut TraceStats,
-) {
+/// The blocks ray `r` enters, walking the threaded top tree without a stack
+/// (as trace_top.wgsl): `record(block, t_entry)` for each, in tree order.
+pub(super) fn walk_top(top: &[TopThread], r: &Ray, mut record: impl FnMut(u32, f32)) {
+    let slabs = RaySlabs::new(r);
+    let mut k = 0usize;
+    while let Some(node) = top.get(k) {
+        let Some(te) = slabs.enter(&node.min, &node.max, r.tmax) else {
+            k = node.escape as usize;
+            continue;
+        };
+        if node.block != u32::MAX {
+            record(node.block, te);
+            k = node.escape as usize;
+        } else {
+            k += 1;
+        }
+    }
+}
+
+/// A thread's part of the CPU's top-level pass: the records of rays
+/// `rays` in ray order, and how many of them were invalid.
+pub(super) struct Part {
+    pub records: Vec<Record>,
+    pub invalid: u64,
+    pub rays: std::ops::Range<u32>,
+    /// Whether it walked its whole chunk (false: it stopped at `most`).
+    pub whole: bool,
+}
+
+/// Phase 1 on the CPU for rays `ids` (stackless, as trace_top.wgsl), split
+/// over the threads in chunks of rays: each thread stops once it holds
+/// `most` records, so what a pass holds stays bounded however many blocks
+/// its rays enter. The parts in ray order.
+pub(super) fn cpu_pass(top: &[TopThread], rays: &[Ray], ids: std::ops::Range<u32>, most: usize) -> Vec<Part> {
     let idx: Vec<u32> = ids.collect();
-    let parts = split(&idx, |ids| {
-        let mut records = Vec::new();
-        let mut invalid = 0u64;
-        for &i in ids {
+    // A ray makes at most a record a leaf.
+    let leaves = top.iter().filter(|t| t.block != u32::MAX).count();
+    split(&idx, |ids| {
+        let mut records = Vec::with_capacity(most + leaves);
+        let (mut invalid, mut k) = (0u64, 0usize);
+        while k < ids.len() && records.len() < most {
+            let i = ids[k];
+            k += 1;
             let r = &rays[i as usize];
             if !r.is_valid() {
                 invalid += 1;
                 continue;
             }
-            let slabs = RaySlabs::new(r);
-            let mut k = 0usize;
-            while let Some(node) = top.get(k) {
-                let Some(te) = slabs.enter(&node.min, &node.max, r.tmax) else {
-                    k = node.escape as usize;
-                    continue;
-                };
-                if node.block != u32::MAX {
-                    records.push(Record { ray: i, block: node.block, t_entry: te, _pad: 0 });
-                    k = node.escape as usize;
-                } else {
-                    k += 1;
-                }
-            }
+            walk_top(top, r, |block, t_entry| records.push(Record { ray: i, block, t_entry, _pad: 0 }));
         }
-        (records, invalid)
-    });
-    records.reserve(parts.iter().map(|p| p.0.len()).sum());
-    for (r, invalid) in parts {
-        records.extend(r);
-        stats.invalid_rays += invalid;
+        let first = ids.first().copied().unwrap_or(0);
+        Part { records, invalid, rays: first..first + k as u32, whole: k == ids.len() }
+    })
+}
+
+/// Records `rays` make (counted, not kept): sizes sweeps before any is held.
+pub(super) fn cpu_count(top: &[TopThread], rays: &[Ray]) -> u64 {
+    split(rays, |rays| {
+        let mut n = 0u64;
+        for r in rays.iter().filter(|r| r.is_valid()) {
+            walk_top(top, r, |_, _| n += 1);
+        }
+        n
+    })
+    .into_iter()
+    .sum()
+}
+
+/// Each block's box in the top tree (its leaf's), so a record's entry
+/// distance can be found again from its ray instead of being kept.
+pub(super) fn leaf_boxes(top: &[TopThread], nblocks: usize) -> Vec<([f32; 3], [f32; 3])> {
+    let mut boxes = vec![([0.0; 3], [0.0; 3]); nblocks];
+    for t in top.iter().filter(|t| t.block != u32::MAX) {
+        if let Some(b) = boxes.get_mut(t.block as usize) {
+            *b = (t.min, t.max);
+        }
     }
+    boxes
 }
 
 #[repr(C)]
