@@ -335,8 +335,9 @@ fn trace_on_the_gpu_within_the_build_budget_and_refuses_one_too_small() {
         hits.to_str().unwrap(),
         "--gpu-budget",
         "4MiB",
+        // The RAM budget holds the 300k rays' sweep too (some 56 B a ray).
         "--ram-budget",
-        "4MiB",
+        "24MiB",
         "--backend",
         "gpu",
         "--json",
@@ -346,7 +347,7 @@ fn trace_on_the_gpu_within_the_build_budget_and_refuses_one_too_small() {
     let j = json_of(&out);
     assert_eq!(j["backend"], "gpu");
     assert!(j["peak_gpu_bytes"].as_u64().unwrap() <= 4 << 20, "{j}");
-    assert!(j["peak_ram_bytes"].as_u64().unwrap() <= 4 << 20, "{j}");
+    assert!(j["peak_ram_bytes"].as_u64().unwrap() <= 24 << 20, "{j}");
     // The blocks cannot all stay on the GPU: each is paged in once for the
     // batch and most are evicted again.
     assert_eq!(j["block_uploads"], j["blocks"], "{j}");

@@ -147,10 +147,10 @@ fn subnormal_and_huge_directions_trace_alike_on_both_backends() {
     assert!(ghits == hits, "the GPU differs from the CPU");
 }
 
-/// A batch's records live in host RAM (CPU tracer, and the GPU's
-/// host-clustered batches): a batch is cut where they would pass the RAM
-/// budget (at least 16 MiB of them), so rays that enter many blocks
-/// cannot make it blow up memory. The hits do not change.
+/// A sweep's records live in host RAM (CPU tracer, and the GPU's
+/// host-clustered sweeps): a sweep is cut where they would pass the RAM
+/// budget, so rays that enter many blocks cannot make it blow up memory.
+/// The hits do not change.
 #[test]
 fn batches_are_cut_where_their_records_pass_the_ram_budget() {
     let scene = Scene::load(common::data("good/dragon_vrip_res2.ply.gz")).unwrap();
@@ -163,7 +163,8 @@ fn batches_are_cut_where_their_records_pass_the_ram_budget() {
     let rays = random_rays(1_000_000, lo, hi, 43);
     let largest = f.blocks().iter().map(|b| b.length).max().unwrap();
     let roomy = TraceOptions { ram_budget: 1 << 30, ..Default::default() };
-    let tight = TraceOptions { ram_budget: largest, ..Default::default() };
+    // Room for the largest block, one read ahead and 2 MiB of sweep.
+    let tight = TraceOptions { ram_budget: 2 * largest + (2 << 20), ..Default::default() };
     let cap = (16 << 20) / 16;
     let (want, s1) = Tracer::new(&f, &Device::cpu(mlbvh::DEFAULT_BUDGET_BYTES), roomy)
         .unwrap()
@@ -307,9 +308,11 @@ fn gpu_tracer_pages_each_block_once_a_batch_within_a_small_budget() {
         .trace(&rays, Query::Closest)
         .unwrap();
     let Some(gpu) = gpu_device(6 << 20) else { return };
-    let mut tracer =
-        Tracer::new(&f, &gpu, TraceOptions { ram_budget: f.header().file_len / 4, ..Default::default() })
-            .unwrap();
+    // Less than the file, but room for the rays, hits and records of one
+    // sweep of them all (some 56 B a ray).
+    let ram_budget = 14 << 20;
+    assert!(ram_budget < f.header().file_len);
+    let mut tracer = Tracer::new(&f, &gpu, TraceOptions { ram_budget, ..Default::default() }).unwrap();
     let (hits, s) = tracer.trace(&rays, Query::Closest).unwrap();
     assert_eq!(s.batches, 1, "one batch, clustered on the host");
     assert_eq!(
@@ -322,7 +325,7 @@ fn gpu_tracer_pages_each_block_once_a_batch_within_a_small_budget() {
         "the blocks cannot all stay on the GPU"
     );
     assert!(s.peak_gpu_bytes <= 6 << 20, "peak {}", s.peak_gpu_bytes);
-    assert!(s.peak_ram_bytes <= f.header().file_len / 4, "RAM peak {}", s.peak_ram_bytes);
+    assert!(s.peak_ram_bytes <= ram_budget, "RAM peak {}", s.peak_ram_bytes);
     assert_eq!(hits, cpu, "clustering on the host changed the hits");
     assert_eq!(s.hits, cpu.iter().filter(|h| h.is_hit()).count() as u64);
     let (any, sa) = tracer.trace(&rays, Query::Any).unwrap();

@@ -264,6 +264,9 @@ pub struct Trace {
     pub bytes_uploaded: u64,
     pub batches: u64,
     pub batch_retries: u64,
+    pub sweeps: u64,
+    /// Share of the trace's time spent waiting for block reads.
+    pub io_wait_share: f64,
     pub peak_gpu_bytes: u64,
     pub peak_ram_bytes: u64,
     pub budget_bytes: u64,
@@ -315,6 +318,8 @@ impl Trace {
             bytes_uploaded: st.bytes_uploaded,
             batches: st.batches,
             batch_retries: st.batch_retries,
+            sweeps: st.sweeps,
+            io_wait_share: st.io_wait_share(seconds),
             peak_gpu_bytes: st.peak_gpu_bytes,
             peak_ram_bytes: st.peak_ram_bytes,
             budget_bytes: device.budget(),
@@ -338,8 +343,9 @@ impl Report for Trace {
         let s = &self.seconds;
         format!(
             "{}: {} rays, {} hits ({} invalid rays counted as misses), {:.2} Mrays/s on {}; \
-             {} records, {} skipped; {} batches, {} beams, {} block reads ({}), {} uploads ({}); \
-             top {:.2} s, cluster {:.2} s, blocks {:.2} s, I/O wait {:.2} s (of {:.2} s reading)",
+             {} records, {} skipped; {} sweeps, {} batches, {} beams, {} block reads ({} of a {} file), \
+             {} uploads ({}); peak RAM {} of {}; top {:.2} s, cluster {:.2} s, blocks {:.2} s, \
+             I/O wait {:.2} s ({:.1}%, of {:.2} s reading)",
             self.file.display(),
             self.rays,
             self.hits,
@@ -348,16 +354,21 @@ impl Report for Trace {
             self.adapter,
             self.records,
             self.records_skipped,
+            self.sweeps,
             self.batches,
             self.beams,
             self.block_reads,
             mib(self.bytes_read),
+            mib(self.file_bytes),
             self.block_uploads,
             mib(self.bytes_uploaded),
+            mib(self.peak_ram_bytes),
+            mib(self.ram_budget_bytes),
             s.top,
             s.cluster,
             s.blocks,
             s.io_wait,
+            100.0 * self.io_wait_share,
             s.read
         )
     }

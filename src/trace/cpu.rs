@@ -83,6 +83,7 @@ pub(super) fn fill(
     // Rounds whose parts are expected to stay under PART_RECORDS.
     let expect = (threads() * PART_RECORDS) as f64 / (sweep.plan.records_per_ray.max(1e-3) * 1.5);
     let round = (expect as usize).clamp(1, ROUND_RAYS);
+    let mut most = PART_RECORDS;
     while sweep.free_rays() > 0 {
         let start = sweep.rays.len();
         let got = src.next_rays(round.min(sweep.free_rays()), &mut sweep.rays)?;
@@ -92,7 +93,7 @@ pub(super) fn fill(
         sweep.hits.resize(sweep.rays.len(), Hit::MISS);
         let (end, mut pos) = (start + got, start);
         while pos < end {
-            for part in top::cpu_pass(top, &sweep.rays, pos as u32..end as u32, PART_RECORDS) {
+            for part in top::cpu_pass(top, &sweep.rays, pos as u32..end as u32, most) {
                 counts.fill(0);
                 for r in &part.records {
                     counts[r.block as usize] += 1;
@@ -100,6 +101,13 @@ pub(super) fn fill(
                 let grow = sweep.buckets.growth(|b| counts[b] as usize);
                 if grow > sweep.room() {
                     let first = part.rays.start as usize;
+                    let fewer = (part.records.len() / 2).min(most - 1);
+                    if part.rays.len() > 1 && fewer > 0 {
+                        // Fewer rays from here may fit: walked again.
+                        most = fewer;
+                        pos = first;
+                        break;
+                    }
                     if first == 0 {
                         return Err(ram_too_small(grow, sweep.room()));
                     }

@@ -197,7 +197,9 @@ pub(super) fn plan(cache: &BlockCache, file: &MlbvhFile, p: &PlanInput) -> Plan 
     // the budget has it (check_budget made sure of the first).
     let limit = if budget >= 2 * largest + minimal { budget - 2 * largest } else { budget - largest };
     let ray_bytes = if buckets { RAY_BYTES } else { RESIDENT_RAY_BYTES };
-    let fixed = if buckets { nb * BLOCK_BYTES } else { 0 };
+    // Each block's header and a partly filled page (the share of the
+    // records per ray below counts whole pages).
+    let fixed = if buckets { nb * (BLOCK_BYTES + PAGE_BYTES) } else { 0 };
     // A ray's share of the records it makes, with a margin.
     let per_ray =
         ray_bytes as f64 + p.records_per_ray.map_or(0.0, |r| r * 1.25 * PAGE_BYTES as f64 / PAGE as f64);
