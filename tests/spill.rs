@@ -1,6 +1,6 @@
 //! A RAM budget for the build (`BuildOptions::ram_budget`): past half of
 //! it the blocks' triangles go to a scratch file beside the output and
-//! come back a block at a time, and on the CPU the blocking itself streams
+//! come back a block at a time, and the blocking itself streams
 //! through sorted runs on disk (`builder::external`). The file is the
 //! in-memory build's, byte for byte, on both backends and for a scene cut
 //! in units of several triangles; no scratch is left behind, whether the
@@ -106,9 +106,9 @@ fn streamed_blocking_builds_the_in_memory_file() {
     }
     for device in &devices {
         let s = build(device, &scene, Some(8 << 20), &b).unwrap();
-        // 4 MiB runs: of 48-byte records on the CPU; on the GPU, of 100
+        // 4 MiB runs: of 48-byte records on the CPU; on the GPU, of 112
         // host bytes a triangle while it sorts them.
-        let per = if device.gpu().is_some() { 100 } else { 48 };
+        let per = if device.gpu().is_some() { 112 } else { 48 };
         let runs = scene.len().div_ceil((4 << 20) / per);
         assert_eq!(s.sort_runs as u64, runs, "{}", device.name());
         assert_eq!(s.run_bytes, 48 * scene.len());

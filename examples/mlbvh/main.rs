@@ -133,7 +133,7 @@ struct BuildArgs {
     max_triangles: Option<u64>,
     /// Host memory for the build, e.g. 4GiB: the scene file is streamed
     /// (parsed again on each pass rather than held), and where the build
-    /// would pass half of it, the CPU backend sorts in runs spilled to
+    /// would pass half of it, it sorts in runs spilled to
     /// scratch and the blocks' triangles are spilled too (scratch beside
     /// the output, removed when the build ends) (default: half of physical
     /// memory, and the scene loaded whole unless its file is past a

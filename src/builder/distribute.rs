@@ -66,10 +66,8 @@ struct Record {
 pub const RECORD_BYTES: u64 = size_of::<Record>() as u64;
 const _: () = assert!(RECORD_BYTES == 40);
 
-/// Bytes of write buffers the spilling pass holds for all blocks together
-/// (each block at least [`MIN_BUFFER_RECORDS`] records).
+/// Bytes of write buffers the spilling pass holds for all blocks together.
 pub const SPILL_BUFFER_BYTES: u64 = 16 << 20;
-const MIN_BUFFER_RECORDS: usize = 64;
 
 /// Every block's triangles in a scratch file ([`spill`]), read back a
 /// block at a time. The file is removed when this is dropped.
@@ -146,8 +144,10 @@ impl SpillWriter {
                 Some(s)
             })
             .collect();
+        // The buffers stay within SPILL_BUFFER_BYTES however many blocks
+        // there are (at 6,553 blocks, 64 records each).
         let per_block = (SPILL_BUFFER_BYTES / RECORD_BYTES / lens.len().max(1) as u64) as usize;
-        let cap = per_block.max(MIN_BUFFER_RECORDS);
+        let cap = per_block.max(1);
         let buffers = lens.iter().map(|&l| Vec::with_capacity(cap.min(l as usize))).collect();
         let path = scratch.temp_path().to_path_buf();
         SpillWriter { written: vec![0; lens.len()], file: scratch, path, starts, lens, buffers }

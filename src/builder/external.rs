@@ -63,6 +63,8 @@ const MIN_RUN_BYTES: u64 = 4 << 20;
 /// [`MAX_READ_BYTES`], a quarter of the budget over all runs.
 const MIN_READ_BYTES: u64 = 64 << 10;
 const MAX_READ_BYTES: u64 = 4 << 20;
+/// Most runs one merge reads at once (files open and read buffers).
+const MAX_FAN_IN: usize = 256;
 
 /// What the RAM-bounded blocking gives the build.
 pub(crate) struct External {
@@ -81,9 +83,9 @@ pub(crate) struct External {
 }
 
 /// Host bytes a triangle of a run takes while the GPU sorts it: the
-/// uploaded triangle and id (40), the sorted key and id read back (12),
-/// and its record (48).
-const GPU_RUN_BYTES: u64 = 100;
+/// uploaded triangle and id (40), the sorted keys and ids read back and
+/// their merge across GPU segments (24), and its record (48).
+const GPU_RUN_BYTES: u64 = 112;
 
 /// Triangles of a run within `room` bytes (the RAM budget less what a
 /// pass over the source holds, [`TriangleSource::pass_bytes`]): half of
@@ -124,18 +126,22 @@ impl Sorter<'_> {
                 let mut seg = sort::Segments::new(ctx, plan.segment, run.len(), &crate::NoProgress);
                 morton::gpu_into(ctx, &run, q, plan, &mut seg, &crate::NoProgress)?;
                 let sorted = seg.finish()?;
-                buf.clear();
-                buf.par_extend(sorted.keys.par_iter().zip(&sorted.ids).map(|(&key, &id)| {
-                    // Ids ascend in a run; one the sort made up is a bug.
-                    let i = ids.binary_search(&id).unwrap_or(usize::MAX);
-                    Keyed { key, v: tris.get(i).map_or([[f32::NAN; 3]; 3], |t| t.v), id }
-                }));
-                if buf.len() != tris.len() || buf.iter().any(|r| r.v[0][0].is_nan()) {
-                    return Err(Error::Internal {
-                        stage: "sort",
-                        what: "the GPU sort gave back other ids than the run's".into(),
-                    });
+                let lost = || Error::Internal {
+                    stage: "sort",
+                    what: "the GPU sort gave back other ids than the run's".into(),
+                };
+                if sorted.ids.len() != tris.len() {
+                    return Err(lost());
                 }
+                // Ids ascend in a run (the source's order), so each is
+                // found by search; one that is not is the sort's bug.
+                let found: Option<Vec<Keyed>> = sorted
+                    .keys
+                    .par_iter()
+                    .zip(&sorted.ids)
+                    .map(|(&key, &id)| ids.binary_search(&id).ok().map(|i| Keyed { key, v: tris[i].v, id }))
+                    .collect();
+                *buf = found.ok_or_else(lost)?;
                 Ok(())
             }
         }
@@ -175,17 +181,6 @@ pub(crate) fn block(
 ) -> Result<External> {
     let mut s = StageSeconds::default();
     let n = source.len();
-    let t = Instant::now();
-    let reporting = super::Reporting { source, stage: "bounds", progress };
-    let (bounds, sorter) = match device {
-        Device::Cpu { .. } => (bounds::cpu(&reporting)?, Sorter::Cpu),
-        Device::Gpu(ctx) => {
-            let plan = GpuPlan::new(ctx);
-            (bounds::gpu(ctx, &reporting, &plan, progress)?, Sorter::Gpu(ctx, plan))
-        }
-    };
-    s.bounds = t.elapsed().as_secs_f64();
-
     let held = source.pass_bytes();
     if held >= ram_budget {
         return Err(Error::InvalidOption {
@@ -197,6 +192,17 @@ pub(crate) fn block(
     }
     let room = ram_budget - held;
     let t = Instant::now();
+    let reporting = super::Reporting { source, stage: "bounds", progress };
+    let (bounds, sorter) = match device {
+        Device::Cpu { .. } => (bounds::cpu(&reporting)?, Sorter::Cpu),
+        Device::Gpu(ctx) => {
+            let plan = GpuPlan::new(ctx);
+            (bounds::gpu(ctx, &reporting, &plan, progress)?, Sorter::Gpu(ctx, plan))
+        }
+    };
+    s.bounds = t.elapsed().as_secs_f64();
+
+    let t = Instant::now();
     let runs = Runs::write(source, &Quantizer::new(&bounds), &sorter, room, scratch, progress)?;
     s.morton = t.elapsed().as_secs_f64();
     if runs.total != n {
@@ -205,7 +211,11 @@ pub(crate) fn block(
 
     // The units' rule from the first merge, their boxes from the second.
     let t = Instant::now();
-    let read_bytes = (ram_budget / 4 / runs.count().max(1) as u64).clamp(MIN_READ_BYTES, MAX_READ_BYTES);
+    // At most a quarter of the budget in read buffers of at least
+    // MIN_READ_BYTES: more runs are merged into fewer first.
+    let fan_in = (ram_budget / 4 / MIN_READ_BYTES).clamp(2, MAX_FAN_IN as u64) as usize;
+    let read_bytes = (ram_budget / 4 / runs.count().min(fan_in) as u64).clamp(MIN_READ_BYTES, MAX_READ_BYTES);
+    let runs = runs.narrow(fan_in, read_bytes, scratch)?;
     progress.update("sort", 0, 2 * n);
     let mut hist = [0u64; 65];
     let mut prev: Option<u64> = None;
@@ -331,6 +341,10 @@ impl Runs {
         let mut buf: Vec<Keyed> = Vec::with_capacity(if gpu { 0 } else { per_run.min(n as usize) });
         // The GPU's run: its triangles and ids as the source gave them.
         let (mut tris, mut ids): (Vec<Triangle>, Vec<u32>) = (Vec::new(), Vec::new());
+        if gpu {
+            tris.reserve_exact(per_run.min(n as usize));
+            ids.reserve_exact(per_run.min(n as usize));
+        }
         let mut runs =
             Runs { memory: None, file: None, path: scratch.to_path_buf(), spans: Vec::new(), total: 0 };
         let mut held = 0usize;
@@ -338,6 +352,15 @@ impl Runs {
         source.for_each_chunk(&mut |c| {
             let (mut ct, mut ci) = (c.triangles, c.ids);
             while !ct.is_empty() {
+                // A full run is spilled when more comes, so a scene that
+                // fills exactly one stays in memory.
+                if held == per_run {
+                    sorter.sort(q, &mut buf, &tris, &ids)?;
+                    runs.spill(&mut buf)?;
+                    held = 0;
+                    tris.clear();
+                    ids.clear();
+                }
                 let take = (per_run - held).min(ct.len());
                 if gpu {
                     tris.extend_from_slice(&ct[..take]);
@@ -351,13 +374,6 @@ impl Runs {
                 }
                 held += take;
                 (ct, ci) = (&ct[take..], &ci[take..]);
-                if held == per_run {
-                    sorter.sort(q, &mut buf, &tris, &ids)?;
-                    runs.spill(&mut buf)?;
-                    held = 0;
-                    tris.clear();
-                    ids.clear();
-                }
             }
             progress.update("morton", runs.total + held as u64, n);
             Ok(())
@@ -377,17 +393,55 @@ impl Runs {
 
     /// Appends the sorted `buf` to the scratch file as a run.
     fn spill(&mut self, buf: &mut Vec<Keyed>) -> Result<()> {
+        let start = self.total;
+        self.append(buf)?;
+        self.spans.push((start, self.total - start));
+        Ok(())
+    }
+
+    /// Appends `buf` to the scratch file (made on the first call), and
+    /// empties it.
+    fn append(&mut self, buf: &mut Vec<Keyed>) -> Result<()> {
         if self.file.is_none() {
             let f = AtomicFile::create(&self.path)?;
             self.path = f.temp_path().to_path_buf();
             self.file = Some(f);
         }
-        let f = self.file.as_mut().expect("runs file");
+        let Some(f) = self.file.as_mut() else { return Ok(()) };
         f.write_all(bytemuck::cast_slice(buf)).map_err(|e| Error::io(&self.path, e))?;
-        self.spans.push((self.total, buf.len() as u64));
         self.total += buf.len() as u64;
         buf.clear();
         Ok(())
+    }
+
+    /// Merges groups of `fan_in` runs into longer runs in a new scratch
+    /// file (named after `scratch`) until at most `fan_in` are left, so a
+    /// merge opens a bounded number of files and read buffers whatever
+    /// the scene size.
+    fn narrow(self, fan_in: usize, read_bytes: u64, scratch: &Path) -> Result<Runs> {
+        let fan_in = fan_in.max(2);
+        let mut runs = self;
+        while runs.spans.len() > fan_in {
+            let mut next =
+                Runs { memory: None, file: None, path: scratch.to_path_buf(), spans: Vec::new(), total: 0 };
+            let per = (read_bytes / RUN_RECORD_BYTES).max(1) as usize;
+            let mut buf = Vec::with_capacity(per);
+            for group in runs.spans.chunks(fan_in) {
+                let start = next.total + buf.len() as u64;
+                runs.merge_spans(group, read_bytes, &mut |r| {
+                    buf.push(*r);
+                    if buf.len() == per {
+                        next.append(&mut buf)?;
+                    }
+                    Ok(())
+                })?;
+                next.append(&mut buf)?;
+                next.spans.push((start, next.total - start));
+            }
+            // The old runs' file goes as they drop.
+            runs = next;
+        }
+        Ok(runs)
     }
 
     fn count(&self) -> usize {
@@ -409,9 +463,19 @@ impl Runs {
         if self.file.is_none() {
             return Ok(());
         }
+        self.merge_spans(&self.spans, read_bytes, f)
+    }
+
+    /// [`Runs::merge`] of the spilled runs `spans`.
+    fn merge_spans(
+        &self,
+        spans: &[(u64, u64)],
+        read_bytes: u64,
+        f: &mut dyn FnMut(&Keyed) -> Result<()>,
+    ) -> Result<()> {
         let per = (read_bytes / RUN_RECORD_BYTES).max(1) as usize;
-        let mut readers = self
-            .spans
+        let want: u64 = spans.iter().map(|s| s.1).sum();
+        let mut readers = spans
             .iter()
             .map(|&(start, len)| RunReader::open(&self.path, start, len, per))
             .collect::<Result<Vec<_>>>()?;
@@ -444,10 +508,10 @@ impl Runs {
                 }
             }
         }
-        if seen != self.total {
+        if seen != want {
             return Err(Error::Internal {
                 stage: "sort",
-                what: format!("{}: the runs gave {seen} of {} records", self.path.display(), self.total),
+                what: format!("{}: the runs gave {seen} of {want} records", self.path.display()),
             });
         }
         Ok(())
@@ -510,22 +574,36 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("mlbvh-runs-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let q = Quantizer::new(&bounds::cpu(&soup).unwrap());
-        let mut got = Vec::new();
-        {
-            // Runs of 87,381 records: the smallest.
-            let runs =
-                Runs::write(&soup, &q, &Sorter::Cpu, 0, &dir.join("x.mlbvh"), &crate::NoProgress).unwrap();
-            assert_eq!(runs.count(), 7);
+        let (mut keys, mut ids) = super::super::morton::cpu(&soup, &q).unwrap();
+        super::super::sort::cpu(&mut keys, &mut ids);
+        let want: Vec<(u64, u32)> = keys.into_iter().zip(ids).collect();
+        let merged = |runs: &Runs| {
+            let mut got = Vec::new();
             runs.merge(4096, &mut |r| {
                 got.push((r.key, r.id));
                 Ok(())
             })
             .unwrap();
+            got
+        };
+        {
+            // Runs of 87,381 records: the smallest.
+            let path = dir.join("x.mlbvh");
+            let runs = Runs::write(&soup, &q, &Sorter::Cpu, 0, &path, &crate::NoProgress).unwrap();
+            assert_eq!(runs.count(), 7);
+            assert!(merged(&runs) == want);
+            // Merged three at a time into three longer runs, then those.
+            let runs = runs.narrow(3, 4096, &path).unwrap();
+            assert_eq!(runs.count(), 3);
+            assert!(merged(&runs) == want);
+            assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 1, "the first runs' file is gone");
         }
-        let (mut keys, mut ids) = super::super::morton::cpu(&soup, &q).unwrap();
-        super::super::sort::cpu(&mut keys, &mut ids);
-        assert!(got.iter().copied().eq(keys.into_iter().zip(ids)));
         // The runs' file went with them.
+        assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0);
+        // A scene that fills exactly one run stays in memory.
+        let one = Soup::new(run_len(0, RUN_RECORD_BYTES), 9);
+        let runs = Runs::write(&one, &q, &Sorter::Cpu, 0, &dir.join("y.mlbvh"), &crate::NoProgress).unwrap();
+        assert_eq!((runs.count(), runs.file_bytes()), (1, 0));
         assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0);
         std::fs::remove_dir_all(dir).ok();
     }

@@ -37,10 +37,13 @@ pub struct BuildOptions {
     /// ends, however it ends, and by the next build of the same output
     /// after a crash) or to [`BuildOptions::scratch`].
     pub ram_budget: Option<u64>,
-    /// The folder of the scratch file ([`BuildOptions::ram_budget`]), which
-    /// must exist; `None`: the output's folder. The scratch is named as a
-    /// temporary of the output's name there, so the next build of that
-    /// output with the same folder removes one a crash left.
+    /// The folder of the scratch files ([`BuildOptions::ram_budget`]),
+    /// which must exist; `None`: the output's folder. A streamed build
+    /// holds two at once, the sorted runs (48 bytes a triangle) and the
+    /// blocks' triangles (40), so the folder needs about 88 bytes a
+    /// triangle free beside the output. Each is named as a temporary of
+    /// the output's name there, so the next build of that output with the
+    /// same folder removes one a crash left.
     pub scratch: Option<std::path::PathBuf>,
 }
 

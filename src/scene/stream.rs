@@ -86,8 +86,10 @@ impl TriangleSource for StreamedScene {
     fn input_triangles(&self) -> u64 {
         self.input_triangles
     }
-    /// The loader's vertex arrays (as the count at open found them) and
-    /// three chunks in flight.
+    /// The loader's vertex arrays or a glTF's file and buffers (as the
+    /// count at open found them) and three chunks in flight. A glTF's
+    /// parsed JSON is not counted (its items are capped:
+    /// `LoadOptions::max_gltf_json_items`).
     fn pass_bytes(&self) -> u64 {
         self.held
             + 3 * super::STREAM_CHUNK_TRIANGLES as u64 * (size_of::<Triangle>() + size_of::<u32>()) as u64

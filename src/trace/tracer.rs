@@ -102,17 +102,18 @@ pub struct TraceOptions {
     /// ahead, and the sweep being traced — its rays and hits (48 B a ray;
     /// 96 B where the blocks stay on the GPU, for the batches' uploads and
     /// read-backs), each block's bucket (28 B), its records bucketed by
-    /// block (4 B each, in pages of 512 charged 2,112 B) and, while a round
-    /// of the top-level pass runs, the worst case of its records before
-    /// they are bucketed (32 B for each ray and block). A sweep borrows
+    /// block (4 B each, in pages of 512 charged 2,112 B). A sweep borrows
     /// from the cache, evicting blocks, and leaves it room for the largest
     /// block and one read ahead. Outside it, a fixed overhead: the threaded
-    /// top tree and each block's box (64 B a top node), a beam step's new
+    /// top tree and each block's box (64 B a top node), the top-level
+    /// pass's records before they are bucketed (on the CPU a part of at
+    /// most 65,536 records of 16 B a thread, plus one per block; on the
+    /// GPU the record keys read back in 2 MiB pieces), a beam step's new
     /// hits on the CPU (about 1.3 MiB a thread), a clustered beam's chunk
     /// on the GPU (at most 10.5 MiB), a sizing sample of 4,096 rays
     /// (128 KiB), and the rays of [`Tracer::trace`]'s slice and the hits
     /// it returns, which are the caller's. At least the largest block plus
-    /// a minimal sweep (one ray entering every block: 2,204 B a block);
+    /// a minimal sweep (one ray entering every block: 2,140 B a block);
     /// a smaller budget is refused when the tracer is made, naming both.
     pub ram_budget: u64,
     /// Rays a sweep takes where the blocks stay put between sweeps (the
