@@ -61,7 +61,7 @@ fn every_mesh_1m_random_and_camera_rays_in_core_and_paged() {
         let largest = f.blocks().iter().map(|e| e.length).max().unwrap();
         // A quarter of the file, or the least the tracer takes: the largest
         // block and a minimal sweep (2,140 bytes a block) with room to spare.
-        let ram = (file_bytes / 4).max(largest + blocks as u64 * 4096 + (64 << 10));
+        let ram = (file_bytes / 4).max(largest + blocks * 4096 + (64 << 10));
         // Sweeps of at most 250k rays, paging the blocks in again.
         let paged = TraceOptions { ram_budget: ram, gpu_cache: eighth, batch: 250_000 };
         for (kind, rays) in
