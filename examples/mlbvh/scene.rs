@@ -24,10 +24,6 @@ pub fn parse_max_triangles(s: &str) -> Result<u64, String> {
     }
 }
 
-fn physical_memory() -> Option<u64> {
-    mlbvh::builder::file::physical_memory()
-}
-
 /// The triangle cap of a scene load: `--max-triangles`, or what physical
 /// memory holds at [`BYTES_PER_TRIANGLE`] (the id limit where memory is
 /// not known).
@@ -42,7 +38,7 @@ pub struct Cap {
 impl Cap {
     pub fn new(given: Option<u64>) -> Cap {
         let ids = mlbvh::scene::MAX_TRIANGLE_IDS;
-        let memory = physical_memory();
+        let memory = mlbvh::builder::file::physical_memory();
         match given {
             Some(max) => Cap { max, given: true, memory },
             None => Cap {

@@ -178,6 +178,43 @@ impl Units {
     }
 }
 
+/// Gathers [`Units`] from the sorted triangles, fed in order by their
+/// keys and boxes, by a [`UnitRule`]: the in-memory cut and the streamed
+/// blocking both build their units through it, so they cut the same.
+pub(crate) struct UnitsBuilder {
+    rule: UnitRule,
+    starts: Vec<u64>,
+    boxes: Vec<Aabb>,
+    /// The open unit's box, and the last key fed.
+    acc: Aabb,
+    prev: u64,
+    fed: u64,
+}
+
+impl UnitsBuilder {
+    pub(crate) fn new(rule: UnitRule) -> UnitsBuilder {
+        UnitsBuilder { rule, starts: vec![0], boxes: Vec::new(), acc: Aabb::EMPTY, prev: 0, fed: 0 }
+    }
+    /// The next sorted triangle: its key and box.
+    pub(crate) fn push(&mut self, key: u64, b: Aabb) {
+        let open = self.starts.last().copied().unwrap_or(0);
+        if self.fed > 0 && self.rule.starts(self.fed - open, self.prev, key) {
+            self.starts.push(self.fed);
+            self.boxes.push(self.acc);
+            self.acc = Aabb::EMPTY;
+        }
+        self.acc = self.acc.union(b);
+        self.prev = key;
+        self.fed += 1;
+    }
+    /// The units of every triangle fed.
+    pub(crate) fn finish(mut self) -> Units {
+        self.boxes.push(self.acc);
+        self.starts.push(self.fed);
+        Units { boxes: self.boxes, starts: self.starts }
+    }
+}
+
 /// The cut's output: the units in their new order, and the blocks as
 /// ranges of the triangles in that order.
 #[derive(Clone, Debug, PartialEq)]
@@ -212,22 +249,12 @@ pub fn sah(
         }
         Ok(())
     })?;
-    let rule = UnitRule::new(&prefix_histogram(keys), n as u64);
-    let mut starts = vec![0u64];
-    let mut boxes = Vec::new();
-    let mut acc = Aabb::EMPTY;
-    for i in 0..n {
-        if i > 0 && rule.starts(i as u64 - starts.last().expect("a start"), keys[i - 1], keys[i]) {
-            starts.push(i as u64);
-            boxes.push(acc);
-            acc = Aabb::EMPTY;
-        }
-        acc = acc.union(by_id[ids[i] as usize]);
+    let mut gather = UnitsBuilder::new(UnitRule::new(&prefix_histogram(keys), n as u64));
+    for (&key, &id) in keys.iter().zip(ids.iter()) {
+        gather.push(key, by_id[id as usize]);
     }
-    boxes.push(acc);
-    starts.push(n as u64);
     drop(by_id);
-    let units = Units { boxes, starts };
+    let units = gather.finish();
     let cut = sah_units(&units, cap);
     // Each unit's triangles, in the units' new order.
     let mut new_ids = Vec::with_capacity(n);

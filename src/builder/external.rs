@@ -26,11 +26,10 @@
 //! Order is (key, id), as the in-memory radix sort's (stable, ids
 //! ascending in input order), so both paths see the same sequence.
 
-use super::cut::{self, UnitRule, Units};
+use super::cut::{self, UnitRule, Units, UnitsBuilder};
 use super::distribute::{SpillWriter, Spilled};
 use super::morton::{self, Quantizer};
 use super::{GpuPlan, StageSeconds, blocks::Block, bounds, sort};
-use crate::bvh::Aabb;
 use crate::device::Device;
 use crate::error::{Error, Result};
 use crate::format::AtomicFile;
@@ -231,31 +230,21 @@ pub(crate) fn block(
         }
         Ok(())
     })?;
-    let rule = UnitRule::new(&hist, n);
-    let (mut starts, mut boxes) = (vec![0u64], Vec::new());
-    let mut acc = Aabb::EMPTY;
-    let (mut p, mut prev) = (0u64, 0u64);
+    let mut gather = UnitsBuilder::new(UnitRule::new(&hist, n));
+    let mut p = 0u64;
     runs.merge(read_bytes, &mut |r| {
-        if p > 0 && rule.starts(p - starts.last().expect("a start"), prev, r.key) {
-            starts.push(p);
-            boxes.push(acc);
-            acc = Aabb::EMPTY;
-        }
-        acc = acc.union(cut::triangle_box(&Triangle { v: r.v }));
-        prev = r.key;
+        gather.push(r.key, cut::triangle_box(&Triangle { v: r.v }));
         p += 1;
         if p.is_multiple_of(1 << 20) {
             progress.update("sort", n + p, 2 * n);
         }
         Ok(())
     })?;
-    boxes.push(acc);
-    starts.push(n);
+    let units = gather.finish();
     s.sort = t.elapsed().as_secs_f64();
 
     let t = Instant::now();
     progress.update(super::blocks::STAGE, 0, n);
-    let units = Units { boxes, starts };
     let unit_cut = cut::sah_units(&units, cap);
     let Units { boxes, starts } = units;
     drop(boxes);

@@ -139,6 +139,13 @@ fn external_applies(options: &BuildOptions, n: u64) -> bool {
         && options.ram_budget.is_some_and(|b| n.saturating_mul(IN_MEMORY_BLOCKING_BYTES) > b / 2)
 }
 
+impl BuildSeconds {
+    /// The blocking stages' seconds, from either blocking.
+    fn take_stages(&mut self, st: &super::StageSeconds) {
+        (self.bounds, self.morton, self.sort, self.blocking) = (st.bounds, st.morton, st.sort, st.blocking);
+    }
+}
+
 /// Builds `source` into the `.mlbvh` file `out`.
 ///
 /// ```
@@ -178,18 +185,15 @@ pub fn build_file(
     };
     let mut s = BuildSeconds::default();
     let (blocks, triangles, input, runs, run_bytes) = if external_applies(options, source.len()) {
-        crate::gpu::budget::check_limit(device.budget())?;
-        let cap = options.blocks.working_set.capacity(device.budget());
+        let cap = super::block_capacity(device, &options.blocks.working_set)?;
         let budget = options.ram_budget.unwrap_or(u64::MAX);
         let e = external::block(device, source, cap, budget, &scratch, progress)?;
-        (s.bounds, s.morton, s.sort, s.blocking) =
-            (e.seconds.bounds, e.seconds.morton, e.seconds.sort, e.seconds.blocking);
+        s.take_stages(&e.seconds);
         s.distribute = e.distribute;
         (e.blocks, e.triangles, Input::Spilled(e.spilled), e.runs, e.run_bytes)
     } else {
         let blocked = block_scene_with(device, source, &options.blocks, progress)?;
-        (s.bounds, s.morton, s.sort, s.blocking) =
-            (blocked.seconds.bounds, blocked.seconds.morton, blocked.seconds.sort, blocked.seconds.blocking);
+        s.take_stages(&blocked.seconds);
         let t = Instant::now();
         let in_memory = (blocked.ids.len() as u64).saturating_mul(distribute::RECORD_BYTES);
         let source = &super::Reporting { source, stage: "distribute", progress };

@@ -146,6 +146,14 @@ impl Fnv {
     }
 }
 
+/// Most triangles a block may hold on `device` with working set `ws`, the
+/// device's budget checked first (a GPU context checked its own when it
+/// was made; the CPU device's is checked here, by the same rule).
+pub(crate) fn block_capacity(device: &Device, ws: &WorkingSet) -> Result<u64> {
+    check_limit(device.budget())?;
+    Ok(ws.capacity(device.budget()))
+}
+
 /// Runs bounds, Morton codes, sort and blocking on `device`, with blocks
 /// sized for its budget.
 ///
@@ -168,10 +176,7 @@ pub fn block_scene_with(
     options: &BlockOptions,
     progress: &dyn Progress,
 ) -> Result<Blocked> {
-    // A GPU context checked its budget when it was made; the CPU device's
-    // is checked here, by the same rule.
-    check_limit(device.budget())?;
-    let cap = options.working_set.capacity(device.budget());
+    let cap = block_capacity(device, &options.working_set)?;
     let mut blocked = match device {
         Device::Cpu { .. } => block_cpu(source, cap, progress)?,
         Device::Gpu(ctx) => block_gpu(ctx, source, cap, progress)?,
