@@ -534,7 +534,10 @@ fn outputs_that_name_an_input_are_refused() {
     let temp_named = format!("{d}/h.bin.tmp-77");
     std::fs::write(&temp_named, [0u8; 32]).unwrap();
     let h = format!("{d}/h.bin");
+    let copies = format!("copies:2:{s}");
     let cases: Vec<Vec<&str>> = vec![
+        vec!["generate", &copies, "-o", s],
+        vec!["generate", &copies, "-o", &scene_png],
         vec!["build", &gltf, "-o", &bin, "--backend", "cpu"],
         vec!["trace", f, "--rays", &temp_named, "-o", &h, "--backend", "cpu"],
         vec!["trace", f, "--random", "10", "-o", f],
